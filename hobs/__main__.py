@@ -1,0 +1,5 @@
+import sys
+
+from hobs.cli import main
+
+sys.exit(main())

@@ -1,0 +1,37 @@
+"""The ``hobs`` command: one sub-command per module of this package."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from hobs import __version__
+from hobs.cli import design_cmd, simulate_cmd
+from hobs.errors import HobsError
+
+COMMANDS = (design_cmd, simulate_cmd)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="hobs",
+        description="Hybrid distributed observer (Wang, Morse, Fullmer, Liu): design, simulate, run.",
+        epilog="Start with: hobs design examples/paper.toml",
+    )
+    parser.add_argument("--version", action="version", version=f"hobs {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for module in COMMANDS:
+        module.add_parser(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the command line; returns the exit status (2 for any bad input)."""
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.run(args) or 0)
+    except HobsError as exc:
+        print(f"hobs: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130

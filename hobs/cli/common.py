@@ -1,0 +1,68 @@
+"""Helpers shared by the sub-commands: loading a config, warnings, formatting."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from rich.console import Console
+
+from hobs import config as config_module
+from hobs.core.design import Design, build
+from hobs.core.theory import Constants, analyze
+
+stdout = Console(highlight=False)
+stderr = Console(stderr=True, highlight=False)
+
+
+class Formatter(argparse.RawDescriptionHelpFormatter):
+    """Keeps the examples in ``epilog`` as written."""
+
+
+def add_command(
+    sub: argparse._SubParsersAction, name: str, help: str, example: str
+) -> argparse.ArgumentParser:
+    return sub.add_parser(
+        name,
+        help=help,
+        description=help,
+        epilog=f"example:\n  {example}",
+        formatter_class=Formatter,
+    )
+
+
+def load_design(path: str, duration: float | None = None) -> Design:
+    """The checked design of the config at ``path`` (``duration`` overrides ``run.duration``)."""
+    overrides = {"run": {"duration": duration}} if duration is not None else {}
+    return build(config_module.load(path, **overrides))
+
+
+def analyze_and_warn(design: Design) -> Constants:
+    """The paper's constants; warns on stderr when ``q`` is below the theorem's bound."""
+    constants = analyze(design)
+    if not constants.q_satisfied:
+        hint = (
+            f"; this config's own graphs certify convergence from q = {constants.q_certified_min}"
+            if constants.q_certified_min is not None
+            else ""
+        )
+        print(
+            f"hobs: warning: observer.q = {design.q} does not satisfy Theorem 1's bound "
+            f"q > {constants.q_bound:.6g} (eq. q){hint}",
+            file=sys.stderr,
+        )
+    return constants
+
+
+def output_dir(out: str | None, design: Design) -> Path:
+    """``--out`` or ``runs/<name>``, created."""
+    path = Path(out) if out else Path("runs") / design.name
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+def fmt(value: float | None, digits: int = 6) -> str:
+    if value is None:
+        return "-"
+    return f"{value:.{digits}g}"

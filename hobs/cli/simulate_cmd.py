@@ -1,0 +1,174 @@
+"""``hobs simulate CONFIG``: the exact reference simulation, its summary and figures."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from rich.table import Table
+
+from hobs.cli.common import add_command, analyze_and_warn, fmt, load_design, output_dir, stdout
+from hobs.core import theory
+from hobs.core.design import Design
+from hobs.core.theory import Constants
+from hobs.report.summary import build_summary, dumps
+from hobs.sim.simulator import Trajectory, simulate
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = add_command(
+        sub,
+        "simulate",
+        "Simulate the hybrid observer exactly, in one process.",
+        "hobs simulate examples/paper.toml --plot",
+    )
+    p.add_argument("config", metavar="CONFIG", help="the TOML config file")
+    p.add_argument(
+        "--duration", type=float, metavar="S", help="simulated seconds (default: run.duration)"
+    )
+    p.add_argument("--out", metavar="DIR", help="write trajectory.npz and summary.json here")
+    p.add_argument("--json", action="store_true", help="print the run summary as one JSON object")
+    p.add_argument(
+        "--plot",
+        action="store_true",
+        help="write the paper's figures as PNGs (to --out or runs/NAME)",
+    )
+    p.add_argument("--agent", type=int, default=1, help="the agent the figures follow (default 1)")
+    p.add_argument(
+        "--component", type=int, default=3, help="the state component of panel (a) (default 3)"
+    )
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.duration is not None and args.duration <= 0:
+        raise_bad("--duration", "must be positive")
+    design = load_design(args.config, args.duration)
+    if not 1 <= args.agent <= design.m:
+        raise_bad("--agent", f"{args.agent} is not an agent (agents are 1..{design.m})")
+    if not 1 <= args.component <= design.n:
+        raise_bad("--component", f"{args.component} is not a state component (1..{design.n})")
+    constants = analyze_and_warn(design)
+    started = time.perf_counter()
+    traj = simulate(design)
+    wall = time.perf_counter() - started
+    summary = run_summary(design, constants, traj, source="simulator")
+    written: list[Path] = []
+    if args.out or args.plot:
+        out = output_dir(args.out, design)
+        traj.save(out / "trajectory.npz")
+        (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
+        written += [out / "trajectory.npz", out / "summary.json"]
+        if args.plot:
+            written += figures(design, constants, traj, summary, out, args.agent, args.component)
+    if args.json:
+        print(dumps(summary))
+    else:
+        show(design, summary, wall, written)
+    return 0
+
+
+def raise_bad(field: str, reason: str) -> None:
+    from hobs.errors import ConfigError
+
+    raise ConfigError(field, reason)
+
+
+def run_summary(
+    design: Design, c: Constants, traj: Trajectory, source: str, **extra: Any
+) -> dict[str, Any]:
+    """The summary of a trajectory (simulated or recorded), with the design's context."""
+    return build_summary(
+        traj.event_t,
+        traj.event_x,
+        traj.event_xhat,
+        [a.id for a in design.agents],
+        c.lambda_,
+        name=design.name,
+        source=source,
+        duration=float(traj.t[-1]) if traj.t.size else 0.0,
+        n=design.n,
+        m=design.m,
+        q=design.q,
+        T=design.T,
+        tau=design.tau,
+        h=design.h,
+        q_bound=c.q_bound,
+        certified_rate=c.certified_rate,
+        observer_rate=c.observer_rate,
+        **extra,
+    )
+
+
+def bounds(design: Design, c: Constants, t: np.ndarray) -> list[tuple[str, np.ndarray]]:
+    """The curves panel (c) overlays: Theorem 1's envelope and the certified bound."""
+    out = []
+    envelope = theory.theorem_envelope(design, c, t)
+    if envelope is not None:
+        out.append((f"Theorem 1 envelope, $\\lambda$ = {c.lambda_:.3g}/s", envelope))
+    certified = theory.certified_bound(design, c, t)
+    if certified is not None:
+        rate = min(c.certified_rate or np.inf, c.observer_rate)
+        out.append((f"certified bound, rate {rate:.3g}/s", certified))
+    return out
+
+
+def figures(
+    design: Design,
+    c: Constants,
+    traj: Trajectory,
+    summary: dict[str, Any],
+    out: Path,
+    agent: int = 1,
+    component: int = 3,
+    marks: list[tuple[float, str]] | None = None,
+) -> list[Path]:
+    from hobs.report import plots  # matplotlib is slow to import
+
+    per_agent = summary["per_agent_error"]
+    return [
+        plots.paper_figure(
+            traj.t,
+            traj.x,
+            traj.xhat,
+            traj.event_t,
+            np.array(per_agent[str(agent)], dtype=float),
+            bounds(design, c, traj.t),
+            out / "figure.png",
+            design.name,
+            agent=agent,
+            component=component,
+            marks=marks,
+        ),
+        plots.agents_figure(traj.event_t, per_agent, out / "agents.png", design.name, marks=marks),
+    ]
+
+
+def show(design: Design, summary: dict[str, Any], wall: float, written: list[Path]) -> None:
+    table = Table(
+        title=f"{design.name}: {summary['duration']:g} s simulated in {wall:.3f} s",
+        title_justify="left",
+    )
+    table.add_column("t_j (s)", justify="right")
+    table.add_column("max_i |x_i - x|", justify="right")
+    table.add_column("relative", justify="right")
+    times = summary["event_times"]
+    step = max(1, len(times) // 12)
+    for k in list(range(0, len(times), step)) + (
+        [len(times) - 1] if (len(times) - 1) % step else []
+    ):
+        table.add_row(
+            f"{times[k]:g}", fmt(summary["error"][k], 3), fmt(summary["relative_error"][k], 3)
+        )
+    stdout.print(table)
+    stdout.print(
+        f"final relative error {fmt(summary['final_relative_error'], 3)}; empirical rate "
+        f"{fmt(summary['empirical_rate'], 3)}/s (local observers {fmt(summary['observer_rate'], 3)}/s, "
+        f"certified {fmt(summary['certified_rate'], 3)}/s, Theorem 1 lambda {fmt(summary['lambda'], 3)}/s)"
+    )
+    for path in written:
+        stdout.print(f"wrote {path}")

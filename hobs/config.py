@@ -1,0 +1,173 @@
+"""The configuration file: a TOML document validated by pydantic.
+
+The schema is a contract (configs are written by tools outside this repository); the
+README documents it. ``load`` reads and checks the structure; ``hobs.core.design.build``
+checks the mathematics (shapes, observability, gains, graphs). Every failure is a
+``ConfigError`` naming the field, with positions counted from 1 like the agents.
+"""
+
+from __future__ import annotations
+
+import re
+import tomllib
+from pathlib import Path
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from hobs.errors import ConfigError
+
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+Matrix = list[list[Finite]]
+Vector = list[Finite]
+Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class DisturbanceConfig(_Model):
+    kind: Literal["cos", "sin", "step", "none"] = "none"
+    amplitude: Finite = 0.0
+    frequency: Finite = 0.0
+    """rad/s, for cos and sin: ``nu = amplitude * cos(frequency * t)``."""
+    start: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 0.0
+    """For a step: ``nu = amplitude`` from ``start`` on."""
+
+
+class NoiseConfig(_Model):
+    std: Annotated[float, Field(ge=0, allow_inf_nan=False)]
+    seed: int = 0
+
+
+class SystemConfig(_Model):
+    A: Matrix
+    x0: Vector | None = None
+    b: Vector | None = None
+    disturbance: DisturbanceConfig | None = None
+    noise: NoiseConfig | None = None
+
+
+class AgentConfig(_Model):
+    C: Matrix
+    L: Matrix | None = None
+    K: Matrix | None = None
+    G: Matrix | None = None
+    w0: Vector | None = None
+    xhat0: Vector | None = None
+
+
+class ObserverConfig(_Model):
+    T: Positive
+    tau: Positive
+    q: Annotated[int, Field(ge=1)]
+    omega: Positive = 2.0
+    h: Positive = 0.001
+
+
+class ScheduleEntry(_Model):
+    at: Annotated[float, Field(ge=0, allow_inf_nan=False)]
+    neighbors: list[list[int]]
+
+
+class RandomGraphConfig(_Model):
+    seed: int = 0
+    switch_every: Positive
+    arc_probability: Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)] = 0.3
+
+
+class GraphConfig(_Model):
+    neighbors: list[list[int]] | None = None
+    schedule: list[ScheduleEntry] | None = None
+    random: RandomGraphConfig | None = None
+
+    @model_validator(mode="after")
+    def _exactly_one(self) -> GraphConfig:
+        given = [k for k in ("neighbors", "schedule", "random") if getattr(self, k) is not None]
+        if len(given) != 1:
+            raise ValueError(
+                "give exactly one of graph.neighbors, graph.schedule or graph.random"
+                + (f" (found {', '.join(given)})" if given else "")
+            )
+        return self
+
+
+class RunConfig(_Model):
+    duration: Positive = 30.0
+
+
+NAME = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+
+
+class Config(_Model):
+    name: Annotated[str, Field(pattern=NAME.pattern)]
+    system: SystemConfig
+    agents: Annotated[list[AgentConfig], Field(min_length=1)]
+    observer: ObserverConfig
+    graph: GraphConfig
+    run: RunConfig = RunConfig()
+
+
+def load(path: str | Path, **overrides: object) -> Config:
+    """Read and validate a config file; ``overrides`` replace top-level tables' fields.
+
+    ``load(p, run={"duration": 5})`` is ``p`` with ``run.duration = 5``.
+    """
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(str(path), "no such file") from None
+    except IsADirectoryError:
+        raise ConfigError(str(path), "is a directory, not a config file") from None
+    except UnicodeDecodeError:
+        raise ConfigError(str(path), "is not a text file") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(str(path), f"not valid TOML: {exc}") from None
+    data.setdefault("name", re.sub(r"[^A-Za-z0-9_-]", "-", path.stem)[:64] or "swarm")
+    for table, fields in overrides.items():
+        if isinstance(fields, dict):
+            data[table] = {**data.get(table, {}), **fields}
+        else:
+            data[table] = fields
+    return parse(data)
+
+
+def parse(data: dict) -> Config:
+    """Validate a config already read into a dict."""
+    try:
+        return Config.model_validate(data)
+    except ValidationError as exc:
+        raise _first_error(exc) from None
+
+
+_MESSAGES = {
+    "extra_forbidden": "unknown field (check its spelling against the README's config format)",
+    "missing": "required field is missing",
+}
+
+
+def _first_error(exc: ValidationError) -> ConfigError:
+    err = exc.errors()[0]
+    field = format_location(err["loc"])
+    reason = _MESSAGES.get(err["type"], err["msg"])
+    if err["type"] == "string_pattern_mismatch" and field == "name":
+        reason = "must be 1 to 64 letters, digits, '-' or '_' (it names the swarm's Zenoh keys)"
+    if reason.startswith("Value error, "):
+        reason = reason[len("Value error, ") :]
+    more = exc.error_count() - 1
+    if more:
+        reason += f" (and {more} more problem{'s' if more > 1 else ''})"
+    return ConfigError(field or "config", reason)
+
+
+def format_location(loc: tuple) -> str:
+    """``('agents', 1, 'C', 0, 2)`` -> ``agents[2].C[1][3]``: positions count from 1."""
+    out = ""
+    for part in loc:
+        if isinstance(part, int):
+            out += f"[{part + 1}]"
+        elif isinstance(part, str) and re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", part):
+            out += ("." if out else "") + part
+    return out

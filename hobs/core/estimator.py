@@ -1,0 +1,103 @@
+"""The hybrid estimator's update law (section III of the paper): pure numpy, no I/O, no clock.
+
+Every function takes a leading agent axis, so the reference simulator calls it once for
+all ``m`` agents and an agent process calls it for itself (a batch of one); there is no
+second copy of the mathematics anywhere.
+
+For event ``t_j = j T`` the parameter estimator runs on ``[t_j - tau, t_j)``::
+
+    z_i(0) = x_i(t_j - tau)
+    z_i(k) = zbar_i(k-1) - Q_i (L_i zbar_i(k-1) - w_i(t_j - tau))         k = 1..q
+           = P_i zbar_i(k-1) + Q_i w_i(t_j - tau)                  (P_i = I - Q_i L_i)
+    x_i(t_j) = e^{A tau} z_i(q)
+
+where ``zbar_i(k-1)`` is the *average* of ``z_s(k-1)`` over ``s in N_i(tau_k)``, ``m_i(k)`` of
+them (the paper's formula omits the ``1/m_i(k)``; its analysis uses it), and
+``tau_k = t_j - (1 - (k-1)/q) tau``. Between events ``xdot_i = A x_i``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from hobs.core.design import AgentDesign
+
+
+def iteration_time(j: int, k: int, T: float, tau: float, q: int) -> float:
+    """``tau_k`` of event ``j``: when iteration ``k`` (1..q) of its window takes place."""
+    return j * T - (1.0 - (k - 1) / q) * tau
+
+
+def observer_step(Phi: np.ndarray, Gamma: np.ndarray, w: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """One sample of the local observers: ``w_i(t + h) = Phi_i w_i(t) - Gamma_i y_i(t)``."""
+    return (Phi @ w[..., None] - Gamma @ y[..., None])[..., 0]
+
+
+def estimator_offset(Q: np.ndarray, w_window: np.ndarray) -> np.ndarray:
+    """``Q_i w_i(t_j - tau)``: the constant term of every iteration of the window."""
+    return (Q @ w_window[..., None])[..., 0]
+
+
+def estimator_step(F: np.ndarray, Z: np.ndarray, P: np.ndarray, offset: np.ndarray) -> np.ndarray:
+    """One parameter-estimator iteration for the agents of ``F``'s rows.
+
+    ``F`` (rows x senders) holds the averaging weights (row ``i`` is ``1/m_i(k)`` on
+    ``N_i(tau_k)``), ``Z`` (senders x n) the ``z_s(k-1)``, ``P`` and ``offset`` the rows' ``P_i``
+    and ``Q_i w_i(t_j - tau)``. Returns the rows' ``z_i(k)``.
+    """
+    zbar = F @ Z
+    return (P @ zbar[..., None])[..., 0] + offset
+
+
+def event_update(expA_tau: np.ndarray, Zq: np.ndarray) -> np.ndarray:
+    """``x_i(t_j) = e^{A tau} z_i(q)``."""
+    return Zq @ expA_tau.T
+
+
+def predict(expA: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """``x_i(t + s) = e^{A s} x_i(t)``, given ``expA = e^{A s}``: the estimates between events."""
+    return X @ expA.T
+
+
+class AgentEstimator:
+    """Agent ``i``'s private estimator ``E_i``, driven sample by sample and iteration by iteration.
+
+    The agent process (and the per-agent reference loop) call, per event ``j``:
+    ``observe(y)`` for every sample, ``open_window()`` at ``t_j - tau``, ``iterate(...)`` q times,
+    ``close_window()`` at ``t_j``.
+    """
+
+    def __init__(self, design: AgentDesign, expA_tau: np.ndarray, expA_rest: np.ndarray) -> None:
+        self.design = design
+        self._expA_tau = expA_tau
+        self._expA_rest = expA_rest
+        self._Phi = design.Phi[None]
+        self._Gamma = design.Gamma[None]
+        self._P = design.P[None]
+        self.w = design.w0.copy()
+        self.estimate = design.xhat0.copy()
+        """``x_i`` at the last event (``x_i(0)`` before the first)."""
+        self.z: np.ndarray | None = None
+        self._offset: np.ndarray | None = None
+
+    def observe(self, y: np.ndarray) -> None:
+        """Advance the local observer over one sample with measurement ``y_i``."""
+        self.w = observer_step(self._Phi, self._Gamma, self.w[None], y[None])[0]
+
+    def open_window(self) -> np.ndarray:
+        """At ``t_j - tau``: ``z_i(0) = x_i(t_j - tau)``; freezes ``w_i(t_j - tau)``."""
+        self.z = predict(self._expA_rest, self.estimate[None])[0]
+        self._offset = estimator_offset(self.design.Q[None], self.w[None])
+        return self.z
+
+    def iterate(self, neighbor_z: np.ndarray) -> np.ndarray:
+        """``z_i(k)`` from the ``z_s(k-1)`` of the neighbours in ``N_i(tau_k)`` (rows of ``neighbor_z``)."""
+        weights = np.full((1, neighbor_z.shape[0]), 1.0 / neighbor_z.shape[0])
+        self.z = estimator_step(weights, neighbor_z, self._P, self._offset)[0]
+        return self.z
+
+    def close_window(self) -> np.ndarray:
+        """At ``t_j``: ``x_i(t_j) = e^{A tau} z_i(q)``."""
+        self.estimate = event_update(self._expA_tau, self.z[None])[0]
+        self.z = None
+        return self.estimate

@@ -1,0 +1,384 @@
+"""The paper's constants (section IV, Proposition 1, Lemma 1) and a tighter certificate.
+
+- ``zeta``: the largest eigenvalue of ``(A + A')/2``, so ``|e^{At}|_2 <= e^{zeta t}``.
+- ``rho = max |P_j1 ... P_jL|_2`` over products in which every ``P_i`` occurs, and
+  ``gamma = 1 - (m-1)(1-rho)/m^((m-1)^2)`` (Proposition 1, with ``L = (m-1)^2``).
+- the bound ``q > (1 + zeta T / ln(1/gamma)) ((m-1)^2 + 1)`` (eq. "q"), ``r = q // ((m-1)^2+1)``,
+  ``lambda = (r/T) ln(1/gamma) - zeta`` (eq. "lambda") and condition (eq. "omega").
+
+The paper's ``gamma`` holds for every strongly connected graph sequence and is very
+conservative (``m^((m-1)^2)`` in its denominator). The *certified contraction* is the
+mixed-matrix norm (eq. "mmn") of the actual product ``P(F(q) x I) ... P(F(1) x I)`` of this
+config's graphs, worst over the first events; with ``e^{zeta T}`` it bounds the per-event
+factor ``||Omega_j||`` of the error recursion (eq. "big1").
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from hobs.core.design import Design
+from hobs.core.estimator import iteration_time
+from hobs.core.graph import PiecewiseGraph, flocking_matrix
+from hobs.core.linalg import mixed_norm
+
+RHO_NODE_BUDGET = 20_000
+"""Branch-and-bound nodes for ``rho`` before settling for a certified upper bound."""
+PRODUCT_FLOP_BUDGET = 4e9
+"""Work allowed for the certified products (``q m^3 n^2`` per event); larger configs skip them."""
+RANDOM_EVENTS_CHECKED = 20
+
+
+@dataclass(frozen=True)
+class Constants:
+    """What ``hobs design`` reports; ``None`` where a quantity is undefined or was skipped."""
+
+    n: int
+    m: int
+    q: int
+    T: float
+    tau: float
+    zeta: float
+    rho: float
+    rho_method: str
+    gamma: float
+    log_inv_gamma: float
+    q_bound: float
+    r: int
+    lambda_: float | None
+    omega: float
+    observer_rate: float
+    omega_satisfied: bool
+    contraction: float | None
+    contraction_events: int
+    event_factor: float | None
+    certified_rate: float | None
+    q_certified_min: int | None
+    contraction_method: str
+    g1: float
+    theta: float | None
+    g: float | None
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def q_satisfied(self) -> bool:
+        return self.q > self.q_bound
+
+
+def zeta(A: np.ndarray) -> float:
+    """The largest eigenvalue of ``(A + A')/2``."""
+    return float(np.max(np.linalg.eigvalsh((A + A.T) / 2)))
+
+
+def rho(Ps: list[np.ndarray], budget: int = RHO_NODE_BUDGET) -> tuple[float, str]:
+    """Proposition 1's ``rho``, exactly by branch and bound, or a certified upper bound.
+
+    Products are built left to right; since every ``|P_j|_2 <= 1``, appending a factor never
+    raises the norm, so a prefix whose norm is below the best complete product is pruned,
+    and once every ``P_i`` occurs further factors cannot help. Agents with the same ``P_i``
+    count once (requiring both to occur is requiring one), and a prefix whose product was
+    already explored with the same factors covered is skipped. For orthogonal projections
+    (``P P = P``) repeats in a row are dropped and shorter products count (padding with a
+    repeat changes nothing); the product length is ``max((m-1)^2, m)`` (for ``m = 2`` the
+    paper's ``(m-1)^2 = 1`` cannot contain both). If the node budget runs out, the largest
+    norm among unexplored prefixes bounds ``rho`` from above.
+    """
+    m = len(Ps)
+    if m == 1:
+        return 0.0, "exact (m = 1: P_1 = 0)"
+    length = max((m - 1) ** 2, m)
+    distinct: list[np.ndarray] = []
+    for P in Ps:
+        if not any(np.allclose(P, D, atol=1e-12) for D in distinct):
+            distinct.append(P)
+    k = len(distinct)
+    idempotent = all(np.allclose(P @ P, P, atol=1e-12) for P in distinct)
+    everyone = (1 << k) - 1
+    best = 0.0
+    seen: dict[tuple[int, int, bytes], int] = {}
+    stack = [(np.linalg.norm(P, 2), P, i, 1 << i, 1) for i, P in enumerate(distinct)]
+    nodes = 0
+    while stack:
+        if nodes >= budget:
+            bound = max([best] + [s[0] for s in stack])
+            return min(
+                bound, 1.0
+            ), f"upper bound (branch and bound stopped after {budget} products)"
+        norm, X, last, covered, depth = stack.pop()
+        nodes += 1
+        if norm <= best:
+            continue
+        if covered == everyone and (idempotent or depth == length):
+            best = norm
+            continue
+        missing = k - bin(covered).count("1")
+        if depth + max(missing, 1) > length:
+            continue
+        key = (covered, last, np.round(X, 12).tobytes())
+        if idempotent and seen.get(key, length + 1) <= depth:
+            continue
+        seen[key] = depth
+        children = []
+        for j, P in enumerate(distinct):
+            if idempotent and j == last:
+                continue
+            Y = X @ P
+            children.append((np.linalg.norm(Y, 2), Y, j, covered | (1 << j), depth + 1))
+        children.sort(key=lambda c: c[0])
+        stack.extend(children)
+    return best, "exact (branch and bound over all products)"
+
+
+def gamma_of(m: int, rho_value: float) -> tuple[float, float]:
+    """``(gamma, ln(1/gamma))``, the logarithm computed without cancellation."""
+    if m == 1:
+        return 0.0, math.inf
+    if rho_value >= 1.0:
+        return 1.0, 0.0
+    x = math.exp(math.log(m - 1) + math.log1p(-rho_value) - (m - 1) ** 2 * math.log(m))
+    return 1.0 - x, -math.log1p(-x)
+
+
+def analyze(design: Design) -> Constants:
+    """Every constant of the paper for ``design``, plus the certified contraction."""
+    m, n, q, T, tau = design.m, design.n, design.q, design.T, design.tau
+    notes: list[str] = []
+    z = zeta(design.A)
+    Ps = [a.P for a in design.agents]
+    rho_value, rho_method = rho(Ps)
+    if not all(np.allclose(P @ P, P, atol=1e-12) for P in Ps):
+        notes.append(
+            "some G_i are given: the P_i are not orthogonal projections, as Proposition 1 assumes"
+        )
+    gam, log_inv = gamma_of(m, rho_value)
+    block = (m - 1) ** 2 + 1
+    if log_inv == math.inf:
+        q_bound = 0.0
+    elif log_inv == 0.0:
+        q_bound = math.inf if z > 0 else 0.0
+    else:
+        q_bound = max((1 + z * T / log_inv) * block, 0.0)
+    r = q // block
+    lam = None if log_inv == math.inf else (r / T) * log_inv - z
+    rate = min(a.rate for a in design.agents)
+    omega_ok = True if log_inv == math.inf else rate + z > (r / T) * log_inv
+
+    cert = certify(design, z)
+    g1 = max(_transient(a.Phi, rate, design.h) for a in design.agents)
+    g = None
+    if cert.theta_norm is not None and lam is not None:
+        beta = math.exp(z * T) * gam**r
+        alpha = math.exp(-rate * T)
+        if beta > alpha:
+            g = g1 * cert.theta_norm * alpha ** ((T + tau) / tau) / (beta - alpha)
+    return Constants(
+        n=n,
+        m=m,
+        q=q,
+        T=T,
+        tau=tau,
+        zeta=z,
+        rho=rho_value,
+        rho_method=rho_method,
+        gamma=gam,
+        log_inv_gamma=log_inv,
+        q_bound=q_bound,
+        r=r,
+        lambda_=lam,
+        omega=design.omega,
+        observer_rate=rate,
+        omega_satisfied=omega_ok,
+        contraction=cert.contraction,
+        contraction_events=cert.events,
+        event_factor=cert.factor,
+        certified_rate=cert.rate,
+        q_certified_min=cert.q_min,
+        contraction_method=cert.method,
+        g1=g1,
+        theta=cert.theta_norm,
+        g=g,
+        notes=notes + cert.notes,
+    )
+
+
+@dataclass
+class Certificate:
+    contraction: float | None
+    factor: float | None
+    rate: float | None
+    q_min: int | None
+    events: int
+    method: str
+    theta_norm: float | None
+    notes: list[str]
+
+
+def events_to_check(design: Design) -> int:
+    """How many first events the worst case is taken over."""
+    runs = max(design.events, 1)
+    g = design.graph
+    if g.is_fixed:
+        return 1
+    if isinstance(g, PiecewiseGraph):
+        settled = math.ceil((g.start(g.last_version) + design.tau) / design.T) + 1
+        return max(1, min(runs, settled, 200))
+    return min(runs, RANDOM_EVENTS_CHECKED)
+
+
+def certify(design: Design, z: float) -> Certificate:
+    """The mixed norm of the iteration product per event, worst over the first events."""
+    m, n, q, T = design.m, design.n, design.q, design.T
+    events = events_to_check(design)
+    cost = q * events * (m**3 * n**2 + m**2 * n**3)
+    if cost > PRODUCT_FLOP_BUDGET:
+        return Certificate(
+            None,
+            None,
+            None,
+            None,
+            events,
+            f"skipped (m = {m}, n = {n}: the {m * n} x {m * n} products are too large to form)",
+            None,
+            [],
+        )
+    worst, theta = 0.0, 0.0
+    for j in range(1, events + 1):
+        Pi, S = window_product(design, j, q)
+        worst = max(worst, mixed_norm(Pi, n, n))
+        theta = max(theta, _theta_norm(design, S))
+    factor = math.exp(z * T) * worst
+    rate = -math.log(factor) / T if factor > 0 else math.inf
+    q_min, notes = smallest_certified_q(design, z, events, max(4 * q, 400))
+    return Certificate(
+        worst,
+        factor,
+        rate if math.isfinite(rate) else None,
+        q_min,
+        events,
+        "exact mixed norm of the iteration product"
+        + (f", worst of the first {events} events" if events > 1 else ""),
+        theta,
+        notes,
+    )
+
+
+def window_product(design: Design, j: int, q: int) -> tuple[np.ndarray, np.ndarray]:
+    """``Pi = P(F(q) x I) ... P(F(1) x I)`` and ``S = sum_s P(F(q) x I) ... P(F(s) x I) + I``.
+
+    ``F(k)`` is the flocking matrix of ``N(tau_k)`` of event ``j`` with ``q`` iterations.
+    """
+    m, n = design.m, design.n
+    P = np.stack([a.P for a in design.agents])
+    Pi = np.eye(m * n)
+    S = np.zeros((m * n, m * n))
+    cache: dict[int, np.ndarray] = {}
+    for k in range(1, q + 1):
+        version = design.graph.version_at(iteration_time(j, k, design.T, design.tau, q))
+        F = cache.get(version)
+        if F is None:
+            F = cache[version] = flocking_matrix(design.graph.graph(version))
+        Pi = _apply(F, P, Pi)
+        S = _apply(F, P, S) + np.eye(m * n)
+    return Pi, S
+
+
+def _apply(F: np.ndarray, P: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """``P (F x I) X`` using the block structure."""
+    m, n = P.shape[0], P.shape[1]
+    Y = np.einsum("ij,jab->iab", F, X.reshape(m, n, -1))
+    return (P @ Y).reshape(m * n, -1)
+
+
+def _theta_norm(design: Design, S: np.ndarray) -> float:
+    """``||Theta_j|| = ||e^{Abar tau} S Q||`` (eq. "big2"), blocks ``n x n_i``."""
+    m, n = design.m, design.n
+    Q = np.zeros((m * n, sum(a.n_i for a in design.agents)))
+    c = 0
+    for k, a in enumerate(design.agents):
+        Q[k * n : (k + 1) * n, c : c + a.n_i] = a.Q
+        c += a.n_i
+    E = np.kron(np.eye(m), design.expA_tau)
+    return mixed_norm(E @ S @ Q, n, [a.n_i for a in design.agents])
+
+
+def smallest_certified_q(
+    design: Design, z: float, events: int, cap: int
+) -> tuple[int | None, list[str]]:
+    """The smallest ``q`` with ``e^{zeta T} max_j ||P(F(q) x I) ... P(F(1) x I)|| < 1``."""
+    m, n, T = design.m, design.n, design.T
+    limit = math.exp(-z * T)
+    P = np.stack([a.P for a in design.agents])
+    if design.graph.is_fixed:
+        F = flocking_matrix(design.graph.graph(0))
+        Pi = np.eye(m * n)
+        for q in range(1, cap + 1):
+            Pi = _apply(F, P, Pi)
+            if mixed_norm(Pi, n, n) < limit:
+                return q, []
+        return None, [f"no q up to {cap} is certified"]
+    budget = PRODUCT_FLOP_BUDGET / (m**3 * n**2 + m**2 * n**3)
+    spent = 0
+    for q in range(1, cap + 1):
+        spent += q * events
+        if spent > budget:
+            return None, [
+                f"search for the smallest certified q stopped at q = {q - 1} (work budget)"
+            ]
+        if all(
+            mixed_norm(window_product(design, j, q)[0], n, n) < limit for j in range(1, events + 1)
+        ):
+            return q, []
+    return None, [f"no q up to {cap} is certified"]
+
+
+def _transient(Phi: np.ndarray, rate: float, h: float) -> float:
+    """``g_1 = max_k |Phi^k|_2 e^{rate k h}``: the overshoot of a sampled local observer.
+
+    Taken over 400 instants up to ``20/rate`` seconds (numerically, not a proof).
+    """
+    samples = max(1, round(20.0 / max(rate, 1e-9) / h / 400))
+    step = np.linalg.matrix_power(Phi, samples)
+    M = np.eye(Phi.shape[0])
+    worst = 1.0
+    for k in range(1, 401):
+        M = step @ M
+        worst = max(worst, float(np.linalg.norm(M, 2)) * math.exp(rate * k * samples * h))
+    return worst
+
+
+def initial_errors(design: Design) -> tuple[float, float]:
+    """``(delta_x, max_i |mu_i(0)|)``: the largest initial estimate and local observer errors."""
+    dx = max(float(np.linalg.norm(a.xhat0 - design.x0)) for a in design.agents)
+    dmu = max(float(np.linalg.norm(a.w0 - a.L @ design.x0)) for a in design.agents)
+    return dx, dmu
+
+
+def theorem_envelope(design: Design, c: Constants, t: np.ndarray) -> np.ndarray | None:
+    """Theorem 1's bound ``e^{-lambda t}(delta_x + g max_i |mu_i(0)|)``, with the proof's ``g``."""
+    if c.g is None or c.lambda_ is None:
+        return None
+    dx, dmu = initial_errors(design)
+    return np.exp(-c.lambda_ * t) * (dx + c.g * dmu)
+
+
+def certified_bound(design: Design, c: Constants, t: np.ndarray) -> np.ndarray | None:
+    """An upper bound on ``max_i |x_i(t) - x(t)|_2`` from the certified per-event factor.
+
+    At events ``e_j <= beta e_{j-1} + ||Theta|| g_1 max_i|mu_i(0)| e^{-omega (t_j - tau)}`` (eq.
+    "errordynamic" in the mixed norm, ``beta`` the event factor, ``omega`` the local observers'
+    rate); between events ``e(t) <= e^{zeta (t - t_j)} e_j``. It holds without disturbance or noise,
+    for the graphs the contraction was taken over.
+    """
+    if c.event_factor is None or c.theta is None:
+        return None
+    dx, dmu = initial_errors(design)
+    j_of_t = np.floor(t / c.T + 1e-9).astype(int)
+    bounds = [dx]
+    for j in range(1, int(j_of_t.max()) + 1):
+        forcing = c.theta * c.g1 * dmu * math.exp(-c.observer_rate * (j * c.T - c.tau))
+        bounds.append(c.event_factor * bounds[-1] + forcing)
+    e_j = np.array(bounds)[j_of_t]
+    return e_j * np.exp(c.zeta * (t - j_of_t * c.T))

@@ -1,0 +1,1 @@
+"""Run summaries and figures, shared by the simulator and the recorded swarm runs."""

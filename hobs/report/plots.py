@@ -1,0 +1,138 @@
+"""Figures of a run, as in the paper: one component of ``x_1`` and ``x``, its error, and ``|x_1 - x|``."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+
+TINY = 1e-17
+BOUND_STYLES = [
+    {"ls": "--", "color": "tab:orange", "lw": 1.3},
+    {"ls": ":", "color": "tab:green", "lw": 1.8},
+]
+
+
+def paper_figure(
+    t: np.ndarray,
+    x: np.ndarray,
+    xhat: np.ndarray,
+    event_t: np.ndarray,
+    event_error: np.ndarray,
+    bounds: list[tuple[str, np.ndarray]],
+    path: Path,
+    title: str,
+    agent: int = 1,
+    component: int = 3,
+    marks: list[tuple[float, str]] | None = None,
+) -> Path:
+    """Panels (a) ``x_agent^(c)`` and ``x^(c)``, (b) their difference, (c) ``|x_agent - x|_2`` (log).
+
+    Panel (c) overlays ``bounds``: ``(label, values at t)`` curves such as Theorem 1's envelope
+    and the certified bound. ``marks`` are ``(time, label)`` pairs drawn as vertical lines
+    (faults, graph changes).
+    """
+    c = min(component, x.shape[1]) - 1
+    a = agent - 1
+    fig, axes = plt.subplots(3, 1, figsize=(8, 9), sharex=True, constrained_layout=True)
+    ax = axes[0]
+    ax.plot(t, x[:, c], color="black", lw=1.4, label=f"$x^{{({c + 1})}}$ (plant)")
+    ax.plot(
+        t,
+        xhat[:, a, c],
+        color="tab:red",
+        lw=1.0,
+        label=f"$x_{{{agent}}}^{{({c + 1})}}$ (agent {agent})",
+    )
+    ax.set_ylabel(f"state component {c + 1}")
+    ax.set_title(f"(a) {title}: component {c + 1} of agent {agent}'s estimate and of the state")
+    ax.legend(loc="upper right")
+
+    ax = axes[1]
+    ax.plot(t, xhat[:, a, c] - x[:, c], color="tab:blue", lw=1.0)
+    ax.axhline(0, color="gray", lw=0.5)
+    ax.set_ylabel(f"$x_{{{agent}}}^{{({c + 1})}} - x^{{({c + 1})}}$")
+    ax.set_title(f"(b) estimation error of component {c + 1}")
+
+    ax = axes[2]
+    err = np.linalg.norm(xhat[:, a, :] - x, axis=1)
+    ax.semilogy(
+        t, np.maximum(err, TINY), color="tab:blue", lw=1.0, label=f"$|x_{{{agent}}} - x|_2$"
+    )
+    if event_error.size:
+        ax.semilogy(
+            event_t,
+            np.maximum(event_error, TINY),
+            "o",
+            ms=3,
+            color="tab:blue",
+            alpha=0.6,
+            label="at event times $t_j$",
+        )
+    for (label, values), style in zip(bounds, BOUND_STYLES, strict=False):
+        ax.semilogy(t, np.maximum(values, TINY), label=label, **style)
+    low = max(np.min(np.maximum(err, TINY)) / 10, TINY)
+    high = max([np.max(err)] + [float(np.max(v)) for _, v in bounds]) * 10
+    ax.set_ylim(low, high)
+    ax.set_ylabel("$|x_i - x|_2$")
+    ax.set_xlabel("time t (s)")
+    ax.set_title(f"(c) norm of agent {agent}'s estimation error")
+    ax.legend(loc="upper right", fontsize=8)
+    for ax in axes:
+        ax.grid(True, alpha=0.3)
+        for when, label in marks or []:
+            ax.axvline(when, color="tab:purple", lw=0.8, alpha=0.7)
+            if ax is axes[0]:
+                ax.annotate(
+                    label,
+                    (when, 1.0),
+                    xycoords=("data", "axes fraction"),
+                    rotation=90,
+                    fontsize=7,
+                    va="top",
+                    ha="right",
+                    color="tab:purple",
+                )
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def agents_figure(
+    event_t: np.ndarray,
+    per_agent: dict[str, list[float]],
+    path: Path,
+    title: str,
+    marks: list[tuple[float, str]] | None = None,
+) -> Path:
+    """``max`` error of every agent at the event times, log scale."""
+    fig, ax = plt.subplots(figsize=(8, 4), constrained_layout=True)
+    for label, errors in per_agent.items():
+        e = np.array([math.nan if v is None else v for v in errors], dtype=float)
+        ax.semilogy(event_t, np.maximum(e, TINY), marker=".", lw=1, label=f"agent {label}")
+    for when, text in marks or []:
+        ax.axvline(when, color="tab:purple", lw=0.8, alpha=0.7)
+        ax.annotate(
+            text,
+            (when, 1.0),
+            xycoords=("data", "axes fraction"),
+            rotation=90,
+            fontsize=7,
+            va="top",
+            ha="right",
+            color="tab:purple",
+        )
+    ax.set_xlabel("event time $t_j$ (s)")
+    ax.set_ylabel("$|x_i(t_j) - x(t_j)|_2$")
+    ax.set_title(f"{title}: every agent's error at the event times")
+    ax.grid(True, alpha=0.3)
+    if len(per_agent) <= 12:
+        ax.legend(fontsize=8, ncol=2)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -1,0 +1,1 @@
+"""The exact reference simulator (vectorised) and the per-agent reference loop."""
