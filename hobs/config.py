@@ -13,11 +13,18 @@ import tomllib
 from pathlib import Path
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, model_validator
 
 from hobs.errors import ConfigError
 
-Finite = Annotated[float, Field(allow_inf_nan=False)]
+
+def _not_bool(value: object) -> object:
+    if isinstance(value, bool):
+        raise ValueError("must be a number, not true or false")
+    return value
+
+
+Finite = Annotated[float, BeforeValidator(_not_bool), Field(allow_inf_nan=False)]
 Matrix = list[list[Finite]]
 Vector = list[Finite]
 Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
@@ -149,7 +156,8 @@ _MESSAGES = {
 
 
 def _first_error(exc: ValidationError) -> ConfigError:
-    err = exc.errors()[0]
+    # a misspelt key also makes the right one "missing": name the misspelling first
+    err = sorted(exc.errors(), key=lambda e: e["type"] != "extra_forbidden")[0]
     field = format_location(err["loc"])
     reason = _MESSAGES.get(err["type"], err["msg"])
     if err["type"] == "string_pattern_mismatch" and field == "name":

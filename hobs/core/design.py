@@ -31,6 +31,7 @@ from hobs.core.plant import Disturbance, Noise, discretize
 from hobs.errors import ConfigError
 
 KERNEL_TOLERANCE = 1e-9
+MAX_SAMPLES = 1e9
 
 
 @dataclass(frozen=True, eq=False)
@@ -160,6 +161,12 @@ def build(config: Config) -> Design:
     obs = config.observer
     if obs.tau >= obs.T:
         raise ConfigError("observer.tau", f"must be smaller than T = {obs.T:g}; it is {obs.tau:g}")
+    if config.run.duration / obs.h > MAX_SAMPLES:
+        raise ConfigError(
+            "observer.h",
+            f"= {obs.h:g} s makes {config.run.duration / obs.h:.3g} samples in run.duration; "
+            f"at most {MAX_SAMPLES:.0e} are supported",
+        )
     for name, value in (("T", obs.T), ("tau", obs.tau)):
         ratio = value / obs.h
         if abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio):
@@ -213,7 +220,7 @@ def matrix(value: Sequence[Sequence[float]], field: str) -> np.ndarray:
     width = len(value[0])
     for r, row in enumerate(value, start=1):
         if len(row) != width:
-            raise ConfigError(field, f"row {r} has {len(row)} entries; row 1 has {width}")
+            raise ConfigError(field, f"row {r} has {_entries(len(row))}; row 1 has {width}")
     return np.array(value, dtype=float)
 
 
@@ -222,8 +229,12 @@ def vector(value: Sequence[float] | None, field: str, size: int, what: str) -> n
     if value is None:
         return np.zeros(size)
     if len(value) != size:
-        raise ConfigError(field, f"has {len(value)} entries; expected {what} = {size}")
+        raise ConfigError(field, f"has {_entries(len(value))}; expected {what} = {size}")
     return np.array(value, dtype=float)
+
+
+def _entries(count: int) -> str:
+    return f"{count} entr{'y' if count == 1 else 'ies'}"
 
 
 def build_graph(cfg: GraphConfig, m: int, obs: object) -> graphs.GraphSchedule:

@@ -5,11 +5,6 @@ from __future__ import annotations
 import numpy as np
 
 
-def _rank_tolerance(A: np.ndarray, C: np.ndarray) -> float:
-    scale = max(1.0, float(np.linalg.norm(A, 2)), float(np.linalg.norm(C, 2)))
-    return np.sqrt(np.finfo(float).eps) * scale
-
-
 def observable_basis(C: np.ndarray, A: np.ndarray, tol: float | None = None) -> np.ndarray:
     """Orthonormal columns spanning the row space of the observability matrix of ``(C, A)``.
 
@@ -18,16 +13,18 @@ def observable_basis(C: np.ndarray, A: np.ndarray, tol: float | None = None) -> 
     step, which is far better conditioned than the rank of ``[C; CA; ...; CA^(n-1)]``.
     """
     n = A.shape[0]
-    tol = _rank_tolerance(A, C) if tol is None else tol
+    rel = np.sqrt(np.finfo(float).eps) if tol is None else tol
     basis = np.zeros((n, 0))
     new = C.T
+    scale = float(np.linalg.norm(C, 2))
     while new.shape[1] and basis.shape[1] < n:
         for _ in range(2):
             new = new - basis @ (basis.T @ new)
         u, s, _ = np.linalg.svd(new, full_matrices=False)
-        new = u[:, s > tol]
+        new = u[:, s > rel * scale]
         basis = np.hstack([basis, new])
         new = A.T @ new
+        scale = float(np.linalg.norm(A, 2))
     return basis
 
 

@@ -170,9 +170,9 @@ def analyze(design: Design) -> Constants:
     g1 = max(_transient(a.Phi, rate, design.h) for a in design.agents)
     g = None
     if cert.theta_norm is not None and lam is not None:
-        beta = math.exp(z * T) * gam**r
+        beta = _exp(z * T) * gam**r
         alpha = math.exp(-rate * T)
-        if beta > alpha:
+        if alpha < beta < math.inf:
             g = g1 * cert.theta_norm * alpha ** ((T + tau) / tau) / (beta - alpha)
     return Constants(
         n=n,
@@ -249,8 +249,9 @@ def certify(design: Design, z: float) -> Certificate:
         Pi, S = window_product(design, j, q)
         worst = max(worst, mixed_norm(Pi, n, n))
         theta = max(theta, _theta_norm(design, S))
-    factor = math.exp(z * T) * worst
-    rate = -math.log(factor) / T if factor > 0 else math.inf
+    log_factor = z * T + math.log(worst) if worst > 0 else -math.inf
+    factor = _exp(log_factor)
+    rate = -log_factor / T
     q_min, notes = smallest_certified_q(design, z, events, max(4 * q, 400))
     return Certificate(
         worst,
@@ -309,7 +310,7 @@ def smallest_certified_q(
 ) -> tuple[int | None, list[str]]:
     """The smallest ``q`` with ``e^{zeta T} max_j ||P(F(q) x I) ... P(F(1) x I)|| < 1``."""
     m, n, T = design.m, design.n, design.T
-    limit = math.exp(-z * T)
+    limit = _exp(-z * T)
     P = np.stack([a.P for a in design.agents])
     if design.graph.is_fixed:
         F = flocking_matrix(design.graph.graph(0))
@@ -334,6 +335,11 @@ def smallest_certified_q(
     return None, [f"no q up to {cap} is certified"]
 
 
+def _exp(x: float) -> float:
+    """``e^x``, infinite instead of an overflow error."""
+    return math.exp(x) if x < 709.0 else math.inf
+
+
 def _transient(Phi: np.ndarray, rate: float, h: float) -> float:
     """``g_1 = max_k |Phi^k|_2 e^{rate k h}``: the overshoot of a sampled local observer.
 
@@ -345,7 +351,7 @@ def _transient(Phi: np.ndarray, rate: float, h: float) -> float:
     worst = 1.0
     for k in range(1, 401):
         M = step @ M
-        worst = max(worst, float(np.linalg.norm(M, 2)) * math.exp(rate * k * samples * h))
+        worst = max(worst, float(np.linalg.norm(M, 2)) * _exp(rate * k * samples * h))
     return worst
 
 

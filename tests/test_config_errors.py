@@ -1,0 +1,514 @@
+"""Every bad config is one line on stderr naming the field and the reason, and exit status 2.
+
+Each case starts from a copy of ``examples/paper.toml`` (3 agents, n = 4) read into a dict,
+changes one thing, writes the result back as TOML into ``tmp_path`` and runs
+``hobs design`` on it: in-process through ``hobs.cli.main`` for speed, and for a few cases
+as a real subprocess, to show that the installed command behaves the same.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+import re
+import subprocess
+import sys
+import tomllib
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from hobs.cli import main
+
+PAPER = Path(__file__).resolve().parent.parent / "examples" / "paper.toml"
+PAPER_DATA: dict[str, Any] = tomllib.loads(PAPER.read_text())
+
+# A disconnected graph for the 3 agents: agent 3 is nobody's neighbour but its own.
+DISCONNECTED = [[1, 2], [1, 2], [2, 3]]
+CONNECTED = PAPER_DATA["graph"]["neighbors"]
+
+
+# --- a small TOML writer (no tomli_w here) -------------------------------------------------
+
+_BARE_KEY = re.compile(r"^[A-Za-z0-9_-]+$")
+
+
+def _key(key: str) -> str:
+    return key if _BARE_KEY.match(key) else json.dumps(key)
+
+
+def _value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        if math.isnan(v):
+            return "nan"
+        if math.isinf(v):
+            return "inf" if v > 0 else "-inf"
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)  # JSON's escapes are valid in a TOML basic string
+    if isinstance(v, list):
+        return "[" + ", ".join(_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{_key(k)} = {_value(x)}" for k, x in v.items()) + "}"
+    raise TypeError(f"cannot write {v!r} as TOML")
+
+
+def _is_table_array(v: Any) -> bool:
+    return isinstance(v, list) and bool(v) and all(isinstance(x, dict) for x in v)
+
+
+def _table(data: dict[str, Any], prefix: str, lines: list[str]) -> None:
+    for k, v in data.items():
+        if not isinstance(v, dict) and not _is_table_array(v):
+            lines.append(f"{_key(k)} = {_value(v)}")
+    for k, v in data.items():
+        name = f"{prefix}.{_key(k)}" if prefix else _key(k)
+        if isinstance(v, dict):
+            lines += ["", f"[{name}]"]
+            _table(v, name, lines)
+        elif _is_table_array(v):
+            for item in v:
+                lines += ["", f"[[{name}]]"]
+                _table(item, name, lines)
+
+
+def toml_dumps(data: dict[str, Any]) -> str:
+    lines: list[str] = []
+    _table(data, "", lines)
+    return "\n".join(lines) + "\n"
+
+
+def test_toml_writer_round_trips_the_paper_config() -> None:
+    data = copy.deepcopy(PAPER_DATA)
+    data["system"]["A"][0][0] = math.nan
+    data["system"]["x0"][0] = -math.inf
+    data["system"]["disturbance"] = {"kind": "cos", "amplitude": 1.0}
+    data["graph"] = {"schedule": [{"at": 0.0, "neighbors": CONNECTED}]}
+    back = tomllib.loads(toml_dumps(data))
+    assert math.isnan(back["system"]["A"][0][0])
+    back["system"]["A"][0][0] = data["system"]["A"][0][0] = 0.0
+    assert back == data
+
+
+# --- building the bad configs -----------------------------------------------------------
+
+Mutation = Callable[[dict[str, Any]], None]
+
+
+def _steps(path: str) -> list[str | int]:
+    """``"agents[2].K"`` -> ``["agents", 1, "K"]``: positions count from 1, like hobs's fields."""
+    out: list[str | int] = []
+    for part in path.split("."):
+        name, *indices = re.split(r"\[", part)
+        out.append(name)
+        out += [int(i.rstrip("]")) - 1 for i in indices]
+    return out
+
+
+def _parent(data: dict[str, Any], path: str) -> tuple[Any, str | int]:
+    *head, last = _steps(path)
+    node: Any = data
+    for step in head:
+        node = node[step]
+    return node, last
+
+
+def set_(path: str, value: Any) -> Mutation:
+    def mutate(data: dict[str, Any]) -> None:
+        node, last = _parent(data, path)
+        node[last] = copy.deepcopy(value)
+
+    return mutate
+
+
+def drop(path: str) -> Mutation:
+    def mutate(data: dict[str, Any]) -> None:
+        node, last = _parent(data, path)
+        del node[last]
+
+    return mutate
+
+
+def rename(path: str, new: str) -> Mutation:
+    def mutate(data: dict[str, Any]) -> None:
+        node, last = _parent(data, path)
+        node[new] = node.pop(last)
+
+    return mutate
+
+
+def bad_config(tmp_path: Path, *mutations: Mutation) -> Path:
+    data = copy.deepcopy(PAPER_DATA)
+    for mutate in mutations:
+        mutate(data)
+    path = tmp_path / "bad.toml"
+    path.write_text(toml_dumps(data))
+    return path
+
+
+def run_design(path: Path, capsys: pytest.CaptureFixture[str]) -> tuple[int, str, str]:
+    status = main(["design", str(path)])
+    out, err = capsys.readouterr()
+    return status, out, err
+
+
+def assert_one_error(status: int, out: str, err: str, field: str, *reasons: str) -> None:
+    """Exit status 2, nothing on stdout, one line ``hobs: error: FIELD: REASON`` on stderr."""
+    assert "Traceback" not in err, err
+    assert status == 2, err
+    assert out == ""
+    lines = err.splitlines()
+    assert len(lines) == 1 and lines[0].strip(), err
+    assert err.endswith("\n")
+    line = lines[0]
+    assert line.startswith(f"hobs: error: {field}: "), line
+    for reason in reasons:
+        assert reason in line, line
+
+
+# --- cases: (mutations, field, reason fragments) ----------------------------------------
+
+CASES: dict[str, tuple[list[Mutation], str, tuple[str, ...]]] = {
+    # shapes
+    "A-not-square": (
+        [set_("system.A", [[0, 0.4, 0], [0, 0, 0], [0, 0, 0], [0, 0, -2]])],
+        "system.A",
+        ("must be square", "4 x 3"),
+    ),
+    "A-ragged": (
+        [set_("system.A[2]", [0, 0, 0])],
+        "system.A",
+        ("row 2 has 3 entries", "row 1 has 4"),
+    ),
+    "A-empty": ([set_("system.A", [])], "system.A", ("is empty",)),
+    "x0-wrong-length": (
+        [set_("system.x0", [3, 2, 4])],
+        "system.x0",
+        ("has 3 entries", "expected n", "= 4"),
+    ),
+    "C-wrong-columns": (
+        [set_("agents[3].C", [[0, 0, 1]])],
+        "agents[3].C",
+        ("has 3 columns", "expected n = 4"),
+    ),
+    "C-empty": ([set_("agents[2].C", [])], "agents[2].C", ("is empty",)),
+    "K-wrong-shape": (
+        [set_("agents[2].K", [[-2, 0]])],
+        "agents[2].K",
+        ("is 1 x 2", "expected n_2 x s_2 = 1 x 1"),
+    ),
+    "w0-wrong-length": (
+        [set_("agents[1].w0", [2])],
+        "agents[1].w0",
+        ("has 1 entry;", "expected n_1", "= 2"),
+    ),
+    "xhat0-wrong-length": (
+        [set_("agents[2].xhat0", [-4, -4, -4])],
+        "agents[2].xhat0",
+        ("has 3 entries", "expected n", "= 4"),
+    ),
+    "L-wrong-columns": (
+        [set_("agents[1].L", [[0, 1, 0], [1, 0, 0]])],
+        "agents[1].L",
+        ("has 3 columns", "expected n = 4"),
+    ),
+    "L-wrong-rows": (
+        [set_("agents[1].L", [[0, 1, 0, 0]])],
+        "agents[1].L",
+        ("has 1 rows", "n_1 = 2 rows"),
+    ),
+    "L-dependent-rows": (
+        [set_("agents[1].L", [[0, 1, 0, 0], [0, 2, 0, 0]])],
+        "agents[1].L",
+        ("has rank 1", "must be independent"),
+    ),
+    # non-finite numbers
+    "A-nan": ([set_("system.A[3][2]", math.nan)], "system.A[3][2]", ("finite number",)),
+    "C-inf": ([set_("agents[3].C[1][3]", math.inf)], "agents[3].C[1][3]", ("finite number",)),
+    "x0-minus-inf": ([set_("system.x0[1]", -math.inf)], "system.x0[1]", ("finite number",)),
+    "A-bool": ([set_("system.A[1][2]", True)], "system.A[1][2]", ("must be a number",)),
+    # the mathematics
+    "C-zero": (
+        [set_("agents[2].C", [[0, 0, 0, 0]])],
+        "agents[2].C",
+        ("is zero", "must sense something"),
+    ),
+    "not-jointly-observable-x4": (
+        # x4 no longer drives x3 (A[3][4] = 0) and agent 3 senses x3 alone: x4 is unseen
+        [set_("system.A[3][4]", 0), set_("agents[3].C", [[0, 0, 1, 0]])],
+        "agents",
+        ("not jointly observable", "no agent sees the direction [0, 0, 0, 1] of x"),
+    ),
+    "not-jointly-observable-x3-x4": (
+        # agent 3 senses what agent 1 does: nobody sees the (x3, x4) oscillator
+        [set_("agents[3].C", [[1, 0, 0, 0]])],
+        "agents",
+        ("not jointly observable", "directions", "[0, 0, 0, 1]", "[0, 0, 1, 0]"),
+    ),
+    "L-wrong-kernel": (
+        [set_("agents[1].L", [[0, 1, 0, 0], [0, 0, 1, 0]])],
+        "agents[1].L",
+        ("kernel is not the unobservable space of (C_1, A)",),
+    ),
+    "K-unstable": (
+        [set_("agents[2].K", [[2]])],
+        "agents[2].K",
+        ("Abar_2 + K_2 Cbar_2 is not stable", "eigenvalues are 2"),
+    ),
+    "G-spectrum-too-large": (
+        [set_("agents[1].G", [[2, 0], [0, 2]])],
+        "agents[1].G",
+        ("must lie in (0, 1]",),
+    ),
+    # graphs
+    "graph-not-strongly-connected": (
+        [set_("graph.neighbors", DISCONNECTED)],
+        "graph.neighbors",
+        ("not strongly connected", "information from agent 3 never reaches agents 1, 2"),
+    ),
+    "schedule-not-strongly-connected": (
+        [
+            set_(
+                "graph",
+                {
+                    "schedule": [
+                        {"at": 0.0, "neighbors": CONNECTED},
+                        {"at": 5.0, "neighbors": DISCONNECTED},
+                    ]
+                },
+            )
+        ],
+        "graph.schedule[2].neighbors",
+        ("t = 5", "not strongly connected", "information from agent 3 never reaches agents 1, 2"),
+    ),
+    "neighbor-label-too-large": (
+        [set_("graph.neighbors[2]", [1, 2, 4])],
+        "graph.neighbors[2]",
+        ("4 is not an agent label", "1..3"),
+    ),
+    "neighbor-label-zero": (
+        [set_("graph.neighbors[3]", [0, 3])],
+        "graph.neighbors[3]",
+        ("0 is not an agent label", "1..3"),
+    ),
+    "wrong-number-of-neighbor-lists": (
+        [set_("graph.neighbors", [[1, 2], [1, 2]])],
+        "graph.neighbors",
+        ("has 2 lists", "expected one per agent (3)"),
+    ),
+    "schedule-not-starting-at-0": (
+        [set_("graph", {"schedule": [{"at": 1.0, "neighbors": CONNECTED}]})],
+        "graph.schedule[1].at",
+        ("must start at 0", "starts at 1"),
+    ),
+    "schedule-times-not-increasing": (
+        [
+            set_(
+                "graph",
+                {
+                    "schedule": [
+                        {"at": 0.0, "neighbors": CONNECTED},
+                        {"at": 5.0, "neighbors": CONNECTED},
+                        {"at": 3.0, "neighbors": CONNECTED},
+                    ]
+                },
+            )
+        ],
+        "graph.schedule[3].at",
+        ("= 3 must be later than the entry before (5)",),
+    ),
+    "schedule-empty": ([set_("graph", {"schedule": []})], "graph.schedule", ("is empty",)),
+    "neighbors-and-schedule": (
+        [set_("graph.schedule", [{"at": 0.0, "neighbors": CONNECTED}])],
+        "graph",
+        ("exactly one of graph.neighbors, graph.schedule or graph.random", "neighbors, schedule"),
+    ),
+    "neighbors-and-random": (
+        [set_("graph.random", {"switch_every": 1.0})],
+        "graph",
+        ("exactly one of", "neighbors, random"),
+    ),
+    "no-graph-given": ([set_("graph", {})], "graph", ("exactly one of",)),
+    "arc-probability-above-1": (
+        [set_("graph", {"random": {"switch_every": 1.0, "arc_probability": 2.0}})],
+        "graph.random.arc_probability",
+        ("less than or equal to 1",),
+    ),
+    # timing
+    "tau-equal-T": (
+        [set_("observer.tau", 1.0)],
+        "observer.tau",
+        ("must be smaller than T = 1", "it is 1"),
+    ),
+    "tau-above-T": (
+        [set_("observer.tau", 1.5)],
+        "observer.tau",
+        ("must be smaller than T = 1", "it is 1.5"),
+    ),
+    "q-zero": ([set_("observer.q", 0)], "observer.q", ("greater than or equal to 1",)),
+    "q-not-integer": ([set_("observer.q", 4.5)], "observer.q", ("valid integer", "fractional")),
+    "T-not-multiple-of-h": (
+        [set_("observer.h", 0.003)],
+        "observer.T",
+        ("= 1 is not a whole multiple of observer.h = 0.003", "333.333 samples"),
+    ),
+    "tau-not-multiple-of-h": (
+        [set_("observer.h", 0.002), set_("observer.tau", 0.501)],
+        "observer.tau",
+        ("= 0.501 is not a whole multiple of observer.h = 0.002",),
+    ),
+    "h-negative": ([set_("observer.h", -0.001)], "observer.h", ("greater than 0",)),
+    # the schema
+    "unknown-field": (
+        [set_("observer.tua", 0.5)],
+        "observer.tua",
+        ("unknown field", "spelling"),
+    ),
+    "missing-required-field": (
+        [drop("observer.q")],
+        "observer.q",
+        ("required field is missing",),
+    ),
+    "bad-swarm-name": (
+        [set_("name", "bad name!")],
+        "name",
+        ("must be 1 to 64 letters, digits, '-' or '_'",),
+    ),
+    "no-agents": ([set_("agents", [])], "agents", ("at least 1 item",)),
+    "A-not-a-matrix": ([set_("system.A", 5)], "system.A", ("valid list",)),
+    "A-entry-a-string": (
+        [set_("system.A[4][4]", "x")],
+        "system.A[4][4]",
+        ("valid number",),
+    ),
+    "disturbance-without-b": (
+        [set_("system.disturbance", {"kind": "cos", "amplitude": 1.0, "frequency": 1.0})],
+        "system.disturbance",
+        ("needs system.b",),
+    ),
+    "disturbance-unknown-kind": (
+        [set_("system.b", [1, 0, 0, 0]), set_("system.disturbance", {"kind": "square"})],
+        "system.disturbance.kind",
+        ("'cos', 'sin', 'step' or 'none'",),
+    ),
+    "noise-negative-std": (
+        [set_("system.noise", {"std": -1.0})],
+        "system.noise.std",
+        ("greater than or equal to 0",),
+    ),
+}
+
+
+@pytest.mark.parametrize(("mutations", "field", "reasons"), CASES.values(), ids=CASES.keys())
+def test_bad_config(
+    mutations: list[Mutation],
+    field: str,
+    reasons: tuple[str, ...],
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    path = bad_config(tmp_path, *mutations)
+    assert_one_error(*run_design(path, capsys), field, *reasons)
+
+
+def test_misspelt_field_names_the_misspelling(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = bad_config(tmp_path, rename("observer.tau", "tua"))
+    status, out, err = run_design(path, capsys)
+    assert_one_error(status, out, err, "observer.tua", "unknown field")
+
+
+def test_long_event_period_does_not_crash(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """zeta T = 720 overflows e^{zeta T}: the factor is reported infinite, not a crash."""
+    path = bad_config(tmp_path, set_("observer.T", 3600.0))
+    status, _, err = run_design(path, capsys)
+    assert "Traceback" not in err
+    assert status == 0
+
+
+# --- files that are not configs -----------------------------------------------------------
+
+
+def test_missing_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    path = tmp_path / "nope.toml"
+    assert_one_error(*run_design(path, capsys), str(path), "no such file")
+
+
+def test_not_toml(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    path = tmp_path / "broken.toml"
+    path.write_text(PAPER.read_text().replace("x0 = [3, 2, 4, 1]", "x0 = [3, 2, 4, 1"))
+    assert_one_error(*run_design(path, capsys), str(path), "not valid TOML")
+
+
+def test_directory(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    path = tmp_path / "dir.toml"
+    path.mkdir()
+    assert_one_error(*run_design(path, capsys), str(path), "is a directory")
+
+
+def test_binary_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    path = tmp_path / "binary.toml"
+    path.write_bytes(b"\xff\xfe\x00\x81 binary")
+    assert_one_error(*run_design(path, capsys), str(path), "is not a text file")
+
+
+# --- the real command -------------------------------------------------------------------
+
+
+def run_command(path: Path) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "hobs", "design", str(path)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+
+
+@pytest.mark.parametrize(
+    "case", ["schedule-not-strongly-connected", "K-unstable", "A-nan", "unknown-field"]
+)
+def test_real_command(case: str, tmp_path: Path) -> None:
+    mutations, field, reasons = CASES[case]
+    path = bad_config(tmp_path, *mutations)
+    done = run_command(path)
+    assert_one_error(done.returncode, done.stdout, done.stderr, field, *reasons)
+
+
+def test_real_command_missing_file(tmp_path: Path) -> None:
+    path = tmp_path / "nope.toml"
+    done = run_command(path)
+    assert_one_error(done.returncode, done.stdout, done.stderr, str(path), "no such file")
+
+
+# --- a q below Theorem 1's bound is only a warning -------------------------------------
+
+
+def test_q_below_bound_is_a_warning(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    path = bad_config(tmp_path, set_("observer.q", 20))
+    status, out, err = run_design(path, capsys)
+    assert status == 0, err
+    assert "Traceback" not in err and "error" not in err
+    lines = err.splitlines()
+    assert len(lines) == 1, err
+    assert lines[0].startswith("hobs: warning: observer.q = 20 ")
+    assert "q > 44.99" in lines[0]
+    assert "paper: n = 4 states, m = 3 agents" in out
+    assert "q = 20" in out
+    assert "Local observers" in out and "Theorem 1" in out
+
+
+def test_unmodified_copy_is_valid(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """The baseline: the paper config, written back by ``toml_dumps``, designs cleanly."""
+    status, out, err = run_design(bad_config(tmp_path), capsys)
+    assert (status, err) == (0, "")
+    assert "paper: n = 4 states, m = 3 agents" in out

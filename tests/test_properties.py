@@ -1,0 +1,129 @@
+"""Property tests: random jointly observable plants, random switching graphs, q certified.
+
+Each plant has invariant blocks and every agent senses only some of them, so no agent
+observes the whole state while all agents together do. The graph switches between
+random strongly connected graphs, also inside iteration windows.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import strategies as st
+from scipy.linalg import expm
+
+from hobs import config
+from hobs.core import theory
+from hobs.core.design import build
+from hobs.core.graph import neighbor_lists, random_strongly_connected
+from hobs.errors import ConfigError
+from hobs.report.summary import event_errors
+from hobs.sim.loop import simulate_per_agent
+from hobs.sim.simulator import simulate
+
+
+@st.composite
+def problems(draw: st.DrawFn) -> dict:
+    rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
+    sizes = draw(st.lists(st.integers(1, 2), min_size=2, max_size=3))
+    m = draw(st.integers(2, 4))
+    n = sum(sizes)
+    A = np.zeros((n, n))
+    starts = np.cumsum([0, *sizes])
+    for b, k in enumerate(sizes):
+        block = rng.normal(size=(k, k))
+        block -= (np.max(np.linalg.eigvals(block).real) - rng.uniform(-0.4, 0.15)) * np.eye(k)
+        A[starts[b] : starts[b + 1], starts[b] : starts[b + 1]] = block
+    seen = [{b} for b in range(len(sizes))][:m] + [set() for _ in range(max(0, m - len(sizes)))]
+    for b in range(m, len(sizes)):
+        seen[b % m].add(b)
+    for i in range(m):
+        extra = int(rng.integers(len(sizes)))
+        if len(seen[i] | {extra}) < len(sizes):
+            seen[i].add(extra)
+    Cs = []
+    for i in range(m):
+        row = np.zeros(n)
+        for b in seen[i]:
+            row[starts[b] : starts[b + 1]] = rng.choice([-1, 1]) * rng.uniform(0.5, 1.5, sizes[b])
+        Cs.append(row[None, :])
+    Qo = np.linalg.qr(rng.normal(size=(n, n)))[0]
+    A = Qo @ A @ Qo.T
+    Cs = [C @ Qo.T for C in Cs]
+    switches = sorted(rng.uniform(0.5, 12.0, size=draw(st.integers(0, 4))))
+    graphs = [
+        random_strongly_connected(m, rng.uniform(0, 0.6), rng) for _ in range(len(switches) + 1)
+    ]
+    return {
+        "name": "property",
+        "system": {"A": A.tolist(), "x0": rng.normal(size=n).tolist()},
+        "agents": [{"C": C.tolist(), "xhat0": rng.normal(size=n).tolist()} for C in Cs],
+        "observer": {
+            "T": 1.0,
+            "tau": 0.5,
+            "q": 10,
+            "omega": float(rng.uniform(0.8, 2.0)),
+            "h": 0.01,
+        },
+        "graph": {
+            "schedule": [
+                {"at": float(at), "neighbors": neighbor_lists(g)}
+                for at, g in zip([0.0, *switches], graphs, strict=True)
+            ]
+        },
+        "run": {"duration": 40.0},
+    }
+
+
+def certified_design(data: dict, extra_q: int):
+    try:
+        design = build(config.parse(data))
+    except ConfigError:
+        assume(False)  # a degenerate draw (e.g. coinciding eigenvalues): not jointly observable
+    assert all(a.n_i < design.n for a in design.agents), "an agent observes everything"
+    q_min = theory.analyze(design).q_certified_min
+    assume(q_min is not None)
+    data = {**data, "observer": {**data["observer"], "q": q_min + extra_q}}
+    return build(config.parse(data))
+
+
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(problems(), st.integers(0, 10))
+def test_every_agent_converges_within_the_certified_bound(data: dict, extra_q: int) -> None:
+    design = certified_design(data, extra_q)
+    constants = theory.analyze(design)
+    assert constants.event_factor < 1
+    traj = simulate(design)
+    err = event_errors(traj.event_x, traj.event_xhat)
+    bound = theory.certified_bound(design, constants, traj.event_t)
+    assert np.all(err.max(axis=1) <= bound * 1.01 + 1e-9 * np.linalg.norm(traj.event_x, axis=1))
+    assert bound[-1] < bound[0]
+    scale = np.linalg.norm(traj.event_x, axis=1)
+    assert np.all(err[-1] <= 1e-4 * max(err[0].max(), 1e-3) + 1e-9 * scale[-1])
+
+
+@settings(max_examples=10, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(problems())
+def test_vectorised_simulator_equals_per_agent_loop(data: dict) -> None:
+    data = {**data, "run": {"duration": 5.0}}
+    design = certified_design(data, 0)
+    traj = simulate(design)
+    _t, x, xhat = simulate_per_agent(design)
+    scale = np.linalg.norm(x, axis=1)[:, None, None]
+    assert np.max(np.abs(xhat - traj.event_xhat) / scale) < 1e-12
+
+
+@settings(max_examples=40, deadline=None)
+@given(problems())
+def test_sampled_observer_has_exactly_the_designed_spectrum(data: dict) -> None:
+    try:
+        design = build(config.parse(data))
+    except ConfigError:
+        assume(False)
+    for a in design.agents:
+        want = np.exp(design.h * a.poles)
+        got = list(np.linalg.eigvals(a.Phi))
+        for lam in want:
+            k = int(np.argmin(np.abs(np.array(got) - lam)))
+            assert abs(got.pop(k) - lam) < 1e-9
+        assert np.allclose(a.Phi - a.Gamma @ a.Cbar, expm(a.Abar * design.h), atol=1e-12)
