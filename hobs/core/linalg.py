@@ -30,7 +30,7 @@ def observable_basis(C: np.ndarray, A: np.ndarray, tol: float | None = None) -> 
 
 def null_basis(M: np.ndarray, tol: float = 1e-9) -> np.ndarray:
     """Orthonormal columns spanning the kernel of ``M``."""
-    _, s, vt = np.linalg.svd(M)
+    _, s, vt = np.linalg.svd(M, full_matrices=M.shape[0] < M.shape[1])
     rank = int(np.sum(s > tol * max(1.0, s[0] if s.size else 0.0)))
     return vt[rank:].T
 

@@ -14,7 +14,9 @@ are stored (and at most ``MAX_RECORDS`` instants); every event is kept exactly.
 
 from __future__ import annotations
 
+import heapq
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -152,17 +154,13 @@ def simulate(
     st = Stacked(design)
     stride = record_stride(design, total, record_every)
 
-    records = sorted(set(range(0, total + 1, stride)) | {total})
-    events = {j * E: j for j in range(1, n_events + 1)}
-    windows = {j * E - Wn: j for j in range(1, n_events + 1)}
-    marks = sorted(set(records) | set(events) | set(windows))
-    record_set = set(records)
-
+    last_event = n_events * E
+    n_records = total // stride + 1 + (total % stride != 0)
     n, m = design.n, design.m
-    out_t = np.empty(len(records))
-    out_x = np.empty((len(records), n))
-    out_xhat = np.empty((len(records), m, n))
-    out_w = np.empty((len(records), int(st.w_mask.sum())))
+    out_t = np.empty(n_records)
+    out_x = np.empty((n_records, n))
+    out_xhat = np.empty((n_records, m, n))
+    out_w = np.empty((n_records, int(st.w_mask.sum())))
     ev_t = np.empty(n_events)
     ev_x = np.empty((n_events, n))
     ev_xhat = np.empty((n_events, m, n))
@@ -175,7 +173,7 @@ def simulate(
     Zq = None
     rec = 0
     k = 0
-    for mark in marks:
+    for mark in _marks(total, stride, E, Wn, last_event):
         if mark > k:
             N = mark - k
             lift = lifts.get(N)
@@ -186,17 +184,28 @@ def simulate(
             x, W = lift.advance(x, W, nu, v)
             Xhat = estimator.predict(lift.AdN, Xhat)
             k = mark
-        if k in events:
-            j = events[k]
+        if k % E == 0 and 0 < k <= last_event:
+            j = k // E
             Xhat = estimator.event_update(design.expA_tau, Zq)
             ev_t[j - 1], ev_x[j - 1], ev_xhat[j - 1] = k * h, x, Xhat
-        if k in windows:
-            Zq = run_window(design, st, windows[k], Xhat, W, flocking)
-        if k in record_set:
+        if (k + Wn) % E == 0 and k + Wn <= last_event:
+            Zq = run_window(design, st, (k + Wn) // E, Xhat, W, flocking)
+        if k % stride == 0 or k == total:
             out_t[rec], out_x[rec], out_xhat[rec] = k * h, x, Xhat
             out_w[rec] = W[st.w_mask]
             rec += 1
     return Trajectory(out_t, out_x, out_xhat, out_w, st.w_agent, ev_t, ev_x, ev_xhat)
+
+
+def _marks(total: int, stride: int, E: int, Wn: int, last_event: int) -> Iterator[int]:
+    """Sample indices where something happens, in order, each once: records, windows, events."""
+    previous = -1
+    for k in heapq.merge(
+        range(0, total + 1, stride), (total,), range(E, last_event + 1, E), range(E - Wn, last_event, E)
+    ):
+        if k != previous:
+            yield k
+            previous = k
 
 
 def run_window(
