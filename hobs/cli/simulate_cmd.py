@@ -105,12 +105,17 @@ def run_summary(
 
 
 def bounds(design: Design, c: Constants, t: np.ndarray) -> list[tuple[str, np.ndarray]]:
-    """The curves panel (c) overlays: Theorem 1's envelope and the certified bound."""
+    """The curves panel (c) overlays: Theorem 1's envelope and the certified bound.
+
+    Both assume no disturbance and no noise; with either, only the envelope is drawn, marked so.
+    """
     out = []
+    disturbed = design.disturbance.active or design.noise is not None
     envelope = theory.theorem_envelope(design, c, t)
     if envelope is not None:
-        out.append((f"Theorem 1 envelope, $\\lambda$ = {c.lambda_:.3g}/s", envelope))
-    certified = theory.certified_bound(design, c, t)
+        label = f"Theorem 1 envelope, $\\lambda$ = {c.lambda_:.3g}/s"
+        out.append((label + (" (undisturbed)" if disturbed else ""), envelope))
+    certified = None if disturbed else theory.certified_bound(design, c, t)
     if certified is not None:
         rate = min(c.certified_rate or np.inf, c.observer_rate)
         out.append((f"certified bound, rate {rate:.3g}/s", certified))
