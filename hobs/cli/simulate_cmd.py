@@ -8,15 +8,13 @@ import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 from rich.table import Table
 
 from hobs.cli.common import add_command, analyze_and_warn, fmt, load_design, output_dir, stdout
-from hobs.core import theory
 from hobs.core.design import Design
-from hobs.core.theory import Constants
-from hobs.report.summary import build_summary, dumps
-from hobs.sim.simulator import Trajectory, simulate
+from hobs.report.runs import figures, run_summary
+from hobs.report.summary import dumps
+from hobs.sim.simulator import simulate
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -76,81 +74,6 @@ def raise_bad(field: str, reason: str) -> None:
     from hobs.errors import ConfigError
 
     raise ConfigError(field, reason)
-
-
-def run_summary(
-    design: Design, c: Constants, traj: Trajectory, source: str, **extra: Any
-) -> dict[str, Any]:
-    """The summary of a trajectory (simulated or recorded), with the design's context."""
-    return build_summary(
-        traj.event_t,
-        traj.event_x,
-        traj.event_xhat,
-        [a.id for a in design.agents],
-        c.lambda_,
-        name=design.name,
-        source=source,
-        duration=float(traj.t[-1]) if traj.t.size else 0.0,
-        n=design.n,
-        m=design.m,
-        q=design.q,
-        T=design.T,
-        tau=design.tau,
-        h=design.h,
-        q_bound=c.q_bound,
-        certified_rate=c.certified_rate,
-        observer_rate=c.observer_rate,
-        **extra,
-    )
-
-
-def bounds(design: Design, c: Constants, t: np.ndarray) -> list[tuple[str, np.ndarray]]:
-    """The curves panel (c) overlays: Theorem 1's envelope and the certified bound.
-
-    Both assume no disturbance and no noise; with either, only the envelope is drawn, marked so.
-    """
-    out = []
-    disturbed = design.disturbance.active or design.noise is not None
-    envelope = theory.theorem_envelope(design, c, t)
-    if envelope is not None:
-        label = f"Theorem 1 envelope, $\\lambda$ = {c.lambda_:.3g}/s"
-        out.append((label + (" (undisturbed)" if disturbed else ""), envelope))
-    certified = None if disturbed else theory.certified_bound(design, c, t)
-    if certified is not None:
-        rate = min(c.certified_rate or np.inf, c.observer_rate)
-        out.append((f"certified bound, rate {rate:.3g}/s", certified))
-    return out
-
-
-def figures(
-    design: Design,
-    c: Constants,
-    traj: Trajectory,
-    summary: dict[str, Any],
-    out: Path,
-    agent: int = 1,
-    component: int = 3,
-    marks: list[tuple[float, str]] | None = None,
-) -> list[Path]:
-    from hobs.report import plots  # matplotlib is slow to import
-
-    per_agent = summary["per_agent_error"]
-    return [
-        plots.paper_figure(
-            traj.t,
-            traj.x,
-            traj.xhat,
-            traj.event_t,
-            np.array(per_agent[str(agent)], dtype=float),
-            bounds(design, c, traj.t),
-            out / "figure.png",
-            design.name,
-            agent=agent,
-            component=component,
-            marks=marks,
-        ),
-        plots.agents_figure(traj.event_t, per_agent, out / "agents.png", design.name, marks=marks),
-    ]
 
 
 def show(design: Design, summary: dict[str, Any], wall: float, written: list[Path]) -> None:

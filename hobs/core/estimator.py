@@ -62,9 +62,10 @@ def predict(expA: np.ndarray, X: np.ndarray) -> np.ndarray:
 class AgentEstimator:
     """Agent ``i``'s private estimator ``E_i``, driven sample by sample and iteration by iteration.
 
-    The agent process (and the per-agent reference loop) call, per event ``j``:
-    ``observe(y)`` for every sample, ``open_window()`` at ``t_j - tau``, ``iterate(...)`` q times,
-    ``close_window()`` at ``t_j``.
+    Per event ``j``: ``observe(y)`` for every sample; ``initial_z()`` any time after event
+    ``j - 1`` (``z_i(0)`` depends only on ``x_i(t_{j-1})``, so it can be sent early);
+    ``start_window(w)`` with ``w = w_i(t_j - tau)``; ``iterate(...)`` ``q`` times;
+    ``close_window()`` at ``t_j``. The agent process and the per-agent reference loop run this.
     """
 
     def __init__(self, design: AgentDesign, expA_tau: np.ndarray, expA_rest: np.ndarray) -> None:
@@ -84,10 +85,18 @@ class AgentEstimator:
         """Advance the local observer over one sample with measurement ``y_i``."""
         self.w = observer_step(self._Phi, self._Gamma, self.w[None], y[None])[0]
 
-    def open_window(self) -> np.ndarray:
-        """At ``t_j - tau``: ``z_i(0) = x_i(t_j - tau)``; freezes ``w_i(t_j - tau)``."""
-        self.z = predict(self._expA_rest, self.estimate[None])[0]
-        self._offset = estimator_offset(self.design.Q[None], self.w[None])
+    def predict_sample(self) -> None:
+        """Advance over a sample that never came: ``w_i <- e^{Abar_i h} w_i`` (no correction)."""
+        self.observe(self.design.Cbar @ self.w)
+
+    def initial_z(self) -> np.ndarray:
+        """``z_i(0) = x_i(t_j - tau) = e^{A (T - tau)} x_i(t_{j-1})``."""
+        return predict(self._expA_rest, self.estimate[None])[0]
+
+    def start_window(self, w_window: np.ndarray) -> np.ndarray:
+        """Open the window with ``w_i(t_j - tau)``; returns ``z_i(0)``."""
+        self.z = self.initial_z()
+        self._offset = estimator_offset(self.design.Q[None], w_window[None])
         return self.z
 
     def iterate(self, neighbor_z: np.ndarray) -> np.ndarray:

@@ -31,7 +31,7 @@ def simulate_per_agent(
         if k % E == E - Wn:
             j = k // E + 1
             for est in agents:
-                est.open_window()
+                est.start_window(est.w)
             for it in range(1, design.q + 1):
                 t = iteration_time(j, it, design.T, design.tau, design.q)
                 lists = neighbor_lists(design.graph.at(t))

@@ -1,0 +1,242 @@
+"""An agent's logic without I/O: samples, neighbours' z and graph versions in; z and estimates out.
+
+``AgentNode`` wraps the core's ``AgentEstimator`` with what a process must decide: which
+samples to observe (in order, once), when an iteration may run, whose ``z`` goes into the
+average, and what to count. The process (``hobs.agent.process``) feeds it from Zenoh and
+calls ``on_slot`` on its timer in realtime mode; tests feed it directly.
+
+Modes:
+
+- lockstep: iteration ``k`` of event ``j`` runs as soon as the window's snapshot
+  ``w_i(t_j - tau)`` is taken, ``N_i(tau_k)`` is final (or the topology controller is gone),
+  and ``z_s(k-1)`` is in from every neighbour in ``N_i(tau_k)`` that is alive.
+- realtime: iteration ``k`` runs when the process's clock reaches its slot; neighbours whose
+  ``z_s(k-1)`` has not arrived are left out of that average and counted missing.
+"""
+
+from __future__ import annotations
+
+from collections import Counter, defaultdict
+from typing import Protocol
+
+import numpy as np
+
+from hobs.core.design import Design
+from hobs.core.estimator import AgentEstimator, iteration_time
+from hobs.protocol.messages import GraphUpdate, Z
+from hobs.topology.timeline import Timeline
+
+FUTURE_EVENTS = 2
+"""z messages more than this many events ahead are rejected as implausible."""
+
+
+class Outputs(Protocol):
+    def publish_z(self, j: int, k: int, t: float, z: np.ndarray) -> None: ...
+    def publish_estimate(self, j: int, t: float, x: np.ndarray) -> None: ...
+    def listen_to(self, agents: set[int]) -> None: ...
+
+
+class AgentNode:
+    """Agent ``agent``'s estimator and its rules of engagement."""
+
+    def __init__(self, design: Design, agent: int, lockstep: bool, outputs: Outputs) -> None:
+        self.design = design
+        self.id = agent
+        self.lockstep = lockstep
+        self.out = outputs
+        self.est = AgentEstimator(design.agents[agent - 1], design.expA_tau, design.expA_rest)
+        self.timeline = Timeline(design.m)
+        self.alive: set[int] = set()
+        """Other agents currently alive (liveliness)."""
+        self.topology_alive = True
+        self.next_sample = 0
+        self.snapshots: dict[int, np.ndarray] = {}
+        self.event = 1
+        self.done = 0
+        """Iterations of ``event`` completed (0: only ``z(0)`` is known)."""
+        self.started = False
+        self.finished = False
+        self.inbox: dict[tuple[int, int], dict[int, np.ndarray]] = defaultdict(dict)
+        self.counts: Counter[str] = Counter()
+        self.listening: set[int] = set()
+        self.neighbors_used: list[int] = []
+
+    # -- inputs --------------------------------------------------------------------------
+    def start(self) -> None:
+        """The plant is streaming: send ``z_i(0)`` of the first event."""
+        if not self.started:
+            self.started = True
+            self._send_initial()
+            self._progress()
+
+    def on_samples(self, k0: int, y: np.ndarray) -> None:
+        """Samples ``k0 .. k0 + len(y) - 1``: observed once each, in order."""
+        end = k0 + y.shape[0]
+        if end <= self.next_sample:
+            self.counts["samples_stale"] += y.shape[0]
+            return
+        if k0 > self.next_sample:
+            self.counts["samples_missing"] += k0 - self.next_sample
+            self._predict_until(k0)
+        rows = y[self.next_sample - k0 :]
+        last = self.design.events * self.design.event_samples
+        for row in rows:
+            self._snapshot_if_window()
+            if self.next_sample >= last:
+                break
+            self.est.observe(row)
+            self.next_sample += 1
+        self._snapshot_if_window()
+        self.counts["samples"] += rows.shape[0]
+        self._progress()
+
+    def on_z(self, msg: Z) -> None:
+        """A neighbour's ``z_s(k)`` of event ``j`` (already validated against its key)."""
+        key = (msg.j, msg.k)
+        if msg.j > self.event + FUTURE_EVENTS:
+            self.counts["rejected_future"] += 1
+            return
+        if key < (self.event, self.done):
+            self.counts["late" if msg.j == self.event else "rejected_stale"] += 1
+            return
+        box = self.inbox[key]
+        if msg.agent in box:
+            self.counts["rejected_duplicate"] += 1
+            return
+        box[msg.agent] = msg.z
+        self.counts["z_received"] += 1
+        self._progress()
+
+    def on_graph(self, update: GraphUpdate) -> None:
+        self.timeline.update(update)
+        self._update_listening()
+        self._progress()
+
+    def on_alive(self, agent: int, alive: bool) -> None:
+        if agent == self.id:
+            return
+        (self.alive.add if alive else self.alive.discard)(agent)
+        self._progress()
+
+    def on_topology_alive(self, alive: bool) -> None:
+        self.topology_alive = alive
+        self._progress()
+
+    def on_slot(self, j: int, k: int) -> None:
+        """Realtime: the clock reached iteration ``k`` of event ``j``; run it (and any missed)."""
+        while not self.finished and (self.event, self.done + 1) <= (j, k):
+            if self.done == 0 and self.event not in self.snapshots:
+                window = self.event * self.design.event_samples - self.design.window_samples
+                self.counts["samples_missing"] += max(0, window - self.next_sample)
+                self._predict_until(window)
+                self._snapshot_if_window()
+            self._iterate(self._available(self.done + 1))
+
+    # -- the estimator -------------------------------------------------------------------
+    @property
+    def window_sample(self) -> int:
+        return self.event * self.design.event_samples - self.design.window_samples
+
+    def tau_k(self, k: int) -> float:
+        d = self.design
+        return iteration_time(self.event, k, d.T, d.tau, d.q)
+
+    def _snapshot_if_window(self) -> None:
+        d = self.design
+        k = self.next_sample
+        if (k + d.window_samples) % d.event_samples == 0:
+            j = (k + d.window_samples) // d.event_samples
+            if j >= self.event and j <= d.events and j not in self.snapshots:
+                self.snapshots[j] = self.est.w.copy()
+
+    def _predict_until(self, k: int) -> None:
+        while self.next_sample < k:
+            self._snapshot_if_window()
+            self.est.predict_sample()
+            self.next_sample += 1
+
+    def _send_initial(self) -> None:
+        z0 = self.est.initial_z()
+        self.inbox[(self.event, 0)][self.id] = z0
+        self.out.publish_z(self.event, 0, self.tau_k(1), z0)
+
+    def _neighbors(self, k: int) -> list[int] | None:
+        """``N_i(tau_k)``, or None while it may still change (lockstep only)."""
+        t = self.tau_k(k)
+        if self.lockstep and self.topology_alive and not self.timeline.final(t):
+            return None
+        lists = self.timeline.neighbors(self.id, t)
+        return [self.id] if lists is None else lists
+
+    def _available(self, k: int) -> list[int]:
+        """Realtime: the neighbours of iteration ``k`` whose ``z(k-1)`` is in."""
+        neighbors = self._neighbors(k) or [self.id]
+        box = self.inbox.get((self.event, k - 1), {})
+        have = [s for s in neighbors if s in box]
+        expected = [s for s in neighbors if s != self.id and s in self.alive]
+        self.counts["missing"] += sum(1 for s in expected if s not in box)
+        return have
+
+    def _ready(self, k: int) -> list[int] | None:
+        """Lockstep: the senders iteration ``k`` averages over, once they are all in."""
+        if k == 1 and self.event not in self.snapshots:
+            return None
+        neighbors = self._neighbors(k)
+        if neighbors is None:
+            return None
+        box = self.inbox.get((self.event, k - 1), {})
+        use = [s for s in neighbors if s in box]
+        waiting = [s for s in neighbors if s not in box and (s == self.id or s in self.alive)]
+        return None if waiting else use
+
+    def _progress(self) -> None:
+        if not self.lockstep or not self.started:
+            return
+        while not self.finished:
+            senders = self._ready(self.done + 1)
+            if senders is None:
+                return
+            self._iterate(senders)
+
+    def waiting_for(self) -> list[int]:
+        """Lockstep: the neighbours whose ``z`` the next iteration still lacks."""
+        if self.finished or (self.done == 0 and self.event not in self.snapshots):
+            return []
+        neighbors = self._neighbors(self.done + 1) or []
+        box = self.inbox.get((self.event, self.done), {})
+        return [s for s in neighbors if s not in box and s in self.alive]
+
+    def _iterate(self, senders: list[int]) -> None:
+        d = self.design
+        j, k = self.event, self.done + 1
+        if k == 1:
+            self.est.start_window(self.snapshots.pop(j))
+        box = self.inbox[(j, k - 1)]
+        senders = sorted(senders) if self.id in senders else sorted([*senders, self.id])
+        self.neighbors_used = senders
+        z = self.est.iterate(np.stack([box[s] for s in senders]))
+        del self.inbox[(j, k - 1)]
+        self.done = k
+        self.counts["iterations"] += 1
+        if k < d.q:
+            self.inbox[(j, k)][self.id] = z
+            self.out.publish_z(j, k, self.tau_k(k + 1), z)
+            return
+        x = self.est.close_window()
+        self.counts["events"] += 1
+        self.finished = j >= d.events
+        self.out.publish_estimate(j, j * d.T, x)
+        if self.finished:
+            return
+        self.event, self.done = j + 1, 0
+        self.timeline.forget_before(self.tau_k(1) - d.T)
+        self._send_initial()
+        self._update_listening()
+
+    def _update_listening(self) -> None:
+        d = self.design
+        versions = self.timeline.between(self.tau_k(1), self.timeline.horizon + d.T)
+        wanted = {s for v in versions for s in v.neighbors[self.id - 1] if s != self.id}
+        if wanted - self.listening:
+            self.listening |= wanted
+            self.out.listen_to(set(self.listening))

@@ -1,0 +1,227 @@
+"""``hobs agent CONFIG --id I``: one agent as an asyncio process over Zenoh.
+
+The shell around ``AgentNode``: it subscribes to ``y_i``, to the z of its current and
+coming neighbours, to the graph and the plant's clock, watches who is alive, and turns
+every message (checked by ``Wire``) into a call on the node. In realtime mode it also
+keeps the slot timer: iteration ``k`` of event ``j`` runs at ``tau_k`` plus half a slot,
+so that every neighbour's ``z(k-1)``, sent at ``tau_{k-1}`` plus half a slot, has a whole
+slot to arrive.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import logging
+import time
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from hobs.agent.node import AgentNode
+from hobs.core.estimator import iteration_time
+from hobs.deploy.runtime import Process
+from hobs.protocol.codec import Rejected
+from hobs.protocol.keys import member
+from hobs.protocol.messages import Clock
+
+log = logging.getLogger("hobs")
+
+FETCH_AFTER = 0.2
+"""Lockstep: seconds of waiting on a neighbour's z before asking its queryable for it."""
+HISTORY_EVENTS = 2
+
+
+class AgentShell:
+    """Zenoh in, Zenoh out, and the clock, around one ``AgentNode``."""
+
+    def __init__(self, proc: Process, agent: int) -> None:
+        self.proc = proc
+        self.id = agent
+        self.keys = proc.keys
+        self.wire = proc.wire
+        self.lockstep = proc.mode == "lockstep"
+        self.node = AgentNode(proc.design, agent, self.lockstep, self)
+        self.history: collections.OrderedDict[tuple[int, int], bytes] = collections.OrderedDict()
+        self.graph_ready = asyncio.Event()
+        self.finished = asyncio.Event()
+        self.clock: Clock | None = None
+        self.slot_timer: asyncio.TimerHandle | None = None
+        self.fetch_timer: asyncio.TimerHandle | None = None
+        self.iteration_times: collections.deque[float] = collections.deque(maxlen=2000)
+        self._last_iteration = 0.0
+        self.alive_members: dict[str, bool] = {}
+        proc.status_extra = self.status
+
+    # -- Outputs of the node -------------------------------------------------------------
+    def publish_z(self, j: int, k: int, t: float, z: np.ndarray) -> None:
+        payload = self.wire.z(self.id, j, k, t, z)
+        self.history[(j, k)] = payload
+        while len(self.history) > HISTORY_EVENTS * self.proc.design.q:
+            self.history.popitem(last=False)
+        self.proc.link.put(self.keys.z(self.id, j, k), payload, block=self.lockstep, express=True)
+        now = time.perf_counter()
+        if k > 0 and self._last_iteration:
+            self.iteration_times.append(now - self._last_iteration)
+        self._last_iteration = now
+        self._arm_fetch()
+
+    def publish_estimate(self, j: int, t: float, x: np.ndarray) -> None:
+        self.proc.link.put(self.keys.estimate(self.id), self.wire.estimate(self.id, j, t, x), block=True)
+        if self.node.finished:
+            self.finished.set()
+
+    def listen_to(self, agents: set[int]) -> None:
+        for s in agents:
+            self.proc.link.subscribe(self.keys.z_of(s), self.on_z)
+
+    # -- messages ------------------------------------------------------------------------
+    def on_y(self, sample: zenoh.Sample) -> None:
+        try:
+            msg = self.wire.read_samples(self.id, sample.payload.to_bytes())
+        except Rejected as exc:
+            self.proc.reject(str(sample.key_expr), exc)
+            return
+        self.node.on_samples(msg.k0, msg.y)
+        self._arm_fetch()
+
+    def on_z(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        try:
+            msg = self.wire.read_z(self.keys.parse(key) or (), sample.payload.to_bytes())
+        except Rejected as exc:
+            self.proc.reject(key, exc)
+            return
+        if msg.agent == self.id:
+            return
+        self.node.on_z(msg)
+        self._arm_fetch()
+
+    def on_graph(self, sample: zenoh.Sample) -> None:
+        try:
+            update = self.wire.read_graph(sample.payload.to_bytes())
+        except Rejected as exc:
+            self.proc.reject(str(sample.key_expr), exc)
+            return
+        self.node.on_graph(update)
+        if len(self.node.timeline):
+            self.graph_ready.set()
+        self._arm_fetch()
+
+    def on_clock(self, sample: zenoh.Sample) -> None:
+        try:
+            clock = self.wire.read_clock(sample.payload.to_bytes())
+        except Rejected as exc:
+            self.proc.reject(str(sample.key_expr), exc)
+            return
+        first = self.clock is None
+        self.clock = clock
+        if first:
+            self.node.start()
+            if not self.lockstep:
+                self._schedule_slot()
+
+    def on_alive(self, key: str, alive: bool) -> None:
+        who = member(self.keys.parse(key) or ())
+        if who is None:
+            return
+        role, ident = who
+        self.alive_members[f"{role}/{ident}"] = alive
+        if role == "agent":
+            self.node.on_alive(ident, alive)
+        elif role == "topology":
+            self.node.on_topology_alive(alive)
+            if alive and not self.graph_ready.is_set():
+                self.proc.link.spawn(self._query_graph())
+
+    def on_z_query(self, query: zenoh.Query) -> None:
+        chunks = self.keys.parse(str(query.key_expr)) or ()
+        for (j, k), payload in self.history.items():
+            if len(chunks) == 5 and chunks[3] in ("*", str(j)) and chunks[4] in ("*", str(k)):
+                query.reply(self.keys.z(self.id, j, k), payload)
+
+    # -- timers --------------------------------------------------------------------------
+    def _schedule_slot(self) -> None:
+        """Realtime: arm the timer of the node's next iteration."""
+        node, d, clock = self.node, self.proc.design, self.clock
+        if node.finished or clock is None:
+            return
+        j, k = node.event, node.done + 1
+        half = d.tau / d.q / 2
+        wall = clock.wall0 + (iteration_time(j, k, d.T, d.tau, d.q) + half) / clock.speed
+        loop = asyncio.get_running_loop()
+        self.slot_timer = loop.call_at(loop.time() + (wall - time.time()), self._on_slot, j, k)
+
+    def _on_slot(self, j: int, k: int) -> None:
+        self.node.on_slot(j, k)
+        self._schedule_slot()
+
+    def _arm_fetch(self) -> None:
+        """Lockstep: if the node waits on a neighbour, ask for the z after a while."""
+        if not self.lockstep or self.fetch_timer is not None or not self.node.waiting_for():
+            return
+        loop = asyncio.get_running_loop()
+        state = (self.node.event, self.node.done)
+        self.fetch_timer = loop.call_later(FETCH_AFTER, self._fetch, state)
+
+    def _fetch(self, state: tuple[int, int]) -> None:
+        self.fetch_timer = None
+        if (self.node.event, self.node.done) != state:
+            self._arm_fetch()
+            return
+        j, k = state
+        for s in self.node.waiting_for():
+            self.node.counts["fetched"] += 1
+            self.proc.link.spawn(self._fetch_one(s, j, k))
+        self._arm_fetch()
+
+    async def _fetch_one(self, s: int, j: int, k: int) -> None:
+        for sample in await self.proc.link.get(self.keys.z(s, j, k), timeout=0.5):
+            self.on_z(sample)
+
+    # -- status --------------------------------------------------------------------------
+    def status(self) -> dict[str, Any]:
+        node = self.node
+        times = np.array(self.iteration_times) if self.iteration_times else np.zeros(0)
+        pct = {f"p{p}": float(np.percentile(times, p)) for p in (50, 90, 99)} if times.size else {}
+        version = node.timeline.at(node.tau_k(min(node.done + 1, self.proc.design.q)))
+        return {
+            "event": node.event,
+            "iteration": node.done,
+            "finished": node.finished,
+            "sample": node.next_sample,
+            "neighbors": node.neighbors_used,
+            "graph_version": None if version is None else version.version,
+            "horizon": node.timeline.horizon if np.isfinite(node.timeline.horizon) else None,
+            "counts": dict(node.counts),
+            "late": node.counts["late"],
+            "missing": node.counts["missing"],
+            "iteration_period_s": pct,
+            "alive": dict(self.alive_members),
+            "listening": sorted(node.listening),
+            "estimate": node.est.estimate.tolist(),
+        }
+
+    async def _query_graph(self) -> None:
+        for sample in await self.proc.link.get(self.keys.graph, timeout=1.0):
+            self.on_graph(sample)
+
+    async def run(self) -> None:
+        link, keys = self.proc.link, self.keys
+        link.watch_liveliness(keys.all_alive, self.on_alive)
+        link.subscribe(keys.y(self.id), self.on_y)
+        link.subscribe(keys.graph, self.on_graph)
+        link.subscribe(keys.clock, self.on_clock)
+        link.queryable(f"{keys.prefix}/agent/{self.id}/z/*/*", self.on_z_query)
+        await self._query_graph()
+        await self.graph_ready.wait()
+        link.token(keys.alive("agent", self.id))
+        log.info("agent %d ready (graph version %s, horizon %.3g s)", self.id,
+                 self.node.timeline.latest.version, self.node.timeline.horizon)
+        await self.finished.wait()
+        log.info("agent %d finished %d events", self.id, self.node.counts["events"])
+
+
+async def main(proc: Process, agent: int) -> None:
+    await AgentShell(proc, agent).run()

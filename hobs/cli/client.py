@@ -1,0 +1,74 @@
+"""Joining a running swarm from the command line as one more peer, read-mostly."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+from collections.abc import AsyncIterator
+from typing import Any
+
+from hobs.deploy import registry
+from hobs.errors import HobsError
+from hobs.protocol import session
+from hobs.protocol.keys import Keys, check_swarm, member
+from hobs.protocol.link import Link
+
+
+def add_client_arguments(p: Any) -> None:
+    p.add_argument("--swarm", metavar="NAME", help="the swarm (may be left out when one is running)")
+    p.add_argument("--connect", metavar="ENDPOINT", action="append", default=[],
+                   help="an endpoint of the swarm, for a swarm started elsewhere (repeatable)")
+    p.add_argument("--timeout", type=float, default=3.0, metavar="S",
+                   help="give up after this many seconds (default 3)")
+
+
+def resolve(swarm: str | None, connect: list[str]) -> tuple[str, list[str], dict[str, Any] | None]:
+    """``(swarm, endpoints, registry entry)`` of the swarm to join."""
+    if swarm is not None:
+        try:
+            check_swarm(swarm)
+        except ValueError as exc:
+            raise HobsError(f"--swarm: {exc}") from None
+    if connect:
+        if swarm is None:
+            raise HobsError("--swarm: give the swarm's name with --connect")
+        return swarm, connect, None
+    running = registry.running()
+    if swarm is None:
+        if not running:
+            raise HobsError("no swarm is running here (start one with 'hobs swarm up CONFIG')")
+        if len(running) > 1:
+            names = ", ".join(e["swarm"] for e in running)
+            raise HobsError(f"several swarms are running ({names}): choose one with --swarm NAME")
+        entry = running[0]
+        return entry["swarm"], entry["endpoints"], entry
+    entry = registry.lookup(swarm)
+    if entry is None:
+        names = ", ".join(e["swarm"] for e in running) or "none"
+        raise HobsError(f"no swarm named {swarm!r} is running here (running: {names})")
+    return swarm, entry["endpoints"], entry
+
+
+@contextlib.asynccontextmanager
+async def joined(swarm: str, endpoints: list[str]) -> AsyncIterator[tuple[Link, Keys]]:
+    listen = [session.endpoint(session.free_ports(1)[0])]
+    async with Link(session.config(listen, endpoints)) as link:
+        yield link, Keys(swarm)
+
+
+async def wait_for(link: Link, keys: Keys, wanted: set[str], timeout: float) -> set[str]:
+    """Wait until the ``role/id`` members in ``wanted`` are seen alive; returns those seen."""
+    seen: set[str] = set()
+    event = asyncio.Event()
+
+    def on_alive(key: str, alive: bool) -> None:
+        who = member(keys.parse(key) or ())
+        if who is not None and alive:
+            seen.add(f"{who[0]}/{who[1]}")
+            if wanted <= seen:
+                event.set()
+
+    link.watch_liveliness(keys.all_alive, on_alive)
+    with contextlib.suppress(TimeoutError):
+        await asyncio.wait_for(event.wait(), timeout)
+    return seen

@@ -1,0 +1,53 @@
+"""``hobs plant``, ``hobs agent`` and ``hobs record``: one swarm process each."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from hobs.cli.common import add_command
+from hobs.deploy import runtime
+from hobs.errors import ConfigError
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = add_command(sub, "plant", "Run the plant: the true system, streaming y_i to the agents.",
+                    "hobs plant examples/paper.toml --mode lockstep")
+    runtime.add_process_arguments(p)
+    p.add_argument("--expect-recorder", action="store_true",
+                   help="also wait for the recorder before streaming")
+    p.set_defaults(run=run_plant)
+
+    p = add_command(sub, "agent", "Run one agent: local observer, parameter estimator, hybrid update.",
+                    "hobs agent examples/paper.toml --id 2")
+    runtime.add_process_arguments(p)
+    p.add_argument("--id", type=int, required=True, metavar="I", help="the agent's label, 1..m")
+    p.set_defaults(run=run_agent)
+
+    p = add_command(sub, "record", "Record truth, estimates, graph and membership to RUN/recording.db.",
+                    "hobs record examples/paper.toml --out runs/paper")
+    runtime.add_process_arguments(p)
+    p.add_argument("--out", required=True, metavar="RUN", help="the run directory")
+    p.set_defaults(run=run_record)
+
+
+def run_plant(args: argparse.Namespace) -> int:
+    from hobs.plant.process import main
+
+    return runtime.serve("plant", 0, args, lambda proc: main(proc, args.expect_recorder))
+
+
+def run_agent(args: argparse.Namespace) -> int:
+    from hobs.agent.process import main
+
+    design = runtime.load(args)
+    if not 1 <= args.id <= design.m:
+        raise ConfigError("--id", f"{args.id} is not an agent (agents are 1..{design.m})")
+    return runtime.serve("agent", args.id, args, lambda proc: main(proc, args.id))
+
+
+def run_record(args: argparse.Namespace) -> int:
+    from hobs.recorder.process import main
+
+    text = Path(args.config).read_text()
+    return runtime.serve("recorder", 0, args, lambda proc: main(proc, Path(args.out), text))

@@ -1,0 +1,41 @@
+"""``hobs report RUN``: the summary and figures of a recorded swarm run."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from hobs.cli.common import add_command, fmt, stdout
+from hobs.errors import HobsError
+from hobs.report.runs import report_run
+from hobs.report.summary import dumps
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = add_command(sub, "report", "Summary and figures of a recorded run (RUN/recording.db).",
+                    "hobs report runs/paper --json")
+    p.add_argument("run", metavar="RUN", help="the run directory")
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    p.add_argument("--plot", action="store_true", help="write figure.png and agents.png into RUN")
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    path = Path(args.run)
+    if not (path / "recording.db").exists():
+        raise HobsError(f"{path}: no recording.db here (is it a run directory?)")
+    summary, written = report_run(path, plot=args.plot)
+    (path / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
+    if args.json:
+        print(dumps(summary))
+        return 0
+    stdout.print(
+        f"{summary['name']} ({summary.get('mode')}): {len(summary['event_times'])} events; final relative "
+        f"error {fmt(summary['final_relative_error'], 3)}; empirical rate {fmt(summary['empirical_rate'], 3)}/s"
+    )
+    for mark in summary["marks"]:
+        stdout.print(f"  t = {mark['t']:.6g} s: {mark['what']}")
+    for p in written:
+        stdout.print(f"wrote {p}")
+    return 0

@@ -1,0 +1,198 @@
+"""What every swarm process shares: its identity, design, Zenoh link, status and lifetime.
+
+A process is started by ``hobs swarm up`` (which passes ``--listen``, ``--connect`` and a
+cached design) or by hand (``hobs agent CONFIG --id 2``), in which case the swarm's
+endpoints come from the local registry. ``serve`` runs the process's coroutine inside one
+``Link`` with its liveliness token and status queryable, stops it on SIGTERM or SIGINT,
+and undeclares and closes everything on the way out.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import ctypes
+import faulthandler
+import logging
+import os
+import pickle
+import signal
+import socket
+import sys
+import time
+from collections import Counter
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import msgpack
+
+from hobs import config as config_module
+from hobs.core.design import Design, build
+from hobs.deploy import registry
+from hobs.errors import HobsError
+from hobs.protocol import session
+from hobs.protocol.codec import Rejected
+from hobs.protocol.keys import Keys
+from hobs.protocol.link import Link
+from hobs.protocol.messages import Wire
+
+log = logging.getLogger("hobs")
+
+
+@dataclass
+class Process:
+    """A running swarm process: who it is and what it is connected to."""
+
+    role: str
+    ident: int
+    design: Design
+    swarm: str
+    mode: str
+    speed: float
+    link: Link
+    wire: Wire
+    keys: Keys
+    stop: asyncio.Event
+    started_wall: float = field(default_factory=time.time)
+    rejected: Counter[str] = field(default_factory=Counter)
+    status_extra: Callable[[], dict[str, Any]] | None = None
+
+    @property
+    def name(self) -> str:
+        return f"{self.role}/{self.ident}"
+
+    def reject(self, key: str, error: Rejected) -> None:
+        """Count a rejected message by reason; log each reason the first time only."""
+        self.rejected[error.reason] += 1
+        if self.rejected[error.reason] == 1:
+            log.warning("rejected a message on %s: %s (further %s rejects are counted, not logged)",
+                        key, error, error.reason)
+
+    def status(self) -> dict[str, Any]:
+        now = time.time()
+        out = {
+            "role": self.role,
+            "id": self.ident,
+            "swarm": self.swarm,
+            "pid": os.getpid(),
+            "host": socket.gethostname(),
+            "started": self.started_wall,
+            "uptime_s": now - self.started_wall,
+            "mode": self.mode,
+            "rejected": dict(self.rejected),
+            "inbox": {
+                "wakeups": self.link.inbox.wakeups,
+                "delivered": self.link.inbox.delivered,
+                "dropped": self.link.inbox.dropped,
+            },
+        }
+        if self.status_extra is not None:
+            out.update(self.status_extra())
+        return out
+
+
+def add_process_arguments(p: argparse.ArgumentParser) -> None:
+    """The options every swarm process takes."""
+    p.add_argument("config", metavar="CONFIG", help="the TOML config file")
+    p.add_argument("--swarm", help="swarm name (default: the config's name)")
+    p.add_argument("--mode", choices=("lockstep", "realtime"), default="realtime",
+                   help="lockstep: as fast as data flows; realtime: simulated time = wall time x speed")
+    p.add_argument("--speed", type=float, default=1.0, help="realtime: simulated seconds per wall second")
+    p.add_argument("--listen", metavar="ENDPOINT", help="where to listen (default: a free port on 127.0.0.1)")
+    p.add_argument("--connect", metavar="ENDPOINT", action="append", default=[],
+                   help="a swarm member to connect to (repeatable; default: from the local registry)")
+    p.add_argument("--design", metavar="FILE", help=argparse.SUPPRESS)
+    p.add_argument("--parent", type=int, metavar="PID", help=argparse.SUPPRESS)
+    p.add_argument("--log-level", default="INFO", help=argparse.SUPPRESS)
+
+
+def load(args: argparse.Namespace) -> Design:
+    """The design: from the launcher's cache when given (fast start), else built from the config."""
+    if args.design:
+        with open(args.design, "rb") as f:
+            return pickle.load(f)
+    return build(config_module.load(args.config))
+
+
+def endpoints(args: argparse.Namespace, swarm: str) -> tuple[list[str], list[str]]:
+    listen = [args.listen] if args.listen else [session.endpoint(session.free_ports(1)[0])]
+    connect = list(args.connect)
+    if not connect:
+        entry = registry.lookup(swarm)
+        if entry is None:
+            raise HobsError(f"no swarm named {swarm!r} is running here; start one with "
+                            f"'hobs swarm up CONFIG' or give --connect ENDPOINT")
+        connect = entry["endpoints"]
+    return listen, connect
+
+
+def die_with_parent(parent: int | None) -> None:
+    """Ask Linux to SIGTERM this process when the launcher dies, so none is orphaned."""
+    if parent is None:
+        return
+    with contextlib.suppress(Exception):
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    if os.getppid() != parent:
+        os.kill(os.getpid(), signal.SIGTERM)
+
+
+def setup_logging(level: str, name: str) -> None:
+    logging.basicConfig(
+        level=getattr(logging, level.upper(), logging.INFO),
+        format=f"%(asctime)s {name} %(levelname)s %(message)s",
+        stream=sys.stderr,
+    )
+
+
+def serve(
+    role: str,
+    ident: int,
+    args: argparse.Namespace,
+    body: Callable[[Process], Awaitable[None]],
+) -> int:
+    """Run ``body(process)`` as swarm process ``role/ident`` until it returns or is stopped."""
+    setup_logging(args.log_level, f"{role}/{ident}")
+    faulthandler.register(signal.SIGUSR1, all_threads=True)  # kill -USR1 PID dumps every stack to the log
+    die_with_parent(args.parent)
+    design = load(args)
+    swarm = args.swarm or design.name
+    listen, connect = endpoints(args, swarm)
+    if args.speed <= 0:
+        raise HobsError("--speed: must be positive")
+
+    async def main() -> None:
+        loop = asyncio.get_running_loop()
+        stop = asyncio.Event()
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            loop.add_signal_handler(sig, stop.set)
+        wire = Wire(swarm, design.n, [a.s_i for a in design.agents], design.q, design.events)
+        async with Link(session.config(listen, connect)) as link:
+            proc = Process(role, ident, design, swarm, args.mode, args.speed, link, wire, Keys(swarm), stop)
+            status_key = proc.keys.status(role, ident)
+            link.queryable(status_key,
+                           lambda q: q.reply(status_key, msgpack.packb(proc.status(), use_bin_type=True)))
+            log.info("listening on %s, connecting to %s", ", ".join(listen), ", ".join(connect))
+            task = asyncio.create_task(body(proc))
+            stopper = asyncio.create_task(stop.wait())
+            await asyncio.wait({task, stopper}, return_when=asyncio.FIRST_COMPLETED)
+            if not task.done():
+                task.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await task
+            stopper.cancel()
+            if task.done() and not task.cancelled() and task.exception() is not None:
+                raise task.exception()
+            log.info("stopping")
+
+    asyncio.run(main())
+    return 0
+
+
+def cache_design(design: Design, path: Path) -> Path:
+    with open(path, "wb") as f:
+        pickle.dump(design, f)
+    return path

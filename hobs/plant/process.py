@@ -1,0 +1,188 @@
+"""``hobs plant CONFIG``: integrates the true system exactly and streams ``y_i`` every ``h``.
+
+It waits until every agent and the topology controller are alive (and the recorder, when
+the launcher says one is coming), then streams. In lockstep mode the samples go out as
+fast as the agents use them: never more than ``LOOKAHEAD`` events ahead of the slowest
+live agent, so simulated time is carried by the stream and memory stays bounded. In
+realtime mode sample ``k`` goes out at wall time ``wall0 + k h / speed``.
+
+The true state goes to the recorder (``plant/truth``) at the instants the simulator
+records and at every event; ``plant/clock`` tells the others how far the stream is.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+
+import numpy as np
+import zenoh
+
+from hobs.core.design import Design
+from hobs.deploy.runtime import Process
+from hobs.protocol.codec import Rejected
+from hobs.protocol.keys import member
+from hobs.protocol.messages import Clock
+from hobs.sim.simulator import record_stride
+
+log = logging.getLogger("hobs")
+
+LOOKAHEAD = 2
+"""Lockstep: events the stream may run ahead of the slowest live agent."""
+BLOCK = 250
+"""Lockstep: samples per message."""
+CLOCK_EVERY = 0.05
+"""Simulated seconds between clock messages."""
+START_DELAY = 0.2
+"""Realtime: wall seconds between announcing the start and sample 0."""
+
+
+class Plant:
+    """The true system: ``x(t_k + h) = Ad x(t_k) + bd nu(t_k)``, ``y_i = C_i x + v_i``."""
+
+    def __init__(self, design: Design) -> None:
+        self.design = design
+        self.C = np.vstack([a.C for a in design.agents])
+        self.splits = np.cumsum([a.s_i for a in design.agents])[:-1]
+        self.x = design.x0.copy()
+        self.k = 0
+
+    def advance(self, count: int) -> tuple[np.ndarray, np.ndarray]:
+        """The next ``count`` samples: states ``(count, n)`` and stacked outputs ``(count, sum s_i)``."""
+        d = self.design
+        xs = np.empty((count, d.n))
+        nu = d.disturbance(d.h * np.arange(self.k, self.k + count)) if d.disturbance.active else None
+        x = self.x
+        for r in range(count):
+            xs[r] = x
+            x = d.Ad @ x + (d.bd * nu[r] if nu is not None else 0.0)
+        self.x = x
+        ys = xs @ self.C.T
+        if d.noise is not None:
+            ys = ys + d.noise.samples(self.k, count)
+        self.k += count
+        return xs, ys
+
+
+class PlantShell:
+    def __init__(self, proc: Process, expect_recorder: bool) -> None:
+        self.proc = proc
+        d = proc.design
+        self.design = d
+        self.plant = Plant(d)
+        self.total = round(d.duration / d.h)
+        self.stride = record_stride(d, self.total)
+        self.clock_every = max(1, round(CLOCK_EVERY / d.h))
+        self.alive: set[str] = set()
+        self.expected = {f"agent/{a.id}" for a in d.agents} | {"topology/0"}
+        if expect_recorder:
+            self.expected.add("recorder/0")
+        self.changed = asyncio.Event()
+        self.done_events: dict[int, int] = {}
+        self.wall0 = 0.0
+        self.last_clock = -1
+        proc.status_extra = lambda: {
+            "sample": self.plant.k, "t": self.plant.k * d.h, "total": self.total,
+            "waiting_for": sorted(self.expected - self.alive) if self.plant.k == 0 else [],
+        }
+
+    def on_alive(self, key: str, alive: bool) -> None:
+        who = member(self.proc.keys.parse(key) or ())
+        if who is None:
+            return
+        name = f"{who[0]}/{who[1]}"
+        (self.alive.add if alive else self.alive.discard)(name)
+        self.changed.set()
+
+    def on_estimate(self, sample: zenoh.Sample) -> None:
+        chunks = self.proc.keys.parse(str(sample.key_expr)) or ()
+        if len(chunks) != 3 or not chunks[1].isdigit():
+            return
+        try:
+            est = self.proc.wire.read_estimate(int(chunks[1]), sample.payload.to_bytes())
+        except Rejected as exc:
+            self.proc.reject(str(sample.key_expr), exc)
+            return
+        self.done_events[est.agent] = max(self.done_events.get(est.agent, 0), est.j)
+        self.changed.set()
+
+    def allowed(self) -> int:
+        """Lockstep: how far the stream may go now."""
+        live = [int(a.split("/")[1]) for a in self.alive if a.startswith("agent/")]
+        if not live:
+            return self.total
+        slowest = min(self.done_events.get(a, 0) for a in live)
+        return min(self.total, (slowest + LOOKAHEAD) * self.design.event_samples)
+
+    def publish(self, count: int) -> None:
+        d, proc = self.design, self.proc
+        link, keys, wire = proc.link, proc.keys, proc.wire
+        k0 = self.plant.k
+        xs, ys = self.plant.advance(count)
+        block = proc.mode == "lockstep"
+        for a, y in zip(d.agents, np.split(ys, self.plant.splits, axis=1), strict=True):
+            link.put(keys.y(a.id), wire.samples(a.id, k0, k0 * d.h, y), block=block)
+        E = d.event_samples
+        for r in range(count):
+            k = k0 + r
+            if k % self.stride == 0 or (k % E == 0 and k > 0):
+                link.put(keys.truth, wire.truth(k, k * d.h, xs[r]), block=True)
+        end = self.plant.k
+        if end >= self.total or end // self.clock_every > self.last_clock // self.clock_every:
+            self._clock(end)
+        if end >= self.total:
+            # the state at the last instant, which no sample carries
+            link.put(keys.truth, wire.truth(end, end * d.h, self.plant.x), block=True)
+
+    def _clock(self, k: int, end: bool = False) -> None:
+        d, proc = self.design, self.proc
+        self.last_clock = k
+        clock = Clock(k, k * d.h, proc.mode, proc.speed, self.wall0, end or k >= self.total)
+        proc.link.put(proc.keys.clock, proc.wire.clock(clock), block=True)
+
+    async def run(self) -> None:
+        proc = self.proc
+        link, keys = proc.link, proc.keys
+        link.watch_liveliness(keys.all_alive, self.on_alive)
+        link.subscribe(keys.estimates, self.on_estimate)
+        link.token(keys.alive("plant"))
+        await self._wait_for_members()
+        d = self.design
+        if proc.mode == "lockstep":
+            self._clock(0)
+            while self.plant.k < self.total:
+                room = self.allowed() - self.plant.k
+                if room <= 0:
+                    self.changed.clear()
+                    await self.changed.wait()
+                    continue
+                self.publish(min(BLOCK, room))
+                await asyncio.sleep(0)
+        else:
+            self.wall0 = time.time() + START_DELAY
+            self._clock(0)
+            step = d.h / proc.speed
+            while self.plant.k < self.total:
+                elapsed = time.time() - self.wall0
+                due = min(self.total, int(elapsed / step) + 1) if elapsed >= 0 else 0
+                if due > self.plant.k:
+                    self.publish(due - self.plant.k)
+                next_wall = self.wall0 + self.plant.k * step
+                await asyncio.sleep(max(0.0, next_wall - time.time()))
+        log.info("plant streamed %d samples (%.6g s)", self.plant.k, self.plant.k * d.h)
+
+    async def _wait_for_members(self) -> None:
+        announced = time.monotonic()
+        while not self.expected <= self.alive:
+            self.changed.clear()
+            try:
+                await asyncio.wait_for(self.changed.wait(), 5.0)
+            except TimeoutError:
+                log.info("waiting for %s", ", ".join(sorted(self.expected - self.alive)))
+        log.info("all %d members alive after %.2f s; streaming", len(self.expected),
+                 time.monotonic() - announced)
+
+
+async def main(proc: Process, expect_recorder: bool = False) -> None:
+    await PlantShell(proc, expect_recorder).run()

@@ -1,0 +1,115 @@
+"""The swarm's Zenoh key space: every key hobs publishes, subscribes or queries is built here.
+
+=====================================  ===========  =============================================
+key                                    publisher    payload
+=====================================  ===========  =============================================
+``hobs/<swarm>/plant/y/<i>``           plant        agent i's samples ``y_i`` from sample ``k0``
+``hobs/<swarm>/plant/truth``           plant        the true state ``x`` (for the recorder only)
+``hobs/<swarm>/plant/clock``           plant        simulated time; start, speed and end of run
+``hobs/<swarm>/agent/<i>/z/<j>/<k>``   agent i      ``z_i(k)`` of event ``j`` (also a queryable)
+``hobs/<swarm>/agent/<i>/estimate``    agent i      ``x_i(t_j)`` after event ``j``
+``hobs/<swarm>/topology/graph``        topology     graph versions and the horizon (also queryable)
+``hobs/<swarm>/topology/command``      (queryable)  runtime changes: set, remove, add
+``hobs/<swarm>/alive/<role>/<id>``     everyone     liveliness token
+``hobs/<swarm>/status/<role>/<id>``    (queryable)  a process's status
+=====================================  ===========  =============================================
+
+Roles are ``plant``, ``agent``, ``topology``, ``recorder`` and ``cli``; ids are agent labels
+(1..m) for agents and 0 for the others. The structure, one subtree per publisher, is what
+an access-control policy needs to let only agent ``i`` write ``hobs/<swarm>/agent/<i>/**``.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+ROOT = "hobs"
+ROLES = ("plant", "agent", "topology", "recorder", "cli")
+_NAME = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+
+
+def check_swarm(name: str) -> str:
+    """A swarm name is one key chunk: letters, digits, ``-`` and ``_``."""
+    if not _NAME.match(name):
+        raise ValueError(f"swarm name {name!r} must be 1 to 64 letters, digits, '-' or '_'")
+    return name
+
+
+@dataclass(frozen=True)
+class Keys:
+    """The keys of one swarm."""
+
+    swarm: str
+
+    def __post_init__(self) -> None:
+        check_swarm(self.swarm)
+
+    @property
+    def prefix(self) -> str:
+        return f"{ROOT}/{self.swarm}"
+
+    @property
+    def everything(self) -> str:
+        return f"{self.prefix}/**"
+
+    def y(self, agent: int) -> str:
+        return f"{self.prefix}/plant/y/{agent}"
+
+    @property
+    def truth(self) -> str:
+        return f"{self.prefix}/plant/truth"
+
+    @property
+    def clock(self) -> str:
+        return f"{self.prefix}/plant/clock"
+
+    def z(self, agent: int, event: int, iteration: int) -> str:
+        return f"{self.prefix}/agent/{agent}/z/{event}/{iteration}"
+
+    def z_of(self, agent: int) -> str:
+        """Every z of one agent: what a neighbour subscribes to."""
+        return f"{self.prefix}/agent/{agent}/z/*/*"
+
+    def estimate(self, agent: int) -> str:
+        return f"{self.prefix}/agent/{agent}/estimate"
+
+    @property
+    def estimates(self) -> str:
+        return f"{self.prefix}/agent/*/estimate"
+
+    @property
+    def graph(self) -> str:
+        return f"{self.prefix}/topology/graph"
+
+    @property
+    def command(self) -> str:
+        return f"{self.prefix}/topology/command"
+
+    def alive(self, role: str, ident: int = 0) -> str:
+        return f"{self.prefix}/alive/{role}/{ident}"
+
+    @property
+    def all_alive(self) -> str:
+        return f"{self.prefix}/alive/*/*"
+
+    def status(self, role: str, ident: int = 0) -> str:
+        return f"{self.prefix}/status/{role}/{ident}"
+
+    @property
+    def all_status(self) -> str:
+        return f"{self.prefix}/status/*/*"
+
+    def parse(self, key: str) -> tuple[str, ...] | None:
+        """The chunks of ``key`` after ``hobs/<swarm>/``, or None if it is not this swarm's."""
+        head = self.prefix + "/"
+        if not key.startswith(head):
+            return None
+        return tuple(key[len(head) :].split("/"))
+
+
+def member(key_chunks: tuple[str, ...]) -> tuple[str, int] | None:
+    """``(role, id)`` of an ``alive/<role>/<id>`` or ``status/<role>/<id>`` key, if well formed."""
+    if len(key_chunks) != 3 or key_chunks[1] not in ROLES or not key_chunks[2].isdigit():
+        return None
+    return key_chunks[1], int(key_chunks[2])

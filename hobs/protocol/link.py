@@ -1,0 +1,212 @@
+"""One Zenoh session bridged into one asyncio loop: the only place callbacks meet the loop.
+
+Zenoh delivers samples, liveliness changes, queries and replies on its own threads. Every
+callback here only appends ``(handler, item)`` to one shared inbox; the first append after
+a drain wakes the loop with a single ``call_soon_threadsafe``, and the loop then runs every
+pending handler in one go. Under load a wake-up carries many messages (one per batch, not
+per message), and an idle process costs nothing: there is no polling and no sleeping.
+
+``Link`` owns the session and everything declared on it, and undeclares all of it, then
+closes the session, on every exit path (``async with Link(...)``): a Zenoh process with live
+callbacks does not exit otherwise.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import contextlib
+import logging
+import threading
+from collections.abc import Callable
+from typing import Any
+
+import zenoh
+
+log = logging.getLogger(__name__)
+
+MAX_PENDING = 1_000_000
+"""Items the inbox holds before it drops (a flood must not exhaust memory); counted."""
+
+
+class Inbox:
+    """Zenoh threads -> asyncio loop, one wake-up per batch."""
+
+    def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
+        self._loop = loop
+        self._lock = threading.Lock()
+        self._items: collections.deque[tuple[Callable[[Any], None], Any]] = collections.deque()
+        self._scheduled = False
+        self.closed = False
+        self.dropped = 0
+        self.wakeups = 0
+        self.delivered = 0
+
+    def push(self, handler: Callable[[Any], None], item: Any) -> None:
+        """Called on Zenoh's threads."""
+        with self._lock:
+            if self.closed:
+                return
+            if len(self._items) >= MAX_PENDING:
+                self.dropped += 1
+                return
+            self._items.append((handler, item))
+            if self._scheduled:
+                return
+            self._scheduled = True
+        try:
+            self._loop.call_soon_threadsafe(self._drain)
+        except RuntimeError:  # the loop closed under us: we are shutting down
+            pass
+
+    def _drain(self) -> None:
+        with self._lock:
+            items, self._items = self._items, collections.deque()
+            self._scheduled = False
+        self.wakeups += 1
+        self.delivered += len(items)
+        for handler, item in items:
+            try:
+                handler(item)
+            except Exception:  # a handler's bug must not stop the others or the loop
+                log.exception("handler %s failed", getattr(handler, "__qualname__", handler))
+
+    def close(self) -> None:
+        with self._lock:
+            self.closed = True
+            self._items.clear()
+
+
+class Link:
+    """A peer session on loopback with its subscriptions, tokens and queryables."""
+
+    def __init__(self, config: zenoh.Config) -> None:
+        self._config = config
+        self.session: zenoh.Session | None = None
+        self.inbox: Inbox | None = None
+        self._declared: list[Any] = []
+        self._subscriptions: dict[str, Any] = {}
+        self._tasks: set[asyncio.Task] = set()
+
+    async def __aenter__(self) -> Link:
+        loop = asyncio.get_running_loop()
+        self.inbox = Inbox(loop)
+        self.session = await loop.run_in_executor(None, zenoh.open, self._config)
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        self.close()
+
+    def spawn(self, coro: Any) -> asyncio.Task:
+        """Run ``coro`` in the background for as long as the link lives."""
+        task = asyncio.ensure_future(coro)
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
+        return task
+
+    def close(self) -> None:
+        for task in list(self._tasks):
+            task.cancel()
+        if self.inbox is not None:
+            self.inbox.close()
+        for obj in reversed(self._declared):
+            with contextlib.suppress(Exception):
+                obj.undeclare()
+        self._declared.clear()
+        self._subscriptions.clear()
+        if self.session is not None:
+            with contextlib.suppress(Exception):
+                self.session.close()
+            self.session = None
+
+    def _callback(self, handler: Callable[[Any], None]) -> zenoh.handlers.Callback:
+        inbox = self.inbox
+        assert inbox is not None
+        return zenoh.handlers.Callback(lambda item: inbox.push(handler, item), indirect=True)
+
+    # -- declarations --------------------------------------------------------------------
+    def subscribe(self, key: str, handler: Callable[[zenoh.Sample], None]) -> None:
+        """Deliver samples on ``key`` to ``handler`` on the loop (idempotent per key)."""
+        if key in self._subscriptions:
+            return
+        sub = self.session.declare_subscriber(key, self._callback(handler))
+        self._subscriptions[key] = sub
+        self._declared.append(sub)
+
+    def unsubscribe(self, key: str) -> None:
+        sub = self._subscriptions.pop(key, None)
+        if sub is not None:
+            self._declared.remove(sub)
+            with contextlib.suppress(Exception):
+                sub.undeclare()
+
+    def watch_liveliness(self, key: str, handler: Callable[[str, bool], None]) -> None:
+        """``handler(key, alive)`` for every token on ``key``, current ones included."""
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            handler(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+
+        sub = self.session.liveliness().declare_subscriber(key, self._callback(on_sample), history=True)
+        self._declared.append(sub)
+
+    def token(self, key: str) -> None:
+        self._declared.append(self.session.liveliness().declare_token(key))
+
+    def queryable(self, key: str, handler: Callable[[zenoh.Query], None]) -> None:
+        """``handler(query)`` on the loop; it must reply at once (the query ends when dropped)."""
+        self._declared.append(self.session.declare_queryable(key, self._callback(handler)))
+
+    # -- traffic -------------------------------------------------------------------------
+    def put(self, key: str, payload: bytes, *, block: bool = True, express: bool = False) -> None:
+        """Publish reliably; ``block`` waits out congestion instead of dropping."""
+        self.session.put(
+            key,
+            payload,
+            congestion_control=zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP,
+            express=express,
+        )
+
+    async def get(self, key: str, payload: bytes | None = None, timeout: float = 1.0) -> list[zenoh.Sample]:
+        """Query ``key``; the replies that came within ``timeout`` seconds."""
+        loop = asyncio.get_running_loop()
+        done = loop.create_future()
+        replies: list[zenoh.Sample] = []
+
+        def on_reply(reply: zenoh.Reply) -> None:
+            if reply.ok is not None:
+                replies.append(reply.ok)
+
+        def on_end(_: object = None) -> None:
+            if not done.done():
+                done.set_result(None)
+
+        inbox = self.inbox
+        callback = zenoh.handlers.Callback(
+            lambda r: inbox.push(on_reply, r), drop=lambda: inbox.push(on_end, None), indirect=True
+        )
+        self.session.get(key, callback, payload=payload, timeout=timeout,
+                         consolidation=zenoh.ConsolidationMode.NONE)
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(done, timeout + 0.5)
+        return replies
+
+    async def liveliness_get(self, key: str, timeout: float = 1.0) -> list[str]:
+        """The keys of the tokens alive on ``key`` now."""
+        loop = asyncio.get_running_loop()
+        done = loop.create_future()
+        keys: list[str] = []
+        inbox = self.inbox
+
+        def on_end(_: object = None) -> None:
+            if not done.done():
+                done.set_result(None)
+
+        callback = zenoh.handlers.Callback(
+            lambda r: inbox.push(lambda rr: keys.append(str(rr.ok.key_expr)) if rr.ok else None, r),
+            drop=lambda: inbox.push(on_end, None),
+            indirect=True,
+        )
+        self.session.liveliness().get(key, callback, timeout=timeout)
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(done, timeout + 0.5)
+        return keys

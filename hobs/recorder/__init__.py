@@ -1,0 +1,1 @@
+"""The recorder process and the recording format (SQLite, WAL)."""

@@ -1,0 +1,172 @@
+"""A run as users see it: its summary and its figures, whether simulated or recorded.
+
+``run_summary`` is the one builder behind ``hobs simulate --json`` and ``hobs report --json``;
+``from_recording`` turns a swarm's recording into the simulator's ``Trajectory``, the
+estimates between events rebuilt exactly as ``x_i(t) = e^{A (t - t_j)} x_i(t_j)``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy.linalg import expm
+
+from hobs.core import theory
+from hobs.core.design import Design
+from hobs.core.theory import Constants
+from hobs.recorder.store import Recording
+from hobs.report.summary import build_summary
+from hobs.sim.simulator import Trajectory
+
+
+def run_summary(
+    design: Design, c: Constants, traj: Trajectory, source: str, **extra: Any
+) -> dict[str, Any]:
+    """The summary of a trajectory (simulated or recorded), with the design's context."""
+    return build_summary(
+        traj.event_t,
+        traj.event_x,
+        traj.event_xhat,
+        [a.id for a in design.agents],
+        c.lambda_,
+        name=design.name,
+        source=source,
+        duration=float(traj.t[-1]) if traj.t.size else 0.0,
+        n=design.n,
+        m=design.m,
+        q=design.q,
+        T=design.T,
+        tau=design.tau,
+        h=design.h,
+        q_bound=c.q_bound,
+        certified_rate=c.certified_rate,
+        observer_rate=c.observer_rate,
+        **extra,
+    )
+
+
+def bounds(design: Design, c: Constants, t: np.ndarray) -> list[tuple[str, np.ndarray]]:
+    """The curves panel (c) overlays: Theorem 1's envelope and the certified bound.
+
+    Both assume no disturbance and no noise; with either, only the envelope is drawn, marked so.
+    """
+    out = []
+    disturbed = design.disturbance.active or design.noise is not None
+    envelope = theory.theorem_envelope(design, c, t)
+    if envelope is not None:
+        label = f"Theorem 1 envelope, $\\lambda$ = {c.lambda_:.3g}/s"
+        out.append((label + (" (undisturbed)" if disturbed else ""), envelope))
+    certified = None if disturbed else theory.certified_bound(design, c, t)
+    if certified is not None:
+        rate = min(c.certified_rate or np.inf, c.observer_rate)
+        out.append((f"certified bound, rate {rate:.3g}/s", certified))
+    return out
+
+
+def figures(
+    design: Design,
+    c: Constants,
+    traj: Trajectory,
+    summary: dict[str, Any],
+    out: Path,
+    agent: int = 1,
+    component: int = 3,
+    marks: list[tuple[float, str]] | None = None,
+) -> list[Path]:
+    from hobs.report import plots  # matplotlib is slow to import
+
+    per_agent = summary["per_agent_error"]
+    return [
+        plots.paper_figure(
+            traj.t,
+            traj.x,
+            traj.xhat,
+            traj.event_t,
+            np.array(per_agent[str(agent)], dtype=float),
+            bounds(design, c, traj.t),
+            out / "figure.png",
+            design.name,
+            agent=agent,
+            component=component,
+            marks=marks,
+        ),
+        plots.agents_figure(traj.event_t, per_agent, out / "agents.png", design.name, marks=marks),
+    ]
+
+
+def from_recording(design: Design, rec: Recording) -> Trajectory:
+    """The recording as a ``Trajectory``; agents missing at an event are NaN there."""
+    m, n, T = design.m, design.n, design.T
+    E = design.event_samples
+    t, x, k = rec.truth_t, rec.truth_x.reshape(-1, n), rec.truth_k
+    by_event: dict[int, np.ndarray] = {}
+    for j, agent, _, blob in rec.estimates:
+        by_event.setdefault(j, np.full((m, n), np.nan))[agent - 1] = np.frombuffer(blob, "<f8")
+    truth_at = dict(zip(k.tolist(), range(len(k)), strict=True))
+    events = [j for j in sorted(by_event) if j * E in truth_at]
+    event_t = np.array([j * T for j in events], dtype=float)
+    event_x = np.array([x[truth_at[j * E]] for j in events]).reshape(-1, n)
+    event_xhat = np.array([by_event[j] for j in events]).reshape(-1, m, n)
+    # the estimates at the recorded instants, propagated from the last event
+    xhat = np.full((len(t), m, n), np.nan)
+    start = np.stack([a.xhat0 for a in design.agents])
+    cache: dict[int, np.ndarray] = {}
+    for r, kk in enumerate(k):
+        j = int(kk // E)
+        base = start if j == 0 else by_event.get(j)
+        if base is None:
+            continue
+        offset = int(kk - j * E)
+        M = cache.get(offset)
+        if M is None:
+            M = cache[offset] = expm(design.A * offset * design.h)
+        xhat[r] = base @ M.T
+    return Trajectory(t, x, xhat, np.zeros((len(t), 0)), np.zeros(0, dtype=int), event_t, event_x, event_xhat)
+
+
+def load_run_design(run: Path) -> Design:
+    """The design a run used: the launcher's cache, else the config it recorded."""
+    import pickle
+
+    from hobs import config as config_module
+    from hobs.core.design import build
+
+    cached = run / "design.pkl"
+    if cached.exists():
+        with open(cached, "rb") as f:
+            return pickle.load(f)
+    return build(config_module.load(run / "config.toml"))
+
+
+def marks_of(rec: Recording) -> list[tuple[float, str]]:
+    """Faults, graph changes and membership changes, for vertical lines in the figures."""
+    marks = [(t, f"{kind}: {detail}") for _, t, kind, detail in rec.faults if t is not None]
+    seen: dict[str, int] = {}
+    for _, t, role, ident, alive in rec.membership:
+        name = f"{role}/{ident}"
+        if name in seen and seen[name] != alive and t is not None:
+            marks.append((t, f"{name} {'back' if alive else 'lost'}"))
+        seen[name] = alive
+    return sorted(marks)
+
+
+def report_run(
+    run: Path, design: Design | None = None, constants: Constants | None = None, plot: bool = False,
+    extra: dict[str, Any] | None = None,
+) -> tuple[dict[str, Any], list[Path]]:
+    """The summary of a recorded run (and its figures with ``plot``)."""
+    rec = Recording(run)
+    design = design or load_run_design(run)
+    constants = constants or theory.analyze(design)
+    traj = from_recording(design, rec)
+    marks = marks_of(rec)
+    summary = run_summary(
+        design, constants, traj, source="swarm", mode=rec.meta.get("mode"), swarm=rec.meta.get("swarm"),
+        recorded=rec.counts(), marks=[{"t": t, "what": w} for t, w in marks], **(extra or {}),
+    )
+    written = []
+    if plot and traj.t.size:
+        written = figures(design, constants, traj, summary, run, marks=marks)
+    return summary, written

@@ -1,0 +1,190 @@
+"""The topology controller's logic, without I/O: the graph over time and runtime changes.
+
+The graph in force at ``t`` is the config's graph at ``t`` (fixed, schedule or random)
+with every accepted change up to ``t`` applied, in the order of the times they take
+effect. Changes are ``set`` (replace ``N_i``), ``remove`` (agent ``i`` leaves the graph: it
+is in nobody's list and its own is just itself) and ``add`` (it comes back with its
+config neighbours). A random config graph is drawn among the agents present, so it
+stays strongly connected by construction.
+
+Versions are published ahead of time, up to the *horizon* (the plant's clock plus
+``lead``); a change must take effect after the horizon, and is refused, with the reason,
+if some graph from then on would not be strongly connected among the present agents.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from hobs.core import graph as graphs
+from hobs.core.design import Design
+from hobs.protocol.messages import Command, GraphUpdate, GraphVersion
+
+CHECK_LIMIT = 20_000
+"""Most future config versions a change is checked against."""
+
+
+@dataclass(frozen=True)
+class Change:
+    at: float
+    seq: int
+    op: str
+    agent: int
+    neighbors: tuple[int, ...] | None = None
+
+    def describe(self) -> str:
+        if self.op == "set":
+            return f"set N_{self.agent} = {list(self.neighbors)}"
+        return f"{self.op} agent {self.agent}"
+
+
+class Refused(Exception):
+    """A change the controller will not make; the message says why."""
+
+
+class Controller:
+    def __init__(self, design: Design, lead: float | None = None) -> None:
+        self.design = design
+        self.m = design.m
+        self.lead = 2 * design.T if lead is None else lead
+        self.changes: list[Change] = []
+        self.horizon = -math.inf
+        self.versions: list[GraphVersion] = []
+        self._last: tuple | None = None
+
+    # -- the graph -----------------------------------------------------------------------
+    def state(self, t: float, changes: list[Change] | None = None) -> tuple[list[list[int]], list[int]]:
+        """``(N_1..N_m, absent)`` in force at ``t``."""
+        absent: set[int] = set()
+        sets: dict[int, tuple[int, ...]] = {}
+        for c in sorted(self.changes if changes is None else changes, key=lambda c: (c.at, c.seq)):
+            if c.at > t:
+                break
+            if c.op == "remove":
+                absent.add(c.agent)
+                sets.pop(c.agent, None)
+            elif c.op == "add":
+                absent.discard(c.agent)
+                sets.pop(c.agent, None)
+            else:
+                sets[c.agent] = c.neighbors
+        base = graphs.neighbor_lists(self._base(t, absent))
+        lists = []
+        for i in range(1, self.m + 1):
+            if i in absent:
+                lists.append([i])
+                continue
+            chosen = sets.get(i, base[i - 1])
+            lists.append(sorted({i, *(s for s in chosen if s not in absent)}))
+        return lists, sorted(absent)
+
+    def _base(self, t: float, absent: set[int]) -> np.ndarray:
+        g = self.design.graph
+        version = g.version_at(t)
+        if not isinstance(g, graphs.RandomGraph) or not absent:
+            return g.graph(version)
+        present = [i for i in range(self.m) if i + 1 not in absent]
+        rng = np.random.default_rng([g.seed, version, *sorted(absent)])
+        sub = graphs.random_strongly_connected(len(present), g.arc_probability, rng)
+        adj = np.eye(self.m, dtype=bool)
+        adj[np.ix_(present, present)] = sub
+        return adj
+
+    def change_points(self, t0: float, t1: float, changes: list[Change] | None = None) -> list[float]:
+        """Times in ``(t0, t1]`` where the graph may change (``[0, t1]`` when ``t0 < 0``)."""
+        g = self.design.graph
+        points = {c.at for c in (self.changes if changes is None else changes) if t0 < c.at <= t1}
+        if t0 < 0:
+            points.add(0.0)
+        first = g.version_at(max(t0, 0.0))
+        last = g.version_at(t1)
+        for v in range(first, min(last, first + CHECK_LIMIT) + 1):
+            start = g.start(v)
+            if t0 < start <= t1:
+                points.add(start)
+        return sorted(points)
+
+    # -- publishing ----------------------------------------------------------------------
+    def advance(self, now: float) -> GraphUpdate | None:
+        """The versions up to ``now + lead`` not yet published, and the new horizon."""
+        horizon = min(now + self.lead, self.design.duration + self.lead)
+        if horizon <= self.horizon:
+            return None
+        new = []
+        for t in self.change_points(self.horizon, horizon):
+            lists, absent = self.state(t)
+            if self._last == (lists, absent):
+                continue
+            self._last = (lists, absent)
+            reason = ", ".join(c.describe() for c in self.changes if c.at == t) or "config"
+            version = GraphVersion(len(self.versions) + 1, t, lists, absent, reason)
+            self.versions.append(version)
+            new.append(version)
+        self.horizon = horizon
+        return GraphUpdate(new, horizon)
+
+    def snapshot(self, since: float) -> GraphUpdate:
+        """Every published version in force at or after ``since``, for a process that joins late."""
+        keep = [v for k, v in enumerate(self.versions)
+                if k + 1 == len(self.versions) or self.versions[k + 1].at > since]
+        return GraphUpdate(keep, self.horizon)
+
+    # -- runtime changes -----------------------------------------------------------------
+    def default_time(self) -> float:
+        """The first iteration window that opens after the horizon."""
+        d = self.design
+        j = math.floor((self.horizon + d.tau) / d.T) + 1
+        return j * d.T - d.tau
+
+    def apply(self, cmd: Command) -> Change:
+        """Accept ``cmd`` (returns the change) or raise ``Refused`` saying why."""
+        d = self.design
+        at = self.default_time() if cmd.at is None else cmd.at
+        if at <= self.horizon:
+            raise Refused(f"too late for t = {at:g} s: the graph is already fixed up to t = {self.horizon:.6g} s")
+        if at > d.duration:
+            raise Refused(f"t = {at:g} s is after the end of the run ({d.duration:g} s)")
+        _, absent = self.state(at)
+        if cmd.op == "set":
+            if cmd.agent in absent:
+                raise Refused(f"agent {cmd.agent} is not in the graph at t = {at:g} s (add it first)")
+            neighbors = tuple(sorted({cmd.agent, *(cmd.neighbors or [])}))
+            gone = [s for s in neighbors if s in absent]
+            if gone:
+                raise Refused(f"agent{'s' if len(gone) > 1 else ''} {', '.join(map(str, gone))} "
+                              f"not in the graph at t = {at:g} s")
+            change = Change(at, len(self.changes), "set", cmd.agent, neighbors)
+        elif cmd.op == "remove":
+            if cmd.agent in absent:
+                raise Refused(f"agent {cmd.agent} is already out of the graph at t = {at:g} s")
+            if len(absent) + 1 >= self.m:
+                raise Refused("that would leave no agent in the graph")
+            change = Change(at, len(self.changes), "remove", cmd.agent)
+        else:
+            if cmd.agent not in absent:
+                raise Refused(f"agent {cmd.agent} is already in the graph at t = {at:g} s")
+            change = Change(at, len(self.changes), "add", cmd.agent)
+        if not cmd.force:
+            self.check([*self.changes, change], at)
+        self.changes.append(change)
+        return change
+
+    def check(self, changes: list[Change], start: float) -> None:
+        """Raise ``Refused`` if some graph from ``start`` on is not strongly connected."""
+        for t in [start, *self.change_points(start, self.design.duration, changes)]:
+            lists, absent = self.state(t, changes)
+            present = [i for i in range(self.m) if i + 1 not in absent]
+            adj = graphs.from_neighbor_lists(lists, self.m)[np.ix_(present, present)]
+            if not graphs.is_strongly_connected(adj):
+                labels = {k + 1: present[k] + 1 for k in range(len(present))}
+                gaps = graphs.unreachable(adj)
+                source, targets = next(iter(gaps.items()))
+                raise Refused(
+                    f"the graph from t = {t:g} s would not be strongly connected: information from "
+                    f"agent {labels[source]} would never reach agent"
+                    f"{'s' if len(targets) > 1 else ''} {', '.join(str(labels[x]) for x in targets)}"
+                    " (--force to apply anyway)"
+                )

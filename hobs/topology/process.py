@@ -1,0 +1,97 @@
+"""``hobs topology CONFIG``: publishes the graph's versions ahead of use and takes runtime changes.
+
+Versions go out on ``topology/graph`` with the horizon, which follows the plant's clock;
+``topology/graph`` is also a queryable for processes that join late. Runtime changes
+arrive as queries on ``topology/command`` and are answered with the outcome.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import msgpack
+import zenoh
+
+from hobs.deploy.runtime import Process
+from hobs.protocol.codec import Rejected
+from hobs.topology.controller import Controller, Refused
+
+log = logging.getLogger("hobs")
+
+
+class TopologyShell:
+    def __init__(self, proc: Process) -> None:
+        self.proc = proc
+        self.controller = Controller(proc.design)
+        self.now = 0.0
+        self.accepted: list[str] = []
+        self.refused = 0
+        proc.status_extra = self.status
+
+    def status(self) -> dict:
+        c = self.controller
+        latest = c.versions[-1] if c.versions else None
+        return {
+            "t": self.now,
+            "horizon": c.horizon,
+            "versions": len(c.versions),
+            "graph_version": latest.version if latest else None,
+            "neighbors": latest.neighbors if latest else None,
+            "absent": latest.absent if latest else [],
+            "changes": self.accepted,
+            "refused": self.refused,
+        }
+
+    def publish(self, now: float) -> None:
+        update = self.controller.advance(now)
+        if update is not None:
+            self.proc.link.put(self.proc.keys.graph, self.proc.wire.graph(update), block=True)
+            for v in update.versions:
+                log.info("graph version %d from t = %.6g s (%s): %s", v.version, v.at, v.reason, v.neighbors)
+
+    def on_clock(self, sample: zenoh.Sample) -> None:
+        try:
+            clock = self.proc.wire.read_clock(sample.payload.to_bytes())
+        except Rejected as exc:
+            self.proc.reject(str(sample.key_expr), exc)
+            return
+        self.now = clock.t
+        self.publish(clock.t)
+
+    def on_graph_query(self, query: zenoh.Query) -> None:
+        update = self.controller.snapshot(self.now - self.proc.design.T)
+        query.reply(self.proc.keys.graph, self.proc.wire.graph(update))
+
+    def on_command(self, query: zenoh.Query) -> None:
+        payload = query.payload.to_bytes() if query.payload is not None else b""
+        try:
+            cmd = self.proc.wire.read_command(payload)
+        except Rejected as exc:
+            self.proc.reject(str(query.key_expr), exc)
+            reply = {"ok": False, "message": f"malformed command: {exc}"}
+        else:
+            try:
+                change = self.controller.apply(cmd)
+            except Refused as exc:
+                self.refused += 1
+                log.warning("refused %s %d: %s", cmd.op, cmd.agent, exc)
+                reply = {"ok": False, "message": str(exc)}
+            else:
+                text = f"{change.describe()} from t = {change.at:.6g} s"
+                self.accepted.append(text)
+                log.info("accepted %s", text)
+                reply = {"ok": True, "message": text, "at": change.at}
+        query.reply(self.proc.keys.command, msgpack.packb(reply, use_bin_type=True))
+
+    async def run(self) -> None:
+        link, keys = self.proc.link, self.proc.keys
+        self.publish(0.0)
+        link.queryable(keys.graph, self.on_graph_query)
+        link.queryable(keys.command, self.on_command)
+        link.subscribe(keys.clock, self.on_clock)
+        link.token(keys.alive("topology"))
+        await self.proc.stop.wait()
+
+
+async def main(proc: Process) -> None:
+    await TopologyShell(proc).run()
