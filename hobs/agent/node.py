@@ -10,8 +10,10 @@ Modes:
 - lockstep: iteration ``k`` of event ``j`` runs as soon as the window's snapshot
   ``w_i(t_j - tau)`` is taken, ``N_i(tau_k)`` is final (or the topology controller is gone),
   and ``z_s(k-1)`` is in from every neighbour in ``N_i(tau_k)`` that is alive.
-- realtime: iteration ``k`` runs when the process's clock reaches its slot; neighbours whose
-  ``z_s(k-1)`` has not arrived are left out of that average and counted missing.
+- realtime: iteration ``k`` belongs to the slot ``[tau_k, tau_{k+1})``. It runs once the slot
+  has opened and everything is in, or at the slot's deadline with whatever has arrived: a
+  neighbour whose ``z_s(k-1)`` is not in by then is left out of that average (the arc is
+  absent for that iteration) and counted missing; if it comes later it is counted late.
 """
 
 from __future__ import annotations
@@ -60,6 +62,8 @@ class AgentNode:
         self.counts: Counter[str] = Counter()
         self.listening: set[int] = set()
         self.neighbors_used: list[int] = []
+        self.opened = (0, 0)
+        """Realtime: the latest ``(event, iteration)`` whose slot has opened."""
 
     # -- inputs --------------------------------------------------------------------------
     def start(self) -> None:
@@ -122,15 +126,22 @@ class AgentNode:
         self.topology_alive = alive
         self._progress()
 
-    def on_slot(self, j: int, k: int) -> None:
-        """Realtime: the clock reached iteration ``k`` of event ``j``; run it (and any missed)."""
-        while not self.finished and (self.event, self.done + 1) <= (j, k):
-            if self.done == 0 and self.event not in self.snapshots:
-                window = self.event * self.design.event_samples - self.design.window_samples
-                self.counts["samples_missing"] += max(0, window - self.next_sample)
-                self._predict_until(window)
-                self._snapshot_if_window()
-            self._iterate(self._available(self.done + 1))
+    def on_slot(self, j: int, k: int, deadline: bool = False) -> None:
+        """Realtime: the slot of iteration ``k`` of event ``j`` opened, or reached its deadline.
+
+        At the deadline every iteration up to ``(j, k)`` that has not run runs now with what
+        has arrived (and missing samples before a window are predicted, counted missing).
+        """
+        self.opened = max(self.opened, (j, k))
+        if deadline:
+            while not self.finished and (self.event, self.done + 1) <= (j, k):
+                if self.done == 0 and self.event not in self.snapshots:
+                    window = self.window_sample
+                    self.counts["samples_missing"] += max(0, window - self.next_sample)
+                    self._predict_until(window)
+                    self._snapshot_if_window()
+                self._iterate(self._available(self.done + 1))
+        self._progress()
 
     # -- the estimator -------------------------------------------------------------------
     @property
@@ -190,9 +201,11 @@ class AgentNode:
         return None if waiting else use
 
     def _progress(self) -> None:
-        if not self.lockstep or not self.started:
+        if not self.started:
             return
         while not self.finished:
+            if not self.lockstep and (self.event, self.done + 1) > self.opened:
+                return
             senders = self._ready(self.done + 1)
             if senders is None:
                 return

@@ -3,9 +3,9 @@
 The shell around ``AgentNode``: it subscribes to ``y_i``, to the z of its current and
 coming neighbours, to the graph and the plant's clock, watches who is alive, and turns
 every message (checked by ``Wire``) into a call on the node. In realtime mode it also
-keeps the slot timer: iteration ``k`` of event ``j`` runs at ``tau_k`` plus half a slot,
-so that every neighbour's ``z(k-1)``, sent at ``tau_{k-1}`` plus half a slot, has a whole
-slot to arrive.
+keeps the slot timer: iteration ``k`` of event ``j`` may run from ``tau_k`` on, as soon as
+its inputs are in, and runs at the latest ``DEADLINE`` of the way through its slot with
+what has arrived.
 """
 
 from __future__ import annotations
@@ -28,6 +28,8 @@ from hobs.protocol.messages import Clock
 
 log = logging.getLogger("hobs")
 
+DEADLINE = 0.75
+"""Realtime: an iteration waits for its inputs at most this fraction of its slot."""
 FETCH_AFTER = 0.2
 """Lockstep: seconds of waiting on a neighbour's z before asking its queryable for it."""
 HISTORY_EVENTS = 2
@@ -49,7 +51,8 @@ class AgentShell:
         self.clock: Clock | None = None
         self.slot_timer: asyncio.TimerHandle | None = None
         self.fetch_timer: asyncio.TimerHandle | None = None
-        self.iteration_times: collections.deque[float] = collections.deque(maxlen=2000)
+        self.iteration_times: collections.deque[float] = collections.deque(maxlen=1000)
+        self.slot_lateness: collections.deque[float] = collections.deque(maxlen=1000)
         self._last_iteration = 0.0
         self.alive_members: dict[str, bool] = {}
         proc.status_extra = self.status
@@ -95,7 +98,10 @@ class AgentShell:
             return
         if msg.agent == self.id:
             return
+        before = (self.node.event, self.node.done)
         self.node.on_z(msg)
+        if not self.lockstep and (self.node.event, self.node.done) != before:
+            self._schedule_slot()
         self._arm_fetch()
 
     def on_graph(self, sample: zenoh.Sample) -> None:
@@ -143,18 +149,29 @@ class AgentShell:
 
     # -- timers --------------------------------------------------------------------------
     def _schedule_slot(self) -> None:
-        """Realtime: arm the timer of the node's next iteration."""
+        """Realtime: arm the timer of the node's next iteration: its slot's opening, or deadline."""
         node, d, clock = self.node, self.proc.design, self.clock
+        if self.slot_timer is not None:
+            self.slot_timer.cancel()
+            self.slot_timer = None
         if node.finished or clock is None:
             return
         j, k = node.event, node.done + 1
-        half = d.tau / d.q / 2
-        wall = clock.wall0 + (iteration_time(j, k, d.T, d.tau, d.q) + half) / clock.speed
+        slot = d.tau / d.q
+        start = clock.wall0 + iteration_time(j, k, d.T, d.tau, d.q) / clock.speed
+        deadline = start + DEADLINE * slot / clock.speed
+        opened = node.opened >= (j, k)
+        when = deadline if opened else start
         loop = asyncio.get_running_loop()
-        self.slot_timer = loop.call_at(loop.time() + (wall - time.time()), self._on_slot, j, k)
+        self.slot_timer = loop.call_at(loop.time() + (when - time.time()), self._on_slot, j, k, opened, when)
 
-    def _on_slot(self, j: int, k: int) -> None:
-        self.node.on_slot(j, k)
+    def _on_slot(self, j: int, k: int, deadline: bool, wall: float) -> None:
+        self.slot_timer = None
+        self.slot_lateness.append(time.time() - wall)
+        if time.time() - wall > 0.01:
+            log.warning("slot (%d, %d) %s fired %.1f ms late", j, k, "deadline" if deadline else "open", (time.time() - wall) * 1e3)
+        if (self.node.event, self.node.done + 1) == (j, k):
+            self.node.on_slot(j, k, deadline)
         self._schedule_slot()
 
     def _arm_fetch(self) -> None:
@@ -183,8 +200,7 @@ class AgentShell:
     # -- status --------------------------------------------------------------------------
     def status(self) -> dict[str, Any]:
         node = self.node
-        times = np.array(self.iteration_times) if self.iteration_times else np.zeros(0)
-        pct = {f"p{p}": float(np.percentile(times, p)) for p in (50, 90, 99)} if times.size else {}
+        pct = percentiles(self.iteration_times)
         version = node.timeline.at(node.tau_k(min(node.done + 1, self.proc.design.q)))
         return {
             "event": node.event,
@@ -198,6 +214,7 @@ class AgentShell:
             "late": node.counts["late"],
             "missing": node.counts["missing"],
             "iteration_period_s": pct,
+            "slot_lateness_s": percentiles(self.slot_lateness),
             "alive": dict(self.alive_members),
             "listening": sorted(node.listening),
             "estimate": node.est.estimate.tolist(),
@@ -220,7 +237,20 @@ class AgentShell:
         log.info("agent %d ready (graph version %s, horizon %.3g s)", self.id,
                  self.node.timeline.latest.version, self.node.timeline.horizon)
         await self.finished.wait()
-        log.info("agent %d finished %d events", self.id, self.node.counts["events"])
+        c = self.node.counts
+        log.info("slot lateness %s", {k: round(v * 1e3, 2) for k, v in percentiles(self.slot_lateness).items()})
+        log.info("agent %d finished %d events: %d iterations, %d late and %d missing z, %d samples "
+                 "missing, rejected %s", self.id, c["events"], c["iterations"], c["late"], c["missing"],
+                 c["samples_missing"], dict(self.proc.rejected) or "none")
+
+
+def percentiles(values: collections.deque[float]) -> dict[str, float]:
+    """Median, 90th and 99th percentiles and maximum (nearest rank; cheap on every call)."""
+    if not values:
+        return {}
+    ordered = sorted(values)
+    pick = lambda p: ordered[min(len(ordered) - 1, int(p / 100 * len(ordered)))]  # noqa: E731
+    return {"p50": pick(50), "p90": pick(90), "p99": pick(99), "max": ordered[-1]}
 
 
 async def main(proc: Process, agent: int) -> None:

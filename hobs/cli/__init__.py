@@ -29,7 +29,7 @@ def main(argv: list[str] | None = None) -> int:
     """Run the command line; returns the exit status (2 for any bad input)."""
     args = build_parser().parse_args(argv)
     try:
-        return int(args.run(args) or 0)
+        return int(args.func(args) or 0)
     except HobsError as exc:
         print(f"hobs: error: {exc}", file=sys.stderr)
         return 2

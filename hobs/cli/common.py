@@ -5,12 +5,13 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from rich.console import Console
 
-from hobs import config as config_module
-from hobs.core.design import Design, build
-from hobs.core.theory import Constants, analyze
+if TYPE_CHECKING:
+    from hobs.core.design import Design
+    from hobs.core.theory import Constants
 
 stdout = Console(highlight=False)
 stderr = Console(stderr=True, highlight=False)
@@ -34,12 +35,17 @@ def add_command(
 
 def load_design(path: str, duration: float | None = None) -> Design:
     """The checked design of the config at ``path`` (``duration`` overrides ``run.duration``)."""
+    from hobs import config as config_module
+    from hobs.core.design import build
+
     overrides = {"run": {"duration": duration}} if duration is not None else {}
     return build(config_module.load(path, **overrides))
 
 
 def analyze_and_warn(design: Design) -> Constants:
     """The paper's constants; warns on stderr when ``q`` is below the theorem's bound."""
+    from hobs.core.theory import analyze
+
     constants = analyze(design)
     if not constants.q_satisfied:
         hint = (

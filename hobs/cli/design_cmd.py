@@ -6,7 +6,6 @@ import argparse
 from typing import Any
 
 import numpy as np
-from rich.table import Table
 
 from hobs.cli.common import add_command, analyze_and_warn, fmt, load_design, stdout
 from hobs.core.design import Design, format_poles
@@ -23,7 +22,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("config", metavar="CONFIG", help="the TOML config file")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of tables")
-    p.set_defaults(run=run)
+    p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -90,6 +89,8 @@ def _matrix(M: np.ndarray) -> str:
 
 
 def show(design: Design, c: Constants) -> None:
+    from rich.table import Table
+
     stdout.print(
         f"[bold]{design.name}[/]: n = {design.n} states, m = {design.m} agents, "
         f"T = {design.T:g} s, tau = {design.tau:g} s, q = {design.q}, h = {design.h:g} s"

@@ -8,7 +8,6 @@ from pathlib import Path
 
 from hobs.cli.common import add_command, fmt, stdout
 from hobs.errors import HobsError
-from hobs.report.runs import report_run
 from hobs.report.summary import dumps
 
 
@@ -18,13 +17,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("run", metavar="RUN", help="the run directory")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p.add_argument("--plot", action="store_true", help="write figure.png and agents.png into RUN")
-    p.set_defaults(run=run)
+    p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     path = Path(args.run)
     if not (path / "recording.db").exists():
         raise HobsError(f"{path}: no recording.db here (is it a run directory?)")
+    from hobs.report.runs import report_run
+
     summary, written = report_run(path, plot=args.plot)
     (path / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
     if args.json:

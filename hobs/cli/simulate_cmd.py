@@ -8,13 +8,9 @@ import time
 from pathlib import Path
 from typing import Any
 
-from rich.table import Table
-
 from hobs.cli.common import add_command, analyze_and_warn, fmt, load_design, output_dir, stdout
 from hobs.core.design import Design
-from hobs.report.runs import figures, run_summary
 from hobs.report.summary import dumps
-from hobs.sim.simulator import simulate
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -39,7 +35,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--component", type=int, default=3, help="the state component of panel (a) (default 3)"
     )
-    p.set_defaults(run=run)
+    p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -50,6 +46,9 @@ def run(args: argparse.Namespace) -> int:
         raise_bad("--agent", f"{args.agent} is not an agent (agents are 1..{design.m})")
     if not 1 <= args.component <= design.n:
         raise_bad("--component", f"{args.component} is not a state component (1..{design.n})")
+    from hobs.report.runs import figures, run_summary
+    from hobs.sim.simulator import simulate
+
     constants = analyze_and_warn(design)
     started = time.perf_counter()
     traj = simulate(design)
@@ -77,6 +76,8 @@ def raise_bad(field: str, reason: str) -> None:
 
 
 def show(design: Design, summary: dict[str, Any], wall: float, written: list[Path]) -> None:
+    from rich.table import Table
+
     table = Table(
         title=f"{design.name}: {summary['duration']:g} s simulated in {wall:.3f} s",
         title_justify="left",

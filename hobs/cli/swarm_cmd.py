@@ -10,18 +10,16 @@ import signal
 import sys
 import time
 from pathlib import Path
-
-from rich.live import Live
+from typing import TYPE_CHECKING
 
 from hobs.cli.client import joined, wait_for
 from hobs.cli.common import add_command, analyze_and_warn, fmt, load_design, stderr, stdout
 from hobs.deploy import registry
-from hobs.deploy.monitor import Monitor, refresh
-from hobs.deploy.swarm import Swarm
 from hobs.errors import HobsError
 from hobs.protocol.keys import check_swarm
-from hobs.protocol.messages import Wire
-from hobs.report.runs import report_run
+
+if TYPE_CHECKING:
+    from hobs.deploy.swarm import Swarm
 
 READY_TIMEOUT = 30.0
 
@@ -40,7 +38,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     up.add_argument("--out", metavar="RUN", help="run directory (default: runs/NAME)")
     up.add_argument("--swarm", metavar="NAME", help="swarm name (default: the config's name)")
     up.add_argument("--quiet", action="store_true", help="no live view, only the final summary")
-    up.set_defaults(run=run_up)
+    up.set_defaults(func=run_up)
 
 
 def run_up(args: argparse.Namespace) -> int:
@@ -62,6 +60,13 @@ def run_up(args: argparse.Namespace) -> int:
 
 
 async def up(args: argparse.Namespace, design, constants, name: str, out: Path) -> int:
+    from rich.live import Live
+
+    from hobs.deploy.monitor import Monitor, refresh
+    from hobs.deploy.swarm import Swarm
+    from hobs.protocol.messages import Wire
+    from hobs.report.runs import report_run
+
     loop = asyncio.get_running_loop()
     interrupted = asyncio.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):

@@ -37,7 +37,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("topology", help="Run the topology controller, or change the graph at run time.",
                        usage=USAGE, epilog=EXAMPLES, formatter_class=Formatter, add_help=False)
     p.add_argument("rest", nargs=argparse.REMAINDER)
-    p.set_defaults(run=run)
+    p.set_defaults(func=run)
 
 
 def _change_parser(op: str) -> argparse.ArgumentParser:

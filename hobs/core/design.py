@@ -20,15 +20,17 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.linalg import expm, solve_continuous_are, solve_sylvester
 
-from hobs.config import Config, GraphConfig
 from hobs.core import graph as graphs
 from hobs.core import linalg
 from hobs.core.plant import Disturbance, Noise, discretize
 from hobs.errors import ConfigError
+
+if TYPE_CHECKING:
+    from hobs.config import Config, GraphConfig
 
 KERNEL_TOLERANCE = 1e-9
 MAX_SAMPLES = 1e9
@@ -130,6 +132,8 @@ class Design:
 
 def build(config: Config) -> Design:
     """Check ``config`` and compute every agent's design. Raises ``ConfigError``."""
+    from scipy.linalg import expm  # scipy is imported where designs are built, not where they run
+
     A = matrix(config.system.A, "system.A")
     n = A.shape[0]
     if A.shape[1] != n:
@@ -425,6 +429,7 @@ def place_observer(Abar: np.ndarray, Cbar: np.ndarray, omega: float) -> tuple[np
     Pole placement at ``observer_poles``; where placement is ill-conditioned, a Riccati design
     for ``Abar + omega I``, which puts every pole left of ``-omega``.
     """
+    from scipy.linalg import solve_continuous_are
     from scipy.signal import place_poles  # slow to import; rarely needed
 
     n_i = Abar.shape[0]
@@ -458,6 +463,8 @@ def sample_observer(
     and ``Gamma = T^-1 H`` gives ``T^-1 E T = e^{Abar h} + Gamma Cbar``. Where the two spectra
     meet (the Sylvester equation is singular) ``Gamma`` is placed directly on ``(e^{Abar h}, Cbar)``.
     """
+    from scipy.linalg import expm, solve_sylvester
+
     n_i, s_i = K.shape
     F = Abar + K @ Cbar
     aug = np.zeros((n_i + s_i, n_i + s_i))

@@ -19,7 +19,6 @@ from collections.abc import Sequence
 from functools import lru_cache
 
 import numpy as np
-from scipy.sparse.csgraph import breadth_first_order, connected_components
 
 Adjacency = np.ndarray
 
@@ -46,12 +45,16 @@ def flocking_matrix(adj: Adjacency) -> np.ndarray:
 
 def is_strongly_connected(adj: Adjacency) -> bool:
     """Whether information from every agent reaches every other agent."""
+    from scipy.sparse.csgraph import connected_components
+
     count, _ = connected_components(adj.T.astype(np.int8), directed=True, connection="strong")
     return count == 1
 
 
 def unreachable(adj: Adjacency) -> dict[int, list[int]]:
     """For each source label, the labels its information never reaches (empty when none)."""
+    from scipy.sparse.csgraph import breadth_first_order
+
     m = adj.shape[0]
     flow = adj.T.astype(np.int8)
     result: dict[int, list[int]] = {}

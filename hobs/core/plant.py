@@ -12,7 +12,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import expm
 
 NOISE_BLOCK = 1024
 
@@ -43,6 +42,8 @@ class Disturbance:
 
 def discretize(A: np.ndarray, b: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
     """``(Ad, bd)``: the exact one-sample transition and the held-input column."""
+    from scipy.linalg import expm
+
     n = A.shape[0]
     M = np.zeros((n + 1, n + 1))
     M[:n, :n] = A

@@ -123,9 +123,9 @@ class Monitor:
             alive = self.alive.get(name)
             status = self.status.get(name, {}) if alive else {}
             state = Text("alive", "green") if alive else Text("dead" if alive is False else "-", "red")
-            if status.get("finished"):
-                state = Text("done", "cyan")
             err = self.error(a.id)
+            if status.get("finished") or (err is not None and err[0] >= d.events):
+                state = Text("done", "cyan")
             rejected = sum(status.get("rejected", {}).values()) if status else 0
             table.add_row(
                 str(a.id), state,

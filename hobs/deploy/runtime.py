@@ -29,8 +29,7 @@ from typing import Any
 
 import msgpack
 
-from hobs import config as config_module
-from hobs.core.design import Design, build
+from hobs.core.design import Design
 from hobs.deploy import registry
 from hobs.errors import HobsError
 from hobs.protocol import session
@@ -114,6 +113,9 @@ def load(args: argparse.Namespace) -> Design:
     if args.design:
         with open(args.design, "rb") as f:
             return pickle.load(f)
+    from hobs import config as config_module
+    from hobs.core.design import build
+
     return build(config_module.load(args.config))
 
 

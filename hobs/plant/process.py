@@ -4,7 +4,10 @@ It waits until every agent and the topology controller are alive (and the record
 the launcher says one is coming), then streams. In lockstep mode the samples go out as
 fast as the agents use them: never more than ``LOOKAHEAD`` events ahead of the slowest
 live agent, so simulated time is carried by the stream and memory stays bounded. In
-realtime mode sample ``k`` goes out at wall time ``wall0 + k h / speed``.
+realtime mode sample ``k`` is due at wall time ``wall0 + k h / speed``; due samples go out
+together every ``FLUSH_WALL`` seconds, and at once when a sample is the last one before an
+iteration window opens (the agents need it for ``w_i(t_j - tau)``), which keeps the
+message rate low without delaying what the estimators wait for.
 
 The true state goes to the recorder (``plant/truth``) at the instants the simulator
 records and at every event; ``plant/clock`` tells the others how far the stream is.
@@ -35,6 +38,8 @@ BLOCK = 250
 CLOCK_EVERY = 0.05
 """Simulated seconds between clock messages."""
 START_DELAY = 0.2
+FLUSH_WALL = 0.005
+"""Realtime: most wall seconds a due sample waits to be sent."""
 """Realtime: wall seconds between announcing the start and sample 0."""
 
 
@@ -163,13 +168,16 @@ class PlantShell:
             self.wall0 = time.time() + START_DELAY
             self._clock(0)
             step = d.h / proc.speed
+            E, W = d.event_samples, d.window_samples
             while self.plant.k < self.total:
                 elapsed = time.time() - self.wall0
                 due = min(self.total, int(elapsed / step) + 1) if elapsed >= 0 else 0
                 if due > self.plant.k:
                     self.publish(due - self.plant.k)
-                next_wall = self.wall0 + self.plant.k * step
-                await asyncio.sleep(max(0.0, next_wall - time.time()))
+                k = self.plant.k
+                critical = -(-(k + 1 + W) // E) * E - W - 1  # the last sample before the next window
+                wake = self.wall0 + min(critical * step, k * step + FLUSH_WALL)
+                await asyncio.sleep(max(0.0, wake - time.time()))
         log.info("plant streamed %d samples (%.6g s)", self.plant.k, self.plant.k * d.h)
 
     async def _wait_for_members(self) -> None:

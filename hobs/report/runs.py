@@ -11,7 +11,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy.linalg import expm
 
 from hobs.core import theory
 from hobs.core.design import Design
@@ -98,6 +97,8 @@ def figures(
 
 def from_recording(design: Design, rec: Recording) -> Trajectory:
     """The recording as a ``Trajectory``; agents missing at an event are NaN there."""
+    from scipy.linalg import expm
+
     m, n, T = design.m, design.n, design.T
     E = design.event_samples
     t, x, k = rec.truth_t, rec.truth_x.reshape(-1, n), rec.truth_k
@@ -140,13 +141,20 @@ def load_run_design(run: Path) -> Design:
     return build(config_module.load(run / "config.toml"))
 
 
-def marks_of(rec: Recording) -> list[tuple[float, str]]:
-    """Faults, graph changes and membership changes, for vertical lines in the figures."""
+def marks_of(rec: Recording, design: Design) -> list[tuple[float, str]]:
+    """Faults, graph changes and membership changes, for vertical lines in the figures.
+
+    A process leaving after its work is done (an agent after its last event, the others
+    after the plant's last sample) is not a fault and is not marked.
+    """
     marks = [(t, f"{kind}: {detail}") for _, t, kind, detail in rec.faults if t is not None]
+    finished = {agent for j, agent, _, _ in rec.estimates if j == design.events}
+    end = design.events * design.T
     seen: dict[str, int] = {}
     for _, t, role, ident, alive in rec.membership:
         name = f"{role}/{ident}"
-        if name in seen and seen[name] != alive and t is not None:
+        done = (role == "agent" and ident in finished) or (role != "agent" and t is not None and t >= end)
+        if name in seen and seen[name] != alive and t is not None and not (done and not alive):
             marks.append((t, f"{name} {'back' if alive else 'lost'}"))
         seen[name] = alive
     return sorted(marks)
@@ -161,7 +169,7 @@ def report_run(
     design = design or load_run_design(run)
     constants = constants or theory.analyze(design)
     traj = from_recording(design, rec)
-    marks = marks_of(rec)
+    marks = marks_of(rec, design)
     summary = run_summary(
         design, constants, traj, source="swarm", mode=rec.meta.get("mode"), swarm=rec.meta.get("swarm"),
         recorded=rec.counts(), marks=[{"t": t, "what": w} for t, w in marks], **(extra or {}),

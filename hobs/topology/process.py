@@ -43,7 +43,10 @@ class TopologyShell:
         }
 
     def publish(self, now: float) -> None:
-        update = self.controller.advance(now)
+        c = self.controller
+        if now + c.lead < c.horizon + self.proc.design.T / 4 and c.versions:
+            return  # the horizon moves in steps of T/4: often enough for anyone waiting on it
+        update = c.advance(now)
         if update is not None:
             self.proc.link.put(self.proc.keys.graph, self.proc.wire.graph(update), block=True)
             for v in update.versions:
