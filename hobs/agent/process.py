@@ -71,7 +71,9 @@ class AgentShell:
         self._arm_fetch()
 
     def publish_estimate(self, j: int, t: float, x: np.ndarray) -> None:
-        self.proc.link.put(self.keys.estimate(self.id), self.wire.estimate(self.id, j, t, x), block=True)
+        self.proc.link.put(
+            self.keys.estimate(self.id), self.wire.estimate(self.id, j, t, x), block=True
+        )
         if self.node.finished:
             self.finished.set()
 
@@ -163,13 +165,21 @@ class AgentShell:
         opened = node.opened >= (j, k)
         when = deadline if opened else start
         loop = asyncio.get_running_loop()
-        self.slot_timer = loop.call_at(loop.time() + (when - time.time()), self._on_slot, j, k, opened, when)
+        self.slot_timer = loop.call_at(
+            loop.time() + (when - time.time()), self._on_slot, j, k, opened, when
+        )
 
     def _on_slot(self, j: int, k: int, deadline: bool, wall: float) -> None:
         self.slot_timer = None
         self.slot_lateness.append(time.time() - wall)
         if time.time() - wall > 0.01:
-            log.warning("slot (%d, %d) %s fired %.1f ms late", j, k, "deadline" if deadline else "open", (time.time() - wall) * 1e3)
+            log.warning(
+                "slot (%d, %d) %s fired %.1f ms late",
+                j,
+                k,
+                "deadline" if deadline else "open",
+                (time.time() - wall) * 1e3,
+            )
         if (self.node.event, self.node.done + 1) == (j, k):
             self.node.on_slot(j, k, deadline)
         self._schedule_slot()
@@ -234,14 +244,29 @@ class AgentShell:
         await self._query_graph()
         await self.graph_ready.wait()
         link.token(keys.alive("agent", self.id))
-        log.info("agent %d ready (graph version %s, horizon %.3g s)", self.id,
-                 self.node.timeline.latest.version, self.node.timeline.horizon)
+        log.info(
+            "agent %d ready (graph version %s, horizon %.3g s)",
+            self.id,
+            self.node.timeline.latest.version,
+            self.node.timeline.horizon,
+        )
         await self.finished.wait()
         c = self.node.counts
-        log.info("slot lateness %s", {k: round(v * 1e3, 2) for k, v in percentiles(self.slot_lateness).items()})
-        log.info("agent %d finished %d events: %d iterations, %d late and %d missing z, %d samples "
-                 "missing, rejected %s", self.id, c["events"], c["iterations"], c["late"], c["missing"],
-                 c["samples_missing"], dict(self.proc.rejected) or "none")
+        log.info(
+            "slot lateness %s",
+            {k: round(v * 1e3, 2) for k, v in percentiles(self.slot_lateness).items()},
+        )
+        log.info(
+            "agent %d finished %d events: %d iterations, %d late and %d missing z, %d samples "
+            "missing, rejected %s",
+            self.id,
+            c["events"],
+            c["iterations"],
+            c["late"],
+            c["missing"],
+            c["samples_missing"],
+            dict(self.proc.rejected) or "none",
+        )
 
 
 def percentiles(values: collections.deque[float]) -> dict[str, float]:

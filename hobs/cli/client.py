@@ -15,11 +15,23 @@ from hobs.protocol.link import Link
 
 
 def add_client_arguments(p: Any) -> None:
-    p.add_argument("--swarm", metavar="NAME", help="the swarm (may be left out when one is running)")
-    p.add_argument("--connect", metavar="ENDPOINT", action="append", default=[],
-                   help="an endpoint of the swarm, for a swarm started elsewhere (repeatable)")
-    p.add_argument("--timeout", type=float, default=3.0, metavar="S",
-                   help="give up after this many seconds (default 3)")
+    p.add_argument(
+        "--swarm", metavar="NAME", help="the swarm (may be left out when one is running)"
+    )
+    p.add_argument(
+        "--connect",
+        metavar="ENDPOINT",
+        action="append",
+        default=[],
+        help="an endpoint of the swarm, for a swarm started elsewhere (repeatable)",
+    )
+    p.add_argument(
+        "--timeout",
+        type=float,
+        default=3.0,
+        metavar="S",
+        help="give up after this many seconds (default 3)",
+    )
 
 
 def resolve(swarm: str | None, connect: list[str]) -> tuple[str, list[str], dict[str, Any] | None]:
@@ -50,10 +62,22 @@ def resolve(swarm: str | None, connect: list[str]) -> tuple[str, list[str], dict
 
 
 @contextlib.asynccontextmanager
-async def joined(swarm: str, endpoints: list[str]) -> AsyncIterator[tuple[Link, Keys]]:
-    listen = [session.endpoint(session.free_ports(1)[0])]
-    async with Link(session.config(listen, endpoints)) as link:
+async def joined(
+    swarm: str, endpoints: list[str], listen: bool = True
+) -> AsyncIterator[tuple[Link, Keys]]:
+    """A session in the swarm. With ``listen=False`` it only talks to the ``endpoints`` it
+    connects to, and the other members never link to it: a command for one process then
+    costs the rest nothing (a new peer makes every member it links to exchange state)."""
+    ports = [session.endpoint(session.free_ports(1)[0])] if listen else []
+    async with Link(session.config(ports, endpoints)) as link:
         yield link, Keys(swarm)
+
+
+def member_endpoint(entry: dict[str, Any] | None, name: str, endpoints: list[str]) -> list[str]:
+    """The endpoint of member ``name`` from the registry, else all of ``endpoints``."""
+    if entry and name in entry.get("members", {}):
+        return [entry["members"][name]]
+    return endpoints
 
 
 async def wait_for(link: Link, keys: Keys, wanted: set[str], timeout: float) -> set[str]:

@@ -11,21 +11,34 @@ from hobs.errors import ConfigError
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    p = add_command(sub, "plant", "Run the plant: the true system, streaming y_i to the agents.",
-                    "hobs plant examples/paper.toml --mode lockstep")
+    p = add_command(
+        sub,
+        "plant",
+        "Run the plant: the true system, streaming y_i to the agents.",
+        "hobs plant examples/paper.toml --mode lockstep",
+    )
     runtime.add_process_arguments(p)
-    p.add_argument("--expect-recorder", action="store_true",
-                   help="also wait for the recorder before streaming")
+    p.add_argument(
+        "--expect-recorder", action="store_true", help="also wait for the recorder before streaming"
+    )
     p.set_defaults(func=run_plant)
 
-    p = add_command(sub, "agent", "Run one agent: local observer, parameter estimator, hybrid update.",
-                    "hobs agent examples/paper.toml --id 2")
+    p = add_command(
+        sub,
+        "agent",
+        "Run one agent: local observer, parameter estimator, hybrid update.",
+        "hobs agent examples/paper.toml --id 2",
+    )
     runtime.add_process_arguments(p)
     p.add_argument("--id", type=int, required=True, metavar="I", help="the agent's label, 1..m")
     p.set_defaults(func=run_agent)
 
-    p = add_command(sub, "record", "Record truth, estimates, graph and membership to RUN/recording.db.",
-                    "hobs record examples/paper.toml --out runs/paper")
+    p = add_command(
+        sub,
+        "record",
+        "Record truth, estimates, graph and membership to RUN/recording.db.",
+        "hobs record examples/paper.toml --out runs/paper",
+    )
     runtime.add_process_arguments(p)
     p.add_argument("--out", required=True, metavar="RUN", help="the run directory")
     p.set_defaults(func=run_record)

@@ -12,8 +12,12 @@ from hobs.report.summary import dumps
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    p = add_command(sub, "report", "Summary and figures of a recorded run (RUN/recording.db).",
-                    "hobs report runs/paper --json")
+    p = add_command(
+        sub,
+        "report",
+        "Summary and figures of a recorded run (RUN/recording.db).",
+        "hobs report runs/paper --json",
+    )
     p.add_argument("run", metavar="RUN", help="the run directory")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p.add_argument("--plot", action="store_true", help="write figure.png and agents.png into RUN")

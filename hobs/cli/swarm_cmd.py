@@ -25,16 +25,32 @@ READY_TIMEOUT = 30.0
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    p = add_command(sub, "swarm", "Launch and manage a local swarm of processes.",
-                    "hobs swarm up examples/paper.toml")
+    p = add_command(
+        sub,
+        "swarm",
+        "Launch and manage a local swarm of processes.",
+        "hobs swarm up examples/paper.toml",
+    )
     actions = p.add_subparsers(dest="action", metavar="ACTION", required=True)
-    up = add_command(actions, "up", "Start plant, agents, topology controller and recorder; watch; stop.",
-                     "hobs swarm up examples/paper.toml --mode lockstep --out runs/paper")
+    up = add_command(
+        actions,
+        "up",
+        "Start plant, agents, topology controller and recorder; watch; stop.",
+        "hobs swarm up examples/paper.toml --mode lockstep --out runs/paper",
+    )
     up.add_argument("config", metavar="CONFIG", help="the TOML config file")
-    up.add_argument("--mode", choices=("lockstep", "realtime"), default="realtime",
-                    help="realtime (default): simulated time = wall time x speed; lockstep: as fast as possible")
-    up.add_argument("--speed", type=float, default=1.0, metavar="X", help="realtime speed-up (default 1)")
-    up.add_argument("--duration", type=float, metavar="S", help="simulated seconds (default: run.duration)")
+    up.add_argument(
+        "--mode",
+        choices=("lockstep", "realtime"),
+        default="realtime",
+        help="realtime (default): simulated time = wall time x speed; lockstep: as fast as possible",
+    )
+    up.add_argument(
+        "--speed", type=float, default=1.0, metavar="X", help="realtime speed-up (default 1)"
+    )
+    up.add_argument(
+        "--duration", type=float, metavar="S", help="simulated seconds (default: run.duration)"
+    )
     up.add_argument("--out", metavar="RUN", help="run directory (default: runs/NAME)")
     up.add_argument("--swarm", metavar="NAME", help="swarm name (default: the config's name)")
     up.add_argument("--quiet", action="store_true", help="no live view, only the final summary")
@@ -79,8 +95,10 @@ async def up(args: argparse.Namespace, design, constants, name: str, out: Path) 
     code = 0
     try:
         async with joined(name, swarm.endpoints) as (link, keys):
+            live_view = stdout.is_terminal and not args.quiet
             monitor = Monitor(link, keys, design, wire)
-            monitor.attach()
+            if live_view:
+                monitor.attach()
             wanted = set(swarm.members)
             ready = asyncio.ensure_future(wait_for(link, keys, wanted, READY_TIMEOUT))
             await _first(ready, interrupted, swarm.exited)
@@ -92,17 +110,23 @@ async def up(args: argparse.Namespace, design, constants, name: str, out: Path) 
                 return 1
             up_after = time.monotonic() - started
             if not args.quiet:
-                stderr.print(f"swarm {name!r}: {len(wanted)} processes up in {up_after:.2f} s "
-                             f"({args.mode}{'' if args.mode == 'lockstep' else f', speed {args.speed:g}'}); "
-                             f"run directory {out}")
+                stderr.print(
+                    f"swarm {name!r}: {len(wanted)} processes up in {up_after:.2f} s "
+                    f"({args.mode}{'' if args.mode == 'lockstep' else f', speed {args.speed:g}'}); "
+                    f"run directory {out}"
+                )
             stop_view = asyncio.Event()
-            poller = asyncio.ensure_future(refresh(monitor, 0.25, stop_view))
+            poller = asyncio.ensure_future(
+                refresh(monitor, 0.25, stop_view) if live_view else stop_view.wait()
+            )
             finished = asyncio.ensure_future(swarm.wait_finished())
             title = f"swarm {name} ({args.mode})"
-            if stdout.is_terminal and not args.quiet:
+            if live_view:
                 with Live(monitor.render(title), console=stdout, refresh_per_second=4) as live:
                     while not finished.done() and not interrupted.is_set():
-                        await _first(finished, interrupted, asyncio.ensure_future(asyncio.sleep(0.25)))
+                        await _first(
+                            finished, interrupted, asyncio.ensure_future(asyncio.sleep(0.25))
+                        )
                         live.update(monitor.render(title))
             else:
                 await _first(finished, interrupted)
@@ -133,9 +157,14 @@ async def _first(*aws: asyncio.Future | asyncio.Event) -> None:
 
 def _report_startup_failure(swarm: Swarm, seen: set[str]) -> None:
     missing = sorted(set(swarm.members) - seen)
-    print(f"hobs: error: the swarm did not come up: no sign of {', '.join(missing)}", file=sys.stderr)
+    print(
+        f"hobs: error: the swarm did not come up: no sign of {', '.join(missing)}", file=sys.stderr
+    )
     for member in swarm.failed_early():
-        print(f"--- {member.name} exited with status {member.exit_code}; {member.log}:", file=sys.stderr)
+        print(
+            f"--- {member.name} exited with status {member.exit_code}; {member.log}:",
+            file=sys.stderr,
+        )
         print(swarm.tail(member), file=sys.stderr)
 
 

@@ -8,7 +8,7 @@ import sys
 
 import msgpack
 
-from hobs.cli.client import add_client_arguments, joined, resolve, wait_for
+from hobs.cli.client import add_client_arguments, joined, member_endpoint, resolve, wait_for
 from hobs.cli.common import Formatter
 from hobs.deploy import runtime
 from hobs.errors import HobsError
@@ -34,26 +34,44 @@ leaves some graph not strongly connected is refused with the reason, unless --fo
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("topology", help="Run the topology controller, or change the graph at run time.",
-                       usage=USAGE, epilog=EXAMPLES, formatter_class=Formatter, add_help=False)
+    p = sub.add_parser(
+        "topology",
+        help="Run the topology controller, or change the graph at run time.",
+        usage=USAGE,
+        epilog=EXAMPLES,
+        formatter_class=Formatter,
+        add_help=False,
+    )
     p.add_argument("rest", nargs=argparse.REMAINDER)
     p.set_defaults(func=run)
 
 
 def _change_parser(op: str) -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog=f"hobs topology {op}", epilog=EXAMPLES, formatter_class=Formatter)
+    p = argparse.ArgumentParser(
+        prog=f"hobs topology {op}", epilog=EXAMPLES, formatter_class=Formatter
+    )
     p.add_argument("agent", type=int, metavar="I", help="the agent")
     if op == "set":
-        p.add_argument("--neighbors", required=True, metavar="J,K,...",
-                       help="the new N_I (I itself is always included)")
+        p.add_argument(
+            "--neighbors",
+            required=True,
+            metavar="J,K,...",
+            help="the new N_I (I itself is always included)",
+        )
     p.add_argument("--at", type=float, metavar="T", help="simulated time the change takes effect")
-    p.add_argument("--force", action="store_true", help="apply even if the graph is no longer strongly connected")
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="apply even if the graph is no longer strongly connected",
+    )
     add_client_arguments(p)
     return p
 
 
 def _controller_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="hobs topology", usage=USAGE, epilog=EXAMPLES, formatter_class=Formatter)
+    p = argparse.ArgumentParser(
+        prog="hobs topology", usage=USAGE, epilog=EXAMPLES, formatter_class=Formatter
+    )
     runtime.add_process_arguments(p)
     return p
 
@@ -76,7 +94,9 @@ def parse_neighbors(text: str) -> list[int]:
     try:
         labels = [int(part) for part in text.replace(" ", "").split(",") if part]
     except ValueError:
-        raise HobsError(f"--neighbors: {text!r} is not a comma-separated list of agent labels") from None
+        raise HobsError(
+            f"--neighbors: {text!r} is not a comma-separated list of agent labels"
+        ) from None
     if not labels:
         raise HobsError("--neighbors: give at least one agent")
     return labels
@@ -84,8 +104,11 @@ def parse_neighbors(text: str) -> list[int]:
 
 async def send(op: str, args: argparse.Namespace) -> int:
     neighbors = parse_neighbors(args.neighbors) if op == "set" else None
-    swarm, endpoints, _ = resolve(args.swarm, args.connect)
-    async with joined(swarm, endpoints) as (link, keys):
+    swarm, endpoints, entry = resolve(args.swarm, args.connect)
+    async with joined(swarm, member_endpoint(entry, "topology/0", endpoints), listen=False) as (
+        link,
+        keys,
+    ):
         if "topology/0" not in await wait_for(link, keys, {"topology/0"}, args.timeout):
             raise HobsError(f"swarm {swarm!r} has no topology controller answering")
         payload = encode_command(swarm, Command(op, args.agent, neighbors, args.at, args.force))

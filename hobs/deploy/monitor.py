@@ -115,34 +115,54 @@ class Monitor:
 
     def render(self, title: str) -> Table:
         d = self.design
-        table = Table(title=title, title_justify="left", caption=self._caption(), caption_justify="left")
-        for col in ("agent", "state", "event", "rel. error", "iter/s", "late", "missing", "rejected"):
+        table = Table(
+            title=title, title_justify="left", caption=self._caption(), caption_justify="left"
+        )
+        for col in (
+            "agent",
+            "state",
+            "event",
+            "rel. error",
+            "iter/s",
+            "late",
+            "missing",
+            "rejected",
+        ):
             table.add_column(col, justify="right" if col not in ("agent", "state") else "left")
         for a in d.agents:
             name = f"agent/{a.id}"
             alive = self.alive.get(name)
             status = self.status.get(name, {}) if alive else {}
-            state = Text("alive", "green") if alive else Text("dead" if alive is False else "-", "red")
+            state = (
+                Text("alive", "green") if alive else Text("dead" if alive is False else "-", "red")
+            )
             err = self.error(a.id)
             if status.get("finished") or (err is not None and err[0] >= d.events):
                 state = Text("done", "cyan")
             rejected = sum(status.get("rejected", {}).values()) if status else 0
             table.add_row(
-                str(a.id), state,
+                str(a.id),
+                state,
                 str(err[0]) if err else "-",
                 f"{err[1]:.2e}" if err else "-",
                 f"{self.rates.get(name, 0.0):.0f}" if alive else "-",
-                str(status.get("late", "-")), str(status.get("missing", "-")), str(rejected) if status else "-",
+                str(status.get("late", "-")),
+                str(status.get("missing", "-")),
+                str(rejected) if status else "-",
             )
         return table
 
     def _caption(self) -> str:
         others = ", ".join(
-            f"{name} {'up' if up else 'DOWN'}" for name, up in sorted(self.alive.items()) if not name.startswith("agent")
+            f"{name} {'up' if up else 'DOWN'}"
+            for name, up in sorted(self.alive.items())
+            if not name.startswith("agent")
         )
         topo = self.status.get("topology/0", {})
         version = topo.get("graph_version")
-        lines = [f"t = {self.t:.3f} s of {self.design.duration:g} s | graph version {version} | {others}"]
+        lines = [
+            f"t = {self.t:.3f} s of {self.design.duration:g} s | graph version {version} | {others}"
+        ]
         lines += self.events[-4:]
         return "\n".join(lines)
 

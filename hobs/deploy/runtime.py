@@ -67,8 +67,12 @@ class Process:
         """Count a rejected message by reason; log each reason the first time only."""
         self.rejected[error.reason] += 1
         if self.rejected[error.reason] == 1:
-            log.warning("rejected a message on %s: %s (further %s rejects are counted, not logged)",
-                        key, error, error.reason)
+            log.warning(
+                "rejected a message on %s: %s (further %s rejects are counted, not logged)",
+                key,
+                error,
+                error.reason,
+            )
 
     def status(self) -> dict[str, Any]:
         now = time.time()
@@ -97,12 +101,25 @@ def add_process_arguments(p: argparse.ArgumentParser) -> None:
     """The options every swarm process takes."""
     p.add_argument("config", metavar="CONFIG", help="the TOML config file")
     p.add_argument("--swarm", help="swarm name (default: the config's name)")
-    p.add_argument("--mode", choices=("lockstep", "realtime"), default="realtime",
-                   help="lockstep: as fast as data flows; realtime: simulated time = wall time x speed")
-    p.add_argument("--speed", type=float, default=1.0, help="realtime: simulated seconds per wall second")
-    p.add_argument("--listen", metavar="ENDPOINT", help="where to listen (default: a free port on 127.0.0.1)")
-    p.add_argument("--connect", metavar="ENDPOINT", action="append", default=[],
-                   help="a swarm member to connect to (repeatable; default: from the local registry)")
+    p.add_argument(
+        "--mode",
+        choices=("lockstep", "realtime"),
+        default="realtime",
+        help="lockstep: as fast as data flows; realtime: simulated time = wall time x speed",
+    )
+    p.add_argument(
+        "--speed", type=float, default=1.0, help="realtime: simulated seconds per wall second"
+    )
+    p.add_argument(
+        "--listen", metavar="ENDPOINT", help="where to listen (default: a free port on 127.0.0.1)"
+    )
+    p.add_argument(
+        "--connect",
+        metavar="ENDPOINT",
+        action="append",
+        default=[],
+        help="a swarm member to connect to (repeatable; default: from the local registry)",
+    )
     p.add_argument("--design", metavar="FILE", help=argparse.SUPPRESS)
     p.add_argument("--parent", type=int, metavar="PID", help=argparse.SUPPRESS)
     p.add_argument("--log-level", default="INFO", help=argparse.SUPPRESS)
@@ -125,8 +142,10 @@ def endpoints(args: argparse.Namespace, swarm: str) -> tuple[list[str], list[str
     if not connect:
         entry = registry.lookup(swarm)
         if entry is None:
-            raise HobsError(f"no swarm named {swarm!r} is running here; start one with "
-                            f"'hobs swarm up CONFIG' or give --connect ENDPOINT")
+            raise HobsError(
+                f"no swarm named {swarm!r} is running here; start one with "
+                f"'hobs swarm up CONFIG' or give --connect ENDPOINT"
+            )
         connect = entry["endpoints"]
     return listen, connect
 
@@ -158,7 +177,9 @@ def serve(
 ) -> int:
     """Run ``body(process)`` as swarm process ``role/ident`` until it returns or is stopped."""
     setup_logging(args.log_level, f"{role}/{ident}")
-    faulthandler.register(signal.SIGUSR1, all_threads=True)  # kill -USR1 PID dumps every stack to the log
+    faulthandler.register(
+        signal.SIGUSR1, all_threads=True
+    )  # kill -USR1 PID dumps every stack to the log
     die_with_parent(args.parent)
     design = load(args)
     swarm = args.swarm or design.name
@@ -173,10 +194,14 @@ def serve(
             loop.add_signal_handler(sig, stop.set)
         wire = Wire(swarm, design.n, [a.s_i for a in design.agents], design.q, design.events)
         async with Link(session.config(listen, connect)) as link:
-            proc = Process(role, ident, design, swarm, args.mode, args.speed, link, wire, Keys(swarm), stop)
+            proc = Process(
+                role, ident, design, swarm, args.mode, args.speed, link, wire, Keys(swarm), stop
+            )
             status_key = proc.keys.status(role, ident)
-            link.queryable(status_key,
-                           lambda q: q.reply(status_key, msgpack.packb(proc.status(), use_bin_type=True)))
+            link.queryable(
+                status_key,
+                lambda q: q.reply(status_key, msgpack.packb(proc.status(), use_bin_type=True)),
+            )
             log.info("listening on %s, connecting to %s", ", ".join(listen), ", ".join(connect))
             task = asyncio.create_task(body(proc))
             stopper = asyncio.create_task(stop.wait())

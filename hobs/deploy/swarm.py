@@ -73,15 +73,40 @@ class Swarm:
             (out / stale).unlink(missing_ok=True)
         (out / "config.toml").write_text(self.config.read_text())
         design_file = cache_design(self.design, out / "design.pkl")
-        roles = [("recorder", 0), ("topology", 0)] + [("agent", a.id) for a in self.design.agents] + [("plant", 0)]
+        roles = (
+            [("recorder", 0), ("topology", 0)]
+            + [("agent", a.id) for a in self.design.agents]
+            + [("plant", 0)]
+        )
         ports = session.free_ports(len(roles))
         earlier: list[str] = []
         for (role, ident), port in zip(roles, ports, strict=True):
             endpoint = session.endpoint(port)
-            command = {"recorder": "record", "topology": "topology", "agent": "agent", "plant": "plant"}[role]
-            argv = [sys.executable, "-m", "hobs", command, str(out / "config.toml"),
-                    "--swarm", self.swarm, "--mode", self.mode, "--speed", repr(self.speed),
-                    "--listen", endpoint, "--design", str(design_file), "--parent", str(os.getpid())]
+            command = {
+                "recorder": "record",
+                "topology": "topology",
+                "agent": "agent",
+                "plant": "plant",
+            }[role]
+            argv = [
+                sys.executable,
+                "-m",
+                "hobs",
+                command,
+                str(out / "config.toml"),
+                "--swarm",
+                self.swarm,
+                "--mode",
+                self.mode,
+                "--speed",
+                repr(self.speed),
+                "--listen",
+                endpoint,
+                "--design",
+                str(design_file),
+                "--parent",
+                str(os.getpid()),
+            ]
             for other in earlier or [endpoint]:
                 argv += ["--connect", other]
             if role == "agent":
@@ -91,7 +116,9 @@ class Swarm:
             elif role == "plant":
                 argv += ["--expect-recorder"]
             name = f"{role}/{ident}"
-            self.members[name] = Member(role, ident, endpoint, argv, out / "logs" / f"{role}-{ident}.log")
+            self.members[name] = Member(
+                role, ident, endpoint, argv, out / "logs" / f"{role}-{ident}.log"
+            )
             earlier.append(endpoint)
 
     async def start(self) -> None:
@@ -102,7 +129,10 @@ class Swarm:
     async def spawn(self, member: Member) -> None:
         with open(member.log, "ab" if member.restarts else "wb") as log:
             member.process = await asyncio.create_subprocess_exec(
-                *member.argv, stdout=log, stderr=asyncio.subprocess.STDOUT, start_new_session=True,
+                *member.argv,
+                stdout=log,
+                stderr=asyncio.subprocess.STDOUT,
+                start_new_session=True,
                 stdin=asyncio.subprocess.DEVNULL,
             )
         member.exit_code = None
@@ -117,22 +147,31 @@ class Swarm:
         self.exited.set()
 
     def register(self) -> None:
-        registry.register(self.swarm, {
-            "swarm": self.swarm,
-            "pid": os.getpid(),
-            "endpoints": self.endpoints,
-            "pids": {name: m.pid for name, m in self.members.items()},
-            "run": str(self.out.resolve()),
-            "config": str((self.out / "config.toml").resolve()),
-            "design": str((self.out / "design.pkl").resolve()),
-            "mode": self.mode,
-            "speed": self.speed,
-            "started": time.time(),
-        })
+        registry.register(
+            self.swarm,
+            {
+                "swarm": self.swarm,
+                "pid": os.getpid(),
+                "endpoints": self.endpoints,
+                "members": {name: m.endpoint for name, m in self.members.items()},
+                "pids": {name: m.pid for name, m in self.members.items()},
+                "run": str(self.out.resolve()),
+                "config": str((self.out / "config.toml").resolve()),
+                "design": str((self.out / "design.pkl").resolve()),
+                "mode": self.mode,
+                "speed": self.speed,
+                "started": time.time(),
+            },
+        )
 
     def running(self, role: str | None = None) -> list[Member]:
-        return [m for m in self.members.values()
-                if m.process is not None and m.process.returncode is None and (role is None or m.role == role)]
+        return [
+            m
+            for m in self.members.values()
+            if m.process is not None
+            and m.process.returncode is None
+            and (role is None or m.role == role)
+        ]
 
     def failed_early(self) -> list[Member]:
         return [m for m in self.members.values() if m.exit_code not in (None, 0)]
@@ -176,6 +215,17 @@ class Swarm:
         return {name: m.pid for name, m in self.members.items()}
 
     def write_manifest(self) -> None:
-        (self.out / "processes.json").write_text(json.dumps(
-            {name: {"pid": m.pid, "endpoint": m.endpoint, "exit": m.exit_code, "log": str(m.log)}
-             for name, m in self.members.items()}, indent=1))
+        (self.out / "processes.json").write_text(
+            json.dumps(
+                {
+                    name: {
+                        "pid": m.pid,
+                        "endpoint": m.endpoint,
+                        "exit": m.exit_code,
+                        "log": str(m.log),
+                    }
+                    for name, m in self.members.items()
+                },
+                indent=1,
+            )
+        )

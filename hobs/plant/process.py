@@ -57,7 +57,9 @@ class Plant:
         """The next ``count`` samples: states ``(count, n)`` and stacked outputs ``(count, sum s_i)``."""
         d = self.design
         xs = np.empty((count, d.n))
-        nu = d.disturbance(d.h * np.arange(self.k, self.k + count)) if d.disturbance.active else None
+        nu = (
+            d.disturbance(d.h * np.arange(self.k, self.k + count)) if d.disturbance.active else None
+        )
         x = self.x
         for r in range(count):
             xs[r] = x
@@ -88,7 +90,9 @@ class PlantShell:
         self.wall0 = 0.0
         self.last_clock = -1
         proc.status_extra = lambda: {
-            "sample": self.plant.k, "t": self.plant.k * d.h, "total": self.total,
+            "sample": self.plant.k,
+            "t": self.plant.k * d.h,
+            "total": self.total,
             "waiting_for": sorted(self.expected - self.alive) if self.plant.k == 0 else [],
         }
 
@@ -175,7 +179,9 @@ class PlantShell:
                 if due > self.plant.k:
                     self.publish(due - self.plant.k)
                 k = self.plant.k
-                critical = -(-(k + 1 + W) // E) * E - W - 1  # the last sample before the next window
+                critical = (
+                    -(-(k + 1 + W) // E) * E - W - 1
+                )  # the last sample before the next window
                 wake = self.wall0 + min(critical * step, k * step + FLUSH_WALL)
                 await asyncio.sleep(max(0.0, wake - time.time()))
         log.info("plant streamed %d samples (%.6g s)", self.plant.k, self.plant.k * d.h)
@@ -188,8 +194,11 @@ class PlantShell:
                 await asyncio.wait_for(self.changed.wait(), 5.0)
             except TimeoutError:
                 log.info("waiting for %s", ", ".join(sorted(self.expected - self.alive)))
-        log.info("all %d members alive after %.2f s; streaming", len(self.expected),
-                 time.monotonic() - announced)
+        log.info(
+            "all %d members alive after %.2f s; streaming",
+            len(self.expected),
+            time.monotonic() - announced,
+        )
 
 
 async def main(proc: Process, expect_recorder: bool = False) -> None:

@@ -114,7 +114,9 @@ def unpack_array(body: Mapping[str, Any], name: str, shape: tuple[int | None, ..
     ):
         raise Rejected("shape", f"{name} has shape {got!r}, expected {list(shape)}")
     if not isinstance(data, bytes) or len(data) != 8 * math.prod(got):
-        raise Rejected("shape", f"{name} has {len(data) if isinstance(data, bytes) else 'no'} bytes")
+        raise Rejected(
+            "shape", f"{name} has {len(data) if isinstance(data, bytes) else 'no'} bytes"
+        )
     a = np.frombuffer(data, dtype=FLOAT).reshape(got)
     if not np.isfinite(a).all():
         raise Rejected("nonfinite", name)
@@ -124,7 +126,9 @@ def unpack_array(body: Mapping[str, Any], name: str, shape: tuple[int | None, ..
 def neighbor_table(value: Any, m: int) -> list[list[int]]:
     """``m`` lists of agent labels in ``1..m`` (a graph on the wire)."""
     if not isinstance(value, list) or len(value) != m:
-        raise Rejected("shape", f"neighbour table of {len(value) if isinstance(value, list) else '?'} rows")
+        raise Rejected(
+            "shape", f"neighbour table of {len(value) if isinstance(value, list) else '?'} rows"
+        )
     for row in value:
         if not isinstance(row, list) or not all(
             isinstance(j, int) and not isinstance(j, bool) and 1 <= j <= m for j in row

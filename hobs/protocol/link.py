@@ -146,7 +146,9 @@ class Link:
         def on_sample(sample: zenoh.Sample) -> None:
             handler(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
 
-        sub = self.session.liveliness().declare_subscriber(key, self._callback(on_sample), history=True)
+        sub = self.session.liveliness().declare_subscriber(
+            key, self._callback(on_sample), history=True
+        )
         self._declared.append(sub)
 
     def token(self, key: str) -> None:
@@ -162,11 +164,15 @@ class Link:
         self.session.put(
             key,
             payload,
-            congestion_control=zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP,
+            congestion_control=zenoh.CongestionControl.BLOCK
+            if block
+            else zenoh.CongestionControl.DROP,
             express=express,
         )
 
-    async def get(self, key: str, payload: bytes | None = None, timeout: float = 1.0) -> list[zenoh.Sample]:
+    async def get(
+        self, key: str, payload: bytes | None = None, timeout: float = 1.0
+    ) -> list[zenoh.Sample]:
         """Query ``key``; the replies that came within ``timeout`` seconds."""
         loop = asyncio.get_running_loop()
         done = loop.create_future()
@@ -184,8 +190,13 @@ class Link:
         callback = zenoh.handlers.Callback(
             lambda r: inbox.push(on_reply, r), drop=lambda: inbox.push(on_end, None), indirect=True
         )
-        self.session.get(key, callback, payload=payload, timeout=timeout,
-                         consolidation=zenoh.ConsolidationMode.NONE)
+        self.session.get(
+            key,
+            callback,
+            payload=payload,
+            timeout=timeout,
+            consolidation=zenoh.ConsolidationMode.NONE,
+        )
         with contextlib.suppress(TimeoutError):
             await asyncio.wait_for(done, timeout + 0.5)
         return replies

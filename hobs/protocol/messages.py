@@ -99,8 +99,17 @@ class Command:
 
 def encode_command(swarm: str, cmd: Command) -> bytes:
     """A command as the CLI sends it (no design needed to encode one)."""
-    return codec.encode("command", swarm, "cli/0", 0.0, op=cmd.op, agent=cmd.agent,
-                        neighbors=cmd.neighbors, at=cmd.at, force=cmd.force)
+    return codec.encode(
+        "command",
+        swarm,
+        "cli/0",
+        0.0,
+        op=cmd.op,
+        agent=cmd.agent,
+        neighbors=cmd.neighbors,
+        at=cmd.at,
+        force=cmd.force,
+    )
 
 
 class Wire:
@@ -136,7 +145,15 @@ class Wire:
 
     def clock(self, c: Clock) -> bytes:
         return codec.encode(
-            "clock", self.swarm, "plant/0", c.t, k=c.k, mode=c.mode, speed=c.speed, wall0=c.wall0, end=c.end
+            "clock",
+            self.swarm,
+            "plant/0",
+            c.t,
+            k=c.k,
+            mode=c.mode,
+            speed=c.speed,
+            wall0=c.wall0,
+            end=c.end,
         )
 
     def read_clock(self, payload: bytes) -> Clock:
@@ -145,8 +162,12 @@ class Wire:
         if mode not in ("lockstep", "realtime") or not isinstance(body.get("end"), bool):
             raise Rejected("malformed", "clock mode or end")
         return Clock(
-            codec.integer(body, "k"), body["t"], mode, codec.real(body, "speed"),
-            codec.real(body, "wall0"), body["end"],
+            codec.integer(body, "k"),
+            body["t"],
+            mode,
+            codec.real(body, "speed"),
+            codec.real(body, "wall0"),
+            body["end"],
         )
 
     # -- agents --------------------------------------------------------------------------
@@ -162,7 +183,9 @@ class Wire:
             raise Rejected("sender", f"agent {agent}")
         body = codec.decode(payload, "z", self.swarm, f"agent/{agent}")
         if codec.integer(body, "j") != j or codec.integer(body, "k") != k:
-            raise Rejected("sender", f"event/iteration {body.get('j')}/{body.get('k')} on key {j}/{k}")
+            raise Rejected(
+                "sender", f"event/iteration {body.get('j')}/{body.get('k')} on key {j}/{k}"
+            )
         if not 0 <= k < self.q:
             raise Rejected("future", f"iteration {k} (q = {self.q})")
         if not 1 <= j <= self.events:
@@ -180,12 +203,23 @@ class Wire:
     # -- topology ------------------------------------------------------------------------
     def graph(self, update: GraphUpdate) -> bytes:
         versions = [
-            {"version": v.version, "at": v.at, "neighbors": v.neighbors, "absent": v.absent,
-             "reason": v.reason}
+            {
+                "version": v.version,
+                "at": v.at,
+                "neighbors": v.neighbors,
+                "absent": v.absent,
+                "reason": v.reason,
+            }
             for v in update.versions
         ]
-        return codec.encode("graph", self.swarm, "topology/0", update.horizon, versions=versions,
-                            horizon=update.horizon)
+        return codec.encode(
+            "graph",
+            self.swarm,
+            "topology/0",
+            update.horizon,
+            versions=versions,
+            horizon=update.horizon,
+        )
 
     def read_graph(self, payload: bytes) -> GraphUpdate:
         body = codec.decode(payload, "graph", self.swarm, "topology/0")
@@ -198,9 +232,11 @@ class Wire:
                 raise Rejected("malformed", "graph version")
             versions.append(
                 GraphVersion(
-                    codec.integer(item, "version"), codec.real(item, "at"),
+                    codec.integer(item, "version"),
+                    codec.real(item, "at"),
                     codec.neighbor_table(item.get("neighbors"), self.m),
-                    codec.neighbor_table([item.get("absent")] * self.m, self.m)[0], item["reason"],
+                    codec.neighbor_table([item.get("absent")] * self.m, self.m)[0],
+                    item["reason"],
                 )
             )
         return GraphUpdate(versions, codec.real(body, "horizon"))

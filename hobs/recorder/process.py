@@ -35,12 +35,18 @@ class RecorderShell:
         self.timer: asyncio.TimerHandle | None = None
         self.last_estimate: dict[int, int] = {}
         for key, value in {
-            "config": config_text, "swarm": proc.swarm, "mode": proc.mode, "speed": repr(proc.speed),
-            "name": proc.design.name, "started": repr(time.time()),
+            "config": config_text,
+            "swarm": proc.swarm,
+            "mode": proc.mode,
+            "speed": repr(proc.speed),
+            "name": proc.design.name,
+            "started": repr(time.time()),
         }.items():
             self.store.add("meta", (key, value))
         proc.status_extra = lambda: {
-            "t": self.now, "written": self.store.written, "pending": len(self.store),
+            "t": self.now,
+            "written": self.store.written,
+            "pending": len(self.store),
             "path": str(self.store.path),
             "estimates": {str(a): j for a, j in self.last_estimate.items()},
         }
@@ -70,7 +76,11 @@ class RecorderShell:
     def on_estimate(self, sample: zenoh.Sample) -> None:
         chunks = self.proc.keys.parse(str(sample.key_expr)) or ()
         try:
-            if len(chunks) != 3 or not chunks[1].isdigit() or not 1 <= int(chunks[1]) <= self.proc.design.m:
+            if (
+                len(chunks) != 3
+                or not chunks[1].isdigit()
+                or not 1 <= int(chunks[1]) <= self.proc.design.m
+            ):
                 raise Rejected("sender", str(sample.key_expr))
             est = self.proc.wire.read_estimate(int(chunks[1]), sample.payload.to_bytes())
         except Rejected as exc:
@@ -87,7 +97,9 @@ class RecorderShell:
             self.proc.reject(str(sample.key_expr), exc)
             return
         for v in update.versions:
-            self.store.add("graph", (v.version, v.at, json.dumps(v.neighbors), json.dumps(v.absent), v.reason))
+            self.store.add(
+                "graph", (v.version, v.at, json.dumps(v.neighbors), json.dumps(v.absent), v.reason)
+            )
             if v.reason != "config":
                 self.store.add("faults", (time.time(), v.at, "graph", v.reason))
         self._queued()
@@ -98,6 +110,12 @@ class RecorderShell:
             return
         self.store.add("membership", (time.time(), self.now, who[0], who[1], int(alive)))
         self._queued()
+        if who[0] == "topology" and alive:  # what it published before we could hear it
+            self.proc.link.spawn(self._query_graph())
+
+    async def _query_graph(self) -> None:
+        for sample in await self.proc.link.get(self.proc.keys.graph, timeout=1.0):
+            self.on_graph(sample)
 
     async def run(self) -> None:
         link, keys = self.proc.link, self.proc.keys
@@ -105,8 +123,7 @@ class RecorderShell:
         link.subscribe(keys.estimates, self.on_estimate)
         link.subscribe(keys.graph, self.on_graph)
         link.watch_liveliness(keys.all_alive, self.on_alive)
-        for sample in await link.get(keys.graph, timeout=1.0):
-            self.on_graph(sample)
+        await self._query_graph()
         self.flush()
         link.token(keys.alive("recorder"))
         try:

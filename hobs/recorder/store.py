@@ -111,10 +111,17 @@ class Recording:
             self.truth_k = np.array([r[0] for r in truth], dtype=int)
             self.truth_t = np.array([r[1] for r in truth], dtype=float)
             self.truth_x = np.array([np.frombuffer(r[2], "<f8") for r in truth])
-            self.estimates = conn.execute("SELECT j, agent, t, x FROM estimates ORDER BY j, agent").fetchall()
+            self.estimates = conn.execute(
+                "SELECT j, agent, t, x FROM estimates ORDER BY j, agent"
+            ).fetchall()
             self.graph = [
-                {"version": v, "at": at, "neighbors": json.loads(nb), "absent": json.loads(ab or "[]"),
-                 "reason": reason}
+                {
+                    "version": v,
+                    "at": at,
+                    "neighbors": json.loads(nb),
+                    "absent": json.loads(ab or "[]"),
+                    "reason": reason,
+                }
                 for v, at, nb, ab, reason in conn.execute("SELECT * FROM graph ORDER BY version")
             ]
             self.membership = conn.execute("SELECT * FROM membership ORDER BY wall").fetchall()
@@ -123,5 +130,10 @@ class Recording:
             conn.close()
 
     def counts(self) -> dict[str, Any]:
-        return {"truth": len(self.truth_k), "estimates": len(self.estimates), "graph": len(self.graph),
-                "membership": len(self.membership), "faults": len(self.faults)}
+        return {
+            "truth": len(self.truth_k),
+            "estimates": len(self.estimates),
+            "graph": len(self.graph),
+            "membership": len(self.membership),
+            "faults": len(self.faults),
+        }

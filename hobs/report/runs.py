@@ -124,7 +124,9 @@ def from_recording(design: Design, rec: Recording) -> Trajectory:
         if M is None:
             M = cache[offset] = expm(design.A * offset * design.h)
         xhat[r] = base @ M.T
-    return Trajectory(t, x, xhat, np.zeros((len(t), 0)), np.zeros(0, dtype=int), event_t, event_x, event_xhat)
+    return Trajectory(
+        t, x, xhat, np.zeros((len(t), 0)), np.zeros(0, dtype=int), event_t, event_x, event_xhat
+    )
 
 
 def load_run_design(run: Path) -> Design:
@@ -153,7 +155,9 @@ def marks_of(rec: Recording, design: Design) -> list[tuple[float, str]]:
     seen: dict[str, int] = {}
     for _, t, role, ident, alive in rec.membership:
         name = f"{role}/{ident}"
-        done = (role == "agent" and ident in finished) or (role != "agent" and t is not None and t >= end)
+        done = (role == "agent" and ident in finished) or (
+            role != "agent" and t is not None and t >= end
+        )
         if name in seen and seen[name] != alive and t is not None and not (done and not alive):
             marks.append((t, f"{name} {'back' if alive else 'lost'}"))
         seen[name] = alive
@@ -161,7 +165,10 @@ def marks_of(rec: Recording, design: Design) -> list[tuple[float, str]]:
 
 
 def report_run(
-    run: Path, design: Design | None = None, constants: Constants | None = None, plot: bool = False,
+    run: Path,
+    design: Design | None = None,
+    constants: Constants | None = None,
+    plot: bool = False,
     extra: dict[str, Any] | None = None,
 ) -> tuple[dict[str, Any], list[Path]]:
     """The summary of a recorded run (and its figures with ``plot``)."""
@@ -171,8 +178,15 @@ def report_run(
     traj = from_recording(design, rec)
     marks = marks_of(rec, design)
     summary = run_summary(
-        design, constants, traj, source="swarm", mode=rec.meta.get("mode"), swarm=rec.meta.get("swarm"),
-        recorded=rec.counts(), marks=[{"t": t, "what": w} for t, w in marks], **(extra or {}),
+        design,
+        constants,
+        traj,
+        source="swarm",
+        mode=rec.meta.get("mode"),
+        swarm=rec.meta.get("swarm"),
+        recorded=rec.counts(),
+        marks=[{"t": t, "what": w} for t, w in marks],
+        **(extra or {}),
     )
     written = []
     if plot and traj.t.size:

@@ -201,7 +201,10 @@ def _marks(total: int, stride: int, E: int, Wn: int, last_event: int) -> Iterato
     """Sample indices where something happens, in order, each once: records, windows, events."""
     previous = -1
     for k in heapq.merge(
-        range(0, total + 1, stride), (total,), range(E, last_event + 1, E), range(E - Wn, last_event, E)
+        range(0, total + 1, stride),
+        (total,),
+        range(E, last_event + 1, E),
+        range(E - Wn, last_event, E),
     ):
         if k != previous:
             yield k

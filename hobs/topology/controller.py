@@ -56,7 +56,9 @@ class Controller:
         self._last: tuple | None = None
 
     # -- the graph -----------------------------------------------------------------------
-    def state(self, t: float, changes: list[Change] | None = None) -> tuple[list[list[int]], list[int]]:
+    def state(
+        self, t: float, changes: list[Change] | None = None
+    ) -> tuple[list[list[int]], list[int]]:
         """``(N_1..N_m, absent)`` in force at ``t``."""
         absent: set[int] = set()
         sets: dict[int, tuple[int, ...]] = {}
@@ -93,7 +95,9 @@ class Controller:
         adj[np.ix_(present, present)] = sub
         return adj
 
-    def change_points(self, t0: float, t1: float, changes: list[Change] | None = None) -> list[float]:
+    def change_points(
+        self, t0: float, t1: float, changes: list[Change] | None = None
+    ) -> list[float]:
         """Times in ``(t0, t1]`` where the graph may change (``[0, t1]`` when ``t0 < 0``)."""
         g = self.design.graph
         points = {c.at for c in (self.changes if changes is None else changes) if t0 < c.at <= t1}
@@ -128,8 +132,11 @@ class Controller:
 
     def snapshot(self, since: float) -> GraphUpdate:
         """Every published version in force at or after ``since``, for a process that joins late."""
-        keep = [v for k, v in enumerate(self.versions)
-                if k + 1 == len(self.versions) or self.versions[k + 1].at > since]
+        keep = [
+            v
+            for k, v in enumerate(self.versions)
+            if k + 1 == len(self.versions) or self.versions[k + 1].at > since
+        ]
         return GraphUpdate(keep, self.horizon)
 
     # -- runtime changes -----------------------------------------------------------------
@@ -144,18 +151,24 @@ class Controller:
         d = self.design
         at = self.default_time() if cmd.at is None else cmd.at
         if at <= self.horizon:
-            raise Refused(f"too late for t = {at:g} s: the graph is already fixed up to t = {self.horizon:.6g} s")
+            raise Refused(
+                f"too late for t = {at:g} s: the graph is already fixed up to t = {self.horizon:.6g} s"
+            )
         if at > d.duration:
             raise Refused(f"t = {at:g} s is after the end of the run ({d.duration:g} s)")
         _, absent = self.state(at)
         if cmd.op == "set":
             if cmd.agent in absent:
-                raise Refused(f"agent {cmd.agent} is not in the graph at t = {at:g} s (add it first)")
+                raise Refused(
+                    f"agent {cmd.agent} is not in the graph at t = {at:g} s (add it first)"
+                )
             neighbors = tuple(sorted({cmd.agent, *(cmd.neighbors or [])}))
             gone = [s for s in neighbors if s in absent]
             if gone:
-                raise Refused(f"agent{'s' if len(gone) > 1 else ''} {', '.join(map(str, gone))} "
-                              f"not in the graph at t = {at:g} s")
+                raise Refused(
+                    f"agent{'s' if len(gone) > 1 else ''} {', '.join(map(str, gone))} "
+                    f"not in the graph at t = {at:g} s"
+                )
             change = Change(at, len(self.changes), "set", cmd.agent, neighbors)
         elif cmd.op == "remove":
             if cmd.agent in absent:

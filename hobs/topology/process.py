@@ -50,7 +50,13 @@ class TopologyShell:
         if update is not None:
             self.proc.link.put(self.proc.keys.graph, self.proc.wire.graph(update), block=True)
             for v in update.versions:
-                log.info("graph version %d from t = %.6g s (%s): %s", v.version, v.at, v.reason, v.neighbors)
+                log.info(
+                    "graph version %d from t = %.6g s (%s): %s",
+                    v.version,
+                    v.at,
+                    v.reason,
+                    v.neighbors,
+                )
 
     def on_clock(self, sample: zenoh.Sample) -> None:
         try:

@@ -1,0 +1,155 @@
+"""The networked swarm, as separate processes over Zenoh on loopback."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import time
+
+import numpy as np
+import pytest
+
+from hobs import config
+from hobs.core.design import build
+from hobs.recorder.store import Recording
+from hobs.report.runs import from_recording, load_run_design
+from hobs.sim.simulator import simulate
+from tests.conftest import EXAMPLES
+from tests.swarm import alive, swarm_up
+
+pytestmark = pytest.mark.timeout(90)
+
+
+def recorded_vs_simulated(run, design=None) -> float:
+    """Largest difference between the swarm's and the simulator's estimates, relative to |x(t_j)|."""
+    design = design or load_run_design(run)
+    traj = from_recording(design, Recording(run))
+    sim = simulate(design)
+    assert traj.event_xhat.shape == sim.event_xhat.shape
+    scale = np.linalg.norm(sim.event_x, axis=1)[:, None, None]
+    return float(np.max(np.abs(traj.event_xhat - sim.event_xhat) / scale))
+
+
+def agent_counts(run, agent: int) -> dict[str, int]:
+    line = re.search(r"finished \d+ events: .*", run.log(f"agent/{agent}")).group(0)
+    late, missing = re.search(r"(\d+) late and (\d+) missing z", line).groups()
+    return {"late": int(late), "missing": int(missing), "line": line}
+
+
+@pytest.mark.parametrize("name", ["paper", "switching"])
+def test_lockstep_swarm_equals_the_simulator(name: str, tmp_path) -> None:
+    with swarm_up(EXAMPLES / f"{name}.toml", tmp_path, "--mode", "lockstep") as run:
+        assert run.wait(timeout=60) == 0, "".join(run.stderr)
+    assert recorded_vs_simulated(run.out) < 1e-9
+    summary = json.loads((run.out / "summary.json").read_text())
+    assert summary["source"] == "swarm" and summary["mode"] == "lockstep"
+    assert len(summary["event_times"]) == 30
+    for png in ("figure.png", "agents.png"):
+        assert (run.out / png).stat().st_size > 10_000
+
+
+def test_report_json_is_the_simulate_summary(tmp_path, capsys) -> None:
+    """``hobs report --json`` and ``hobs simulate --json`` build the same object."""
+    from hobs.cli import main
+
+    with swarm_up(
+        EXAMPLES / "paper.toml", tmp_path, "--mode", "lockstep", "--duration", "8"
+    ) as run:
+        assert run.wait(timeout=60) == 0
+    assert main(["report", str(run.out), "--json"]) == 0
+    recorded = json.loads(capsys.readouterr().out)
+    assert main(["simulate", str(EXAMPLES / "paper.toml"), "--duration", "8", "--json"]) == 0
+    simulated = json.loads(capsys.readouterr().out)
+    shared = set(simulated) - {"source"}
+    assert shared <= set(recorded)
+    assert recorded["event_times"] == simulated["event_times"]
+    np.testing.assert_allclose(recorded["error"], simulated["error"], rtol=1e-6, atol=1e-12)
+
+
+def test_realtime_swarm_converges(tmp_path) -> None:
+    with swarm_up(EXAMPLES / "paper.toml", tmp_path, "--speed", "4", "--duration", "12") as run:
+        assert run.wait(timeout=60) == 0, "".join(run.stderr)
+    summary = json.loads((run.out / "summary.json").read_text())
+    assert summary["mode"] == "realtime"
+    assert summary["final_relative_error"] < 1e-6
+    assert len(summary["event_times"]) == 12
+
+
+def test_runtime_topology_change_is_applied_at_its_time(tmp_path) -> None:
+    """A change lands exactly from its ``at``; one that breaks strong connectivity is refused."""
+    with swarm_up(EXAMPLES / "paper.toml", tmp_path, "--duration", "11") as run:
+        run.wait_ready()
+        refused = run.hobs(
+            "topology", "set", "2", "--neighbors", "1,2", "--at", "7", "--swarm", run.name
+        )
+        assert refused.returncode == 2
+        assert "refused" in refused.stderr and "not be strongly connected" in refused.stderr
+        assert "information from agent 3 would never reach agents 1, 2" in refused.stderr
+        accepted = run.hobs(
+            "topology", "set", "1", "--neighbors", "1,2,3", "--at", "7", "--swarm", run.name
+        )
+        assert accepted.returncode == 0, accepted.stderr
+        assert "set N_1 = [1, 2, 3] from t = 7 s" in accepted.stdout
+        late = run.hobs("topology", "remove", "3", "--at", "0.5", "--swarm", run.name)
+        assert late.returncode == 2 and "too late" in late.stderr
+        assert run.wait(timeout=60) == 0, "".join(run.stderr)
+    graph = Recording(run.out).graph
+    assert [(g["at"], g["neighbors"]) for g in graph] == [
+        (0.0, [[1, 2], [1, 2, 3], [2, 3]]),
+        (7.0, [[1, 2, 3], [1, 2, 3], [2, 3]]),
+    ]
+    # with every z on time the realtime run is the simulator's, with the change from t = 7 s
+    assert all(agent_counts(run, i)["missing"] == 0 for i in (1, 2, 3))
+    data = json.loads(json.dumps(config.load(EXAMPLES / "paper.toml").model_dump()))
+    data["graph"] = {
+        "schedule": [
+            {"at": 0.0, "neighbors": [[1, 2], [1, 2, 3], [2, 3]]},
+            {"at": 7.0, "neighbors": [[1, 2, 3], [1, 2, 3], [2, 3]]},
+        ]
+    }
+    data["run"]["duration"] = 11.0
+    assert recorded_vs_simulated(run.out, build(config.parse(data))) < 1e-9
+
+
+def test_ctrl_c_stops_every_process_within_two_seconds(tmp_path) -> None:
+    with swarm_up(EXAMPLES / "paper.toml", tmp_path, "--duration", "60") as run:
+        run.wait_ready()
+        pids = run.entry()["pids"]
+        assert len(pids) == 6 and all(alive(p) for p in pids.values())
+        started = time.monotonic()
+        run.process.send_signal(signal.SIGINT)
+        code = run.wait(timeout=30)
+        stopped = time.monotonic() - started
+    assert code == 130
+    assert not [name for name, pid in pids.items() if alive(pid)]
+    assert "interrupted" in "".join(run.stderr)
+    assert stopped < 2.0 + 3.0  # 2 s to stop the processes, then the report of what was recorded
+    assert (run.out / "summary.json").exists()
+
+
+def test_sigterm_of_the_launcher_is_a_clean_stop_too(tmp_path) -> None:
+    with swarm_up(EXAMPLES / "paper.toml", tmp_path, "--duration", "60") as run:
+        run.wait_ready()
+        pids = run.entry()["pids"]
+        run.process.send_signal(signal.SIGTERM)
+        assert run.wait(timeout=30) == 130
+    assert not [name for name, pid in pids.items() if alive(pid)]
+
+
+def test_a_killed_recorder_leaves_a_readable_database(tmp_path) -> None:
+    with swarm_up(EXAMPLES / "paper.toml", tmp_path, "--speed", "4", "--duration", "10") as run:
+        run.wait_ready()
+        db = run.out / "recording.db"
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline and len(Recording(db).estimates) < 6:
+            time.sleep(0.1)
+        os.kill(run.entry()["pids"]["recorder/0"], signal.SIGKILL)
+        assert run.wait(timeout=60) == 0
+    rec = Recording(db)
+    assert len(rec.estimates) >= 6 and len(rec.truth_k) > 100
+    assert rec.meta["swarm"] == run.name
+    report = run.hobs("report", str(run.out), "--json")
+    assert report.returncode == 0, report.stderr
+    assert len(json.loads(report.stdout)["event_times"]) >= 2
