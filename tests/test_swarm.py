@@ -153,3 +153,110 @@ def test_a_killed_recorder_leaves_a_readable_database(tmp_path) -> None:
     report = run.hobs("report", str(run.out), "--json")
     assert report.returncode == 0, report.stderr
     assert len(json.loads(report.stdout)["event_times"]) >= 2
+
+
+def bad_payloads(swarm: str, n: int) -> dict[str, list[tuple[str, bytes]]]:
+    """Malformed messages for the keys agent 1 reads, each labelled with the reject it must cause."""
+    from hobs.protocol import codec
+
+    good_y = codec.encode("y", swarm, "plant/0", 0.0, k0=0, y=np.zeros((4, 1)))
+
+    def y(**change):
+        body = {
+            "v": codec.VERSION,
+            "kind": "y",
+            "swarm": swarm,
+            "from": "plant/0",
+            "t": 0.0,
+            "k0": 0,
+            "y": codec.array(np.zeros((4, 1))),
+        }
+        body.update(change)
+        import msgpack
+
+        return msgpack.packb(body, use_bin_type=True)
+
+    def z(sender="agent/2", j=1, k=3, value=None, **change):
+        body = {
+            "v": codec.VERSION,
+            "kind": "z",
+            "swarm": swarm,
+            "from": sender,
+            "t": 0.5,
+            "j": j,
+            "k": k,
+            "z": codec.array(np.zeros(n) if value is None else value),
+        }
+        body.update(change)
+        import msgpack
+
+        return msgpack.packb(body, use_bin_type=True)
+
+    f4 = {"dtype": "<f4", "shape": [4, 1], "data": np.zeros(4, "<f4").tobytes()}
+    return {
+        "malformed": [
+            ("y/1", os.urandom(64)),
+            ("y/1", good_y[: len(good_y) // 2]),
+            ("z/2/1/3", b"\xc1\xc1"),
+        ],
+        "shape": [
+            ("y/1", y(y=codec.array(np.zeros((4, 2))))),
+            ("z/2/1/3", z(value=np.zeros(n - 1))),
+        ],
+        "nonfinite": [
+            ("y/1", y(y=codec.array(np.full((4, 1), np.nan)))),
+            ("z/2/1/3", z(value=np.full(n, np.inf))),
+        ],
+        "dtype": [("y/1", y(y=f4))],
+        "version": [("y/1", y(v=99)), ("z/2/1/3", z(v=2))],
+        "swarm": [("y/1", y(swarm="another")), ("z/2/1/3", z(swarm="another"))],
+        "sender": [
+            ("y/1", y(**{"from": "agent/1"})),
+            ("z/2/1/3", z(sender="agent/3")),
+            ("z/2/1/3", z(j=2, k=3)),
+        ],
+        "future": [("z/2/999/3", z(j=999)), ("z/2/1/45", z(k=45))],
+    }
+
+
+def test_malformed_messages_are_rejected_and_change_nothing(tmp_path, monkeypatch) -> None:
+    """Every malformed case, sent on the real keys of a live agent, is counted and ignored."""
+    import asyncio
+
+    from hobs.cli.client import joined, resolve, wait_for
+
+    with swarm_up(EXAMPLES / "paper.toml", tmp_path, "--mode", "lockstep") as run:
+        run.wait_ready()
+        monkeypatch.setenv("HOBS_RUNTIME_DIR", run.env["HOBS_RUNTIME_DIR"])
+        cases = bad_payloads(run.name, 4)
+
+        async def attack() -> int:
+            swarm, endpoints, _ = resolve(run.name, [])
+            sent = 0
+            async with joined(swarm, endpoints) as (link, keys):
+                await wait_for(link, keys, {"agent/1", "agent/2"}, 5.0)
+                for _ in range(20):
+                    for reason, items in cases.items():
+                        for where, payload in items:
+                            chunks = where.split("/")
+                            key = (
+                                keys.y(int(chunks[1]))
+                                if chunks[0] == "y"
+                                else keys.z(*map(int, chunks[1:]))
+                            )
+                            link.put(key, payload)
+                            sent += 1
+                    await asyncio.sleep(0.02)
+            return sent
+
+        sent = asyncio.run(attack())
+        assert run.wait(timeout=60) == 0, "".join(run.stderr)
+    assert sent > 0
+    assert recorded_vs_simulated(run.out) < 1e-9  # the estimates are those of an undisturbed run
+    log = run.log("agent/1")
+    rejected = re.search(r"rejected (\{.*\})", agent_counts(run, 1)["line"]).group(1)
+    for reason in cases:
+        assert f"'{reason}'" in rejected, (reason, rejected)
+        assert re.search(rf"rejected a message on \S+: {reason}\b", log), reason
+    # each kind of reject is logged once, then only counted
+    assert log.count("rejected a message") == len(cases)

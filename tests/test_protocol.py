@@ -1,0 +1,308 @@
+"""The protocol and the agents' logic without processes: codecs, the agent node on a fake
+transport, the graph timeline and the topology controller."""
+
+from __future__ import annotations
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from hobs.agent.node import AgentNode
+from hobs.core.graph import is_strongly_connected
+from hobs.protocol import codec
+from hobs.protocol.codec import Rejected
+from hobs.protocol.keys import Keys
+from hobs.protocol.messages import (
+    Clock,
+    Command,
+    GraphUpdate,
+    GraphVersion,
+    Wire,
+    Z,
+    encode_command,
+)
+from hobs.sim.simulator import simulate
+from hobs.topology.controller import Controller, Refused
+from tests.conftest import example
+
+
+@pytest.fixture
+def wire() -> Wire:
+    return Wire("demo", n=4, outputs=[1, 1, 1], q=45, events=30)
+
+
+def test_keys() -> None:
+    keys = Keys("demo")
+    assert keys.z(2, 7, 3) == "hobs/demo/agent/2/z/7/3"
+    assert keys.parse(keys.z(2, 7, 3)) == ("agent", "2", "z", "7", "3")
+    assert keys.parse("hobs/other/agent/2/estimate") is None
+    with pytest.raises(ValueError, match="swarm name"):
+        Keys("bad/name")
+
+
+def test_round_trips(wire: Wire) -> None:
+    z = np.array([1.0, -2.5, 3e-300, 4e300])
+    got = wire.read_z(("agent", "2", "z", "7", "3"), wire.z(2, 7, 3, 6.6, z))
+    assert (got.agent, got.j, got.k, got.t) == (2, 7, 3, 6.6)
+    assert np.array_equal(got.z, z) and got.z.dtype == np.float64
+    y = np.arange(12.0).reshape(12, 1)
+    s = wire.read_samples(1, wire.samples(1, 500, 0.5, y))
+    assert s.k0 == 500 and np.array_equal(s.y, y)
+    e = wire.read_estimate(3, wire.estimate(3, 4, 4.0, z))
+    assert e.j == 4 and np.array_equal(e.x, z)
+    c = wire.read_clock(wire.clock(Clock(10, 0.01, "realtime", 2.0, 1.5e9, False)))
+    assert c == Clock(10, 0.01, "realtime", 2.0, 1.5e9, False)
+    v = GraphVersion(3, 2.5, [[1, 2], [2], [2, 3]], [], "set N_2 = [2]")
+    assert wire.read_graph(wire.graph(GraphUpdate([v], 4.0))) == GraphUpdate([v], 4.0)
+    cmd = Command("set", 2, [1, 2], 9.0, False)
+    assert wire.read_command(encode_command("demo", cmd)) == cmd
+
+
+def body(**fields) -> bytes:
+    base = {
+        "v": codec.VERSION,
+        "kind": "z",
+        "swarm": "demo",
+        "from": "agent/2",
+        "t": 0.5,
+        "j": 1,
+        "k": 3,
+        "z": codec.array(np.zeros(4)),
+    }
+    base.update(fields)
+    return msgpack.packb({k: v for k, v in base.items() if v is not None}, use_bin_type=True)
+
+
+@pytest.mark.parametrize(
+    ("payload", "reason"),
+    [
+        (b"\x00\x01garbage", "malformed"),
+        (msgpack.packb([1, 2, 3]), "malformed"),
+        (body()[:20], "malformed"),
+        (body(v=7), "version"),
+        (body(kind="y"), "kind"),
+        (body(swarm="elsewhere"), "swarm"),
+        (body(**{"from": "agent/3"}), "sender"),
+        (body(j=2), "sender"),
+        (body(t=float("nan")), "nonfinite"),
+        (body(t=None), "malformed"),
+        (body(z=codec.array(np.zeros(5))), "shape"),
+        (body(z=codec.array(np.zeros((2, 2)))), "shape"),
+        (body(z={"dtype": "<f8", "shape": [4], "data": b"\x00" * 31}), "shape"),
+        (body(z={"dtype": ">f8", "shape": [4], "data": b"\x00" * 32}), "dtype"),
+        (body(z=codec.array(np.array([0, np.nan, 0, 0]))), "nonfinite"),
+        (body(z=[0.0, 0.0, 0.0, 0.0]), "malformed"),
+        (body(j=True), "malformed"),
+    ],
+)
+def test_every_malformed_z_is_rejected_with_its_reason(
+    wire: Wire, payload: bytes, reason: str
+) -> None:
+    with pytest.raises(Rejected) as err:
+        wire.read_z(("agent", "2", "z", "1", "3"), payload)
+    assert err.value.reason == reason
+
+
+def test_implausible_indices_are_rejected(wire: Wire) -> None:
+    with pytest.raises(Rejected, match="future"):
+        wire.read_z(("agent", "2", "z", "1", "45"), body(k=45))
+    with pytest.raises(Rejected, match="future"):
+        wire.read_z(("agent", "2", "z", "31", "3"), body(j=31))
+    with pytest.raises(Rejected, match="sender"):
+        wire.read_z(("agent", "9", "z", "1", "3"), body(**{"from": "agent/9"}))
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(max_size=300))
+def test_random_bytes_never_crash_a_decoder(data: bytes) -> None:
+    w = Wire("demo", n=4, outputs=[1, 2], q=5, events=3)
+    for read in (
+        lambda: w.read_z(("agent", "1", "z", "1", "1"), data),
+        lambda: w.read_samples(2, data),
+        lambda: w.read_graph(data),
+        lambda: w.read_clock(data),
+        lambda: w.read_command(data),
+        lambda: w.read_estimate(1, data),
+        lambda: w.read_truth(data),
+    ):
+        with pytest.raises(Rejected):
+            read()
+
+
+class FakeTransport:
+    """Delivers every published z to every node at once (lockstep) or drops chosen ones."""
+
+    def __init__(self) -> None:
+        self.nodes: dict[int, AgentNode] = {}
+        self.estimates: dict[tuple[int, int], np.ndarray] = {}
+        self.drop: set[tuple[int, int, int]] = set()
+        self.queue: list[Z] = []
+
+    def for_agent(self, i: int):
+        transport = self
+
+        class Out:
+            def publish_z(self, j, k, t, z):
+                if (i, j, k) not in transport.drop:
+                    transport.queue.append(Z(i, j, k, t, z.copy()))
+
+            def publish_estimate(self, j, t, x):
+                transport.estimates[(j, i)] = x.copy()
+
+            def listen_to(self, agents):
+                pass
+
+        return Out()
+
+    def pump(self) -> None:
+        while self.queue:
+            msg = self.queue.pop(0)
+            for i, node in self.nodes.items():
+                if i != msg.agent:
+                    node.on_z(msg)
+
+
+def run_nodes(
+    design, lockstep: bool = True, drop=(), transport=None
+) -> dict[tuple[int, int], np.ndarray]:
+    """All agents' nodes in one process, fed samples by the plant model and graph by the controller."""
+    from hobs.plant.process import Plant
+
+    transport = transport or FakeTransport()
+    transport.drop = set(drop)
+    controller = Controller(design)
+    plant = Plant(design)
+    for a in design.agents:
+        node = AgentNode(design, a.id, lockstep, transport.for_agent(a.id))
+        transport.nodes[a.id] = node
+    for node in transport.nodes.values():
+        node.alive = set(transport.nodes) - {node.id}
+    splits = np.cumsum([a.s_i for a in design.agents])[:-1]
+    total = design.events * design.event_samples
+    update = controller.advance(0.0)
+    for node in transport.nodes.values():
+        node.on_graph(update)
+        node.start()
+    transport.pump()
+    block = 50
+    while plant.k < total:
+        k0 = plant.k
+        _, ys = plant.advance(block)
+        for a, y in zip(design.agents, np.split(ys, splits, axis=1), strict=True):
+            transport.nodes[a.id].on_samples(k0, y)
+        update = controller.advance(plant.k * design.h)
+        for node in transport.nodes.values():
+            if update is not None:
+                node.on_graph(update)
+        transport.pump()
+        if not lockstep:  # every slot that has ended by now, slot by slot, all agents in step
+            d = design
+            while True:
+                pending = [n for n in transport.nodes.values() if not n.finished]
+                due = [n for n in pending if n.tau_k(n.done + 1) + d.tau / d.q <= plant.k * d.h]
+                if not due:
+                    break
+                slot = min((n.event, n.done + 1) for n in due)
+                for n in due:
+                    if (n.event, n.done + 1) == slot:
+                        n.on_slot(*slot, deadline=True)
+                transport.pump()
+    return transport.estimates
+
+
+@pytest.mark.parametrize("name", ["paper", "switching", "random6"])
+def test_agent_nodes_on_a_fake_transport_equal_the_simulator(name: str) -> None:
+    design = example(name, run={"duration": 8.0})
+    estimates = run_nodes(design)
+    sim = simulate(design)
+    got = np.array(
+        [[estimates[(j, a.id)] for a in design.agents] for j in range(1, design.events + 1)]
+    )
+    scale = np.linalg.norm(sim.event_x, axis=1)[:, None, None]
+    assert np.max(np.abs(got - sim.event_xhat) / scale) < 1e-12
+
+
+def test_realtime_node_leaves_a_missing_z_out_of_that_average() -> None:
+    """Dropping agent 2's z_2(3) of event 1: agents 1 and 3 average without it at iteration 4."""
+    design = example("paper", run={"duration": 3.0})
+    intact = run_nodes(design, lockstep=False)
+    assert np.allclose(
+        [intact[(3, a.id)] for a in design.agents],
+        simulate(design).event_xhat[2],
+        rtol=0,
+        atol=1e-9,
+    )
+    transport = FakeTransport()
+    hurt = run_nodes(design, lockstep=False, drop={(2, 1, 3)}, transport=transport)
+    assert not np.allclose(hurt[(1, 1)], intact[(1, 1)])
+    # its neighbours 1 and 3 missed it once; agent 2's own z is always in its own average
+    assert {i: n.counts["missing"] for i, n in transport.nodes.items()} == {1: 1, 2: 0, 3: 1}
+    assert all(n.finished for n in transport.nodes.values())
+
+
+def test_node_counts_stale_duplicate_and_future() -> None:
+    design = example("paper", run={"duration": 3.0})
+
+    class Out:
+        def publish_z(self, *a):
+            pass
+
+        def publish_estimate(self, *a):
+            pass
+
+        def listen_to(self, agents):
+            pass
+
+    node = AgentNode(design, 1, True, Out())
+    z = np.zeros(4)
+    node.on_z(Z(2, 1, 0, 0.5, z))
+    node.on_z(Z(2, 1, 0, 0.5, z))
+    node.on_z(Z(2, 9, 0, 0.5, z))
+    assert node.counts["rejected_duplicate"] == 1
+    assert node.counts["rejected_future"] == 1
+    node.on_samples(0, np.zeros((10, 1)))
+    node.on_samples(5, np.zeros((3, 1)))
+    assert node.counts["samples_stale"] == 3 and node.next_sample == 10
+
+
+def test_controller_refuses_a_graph_that_is_not_strongly_connected() -> None:
+    c = Controller(example("paper"))
+    c.advance(1.0)
+    with pytest.raises(Refused, match="information from agent 3 would never reach agents 1, 2"):
+        c.apply(Command("set", 2, [1, 2], 5.0, False))
+    with pytest.raises(Refused, match="too late"):
+        c.apply(Command("set", 1, [1, 2, 3], 2.0, False))
+    change = c.apply(Command("set", 2, [1, 2], 5.0, True))  # --force
+    assert change.at == 5.0
+    c.advance(10.0)
+    assert [v.at for v in c.versions] == [0.0, 5.0]
+    assert c.versions[1].neighbors == [[1, 2], [1, 2], [2, 3]]
+
+
+def test_controller_default_time_is_the_next_window_after_the_horizon() -> None:
+    design = example("paper")
+    c = Controller(design)
+    c.advance(3.2)  # horizon 5.2 = 3.2 + 2 T
+    change = c.apply(Command("remove", 1, None, None, False))
+    assert change.at == 5.5  # the window [5.5, 6) opens after 5.2
+
+
+def test_removing_an_agent_keeps_random_graphs_strongly_connected() -> None:
+    design = example("random6")
+    c = Controller(design)
+    c.advance(0.0)
+    c.apply(Command("remove", 4, None, 3.0, False))
+    c.apply(Command("add", 4, None, 6.0, False))
+    c.advance(8.0)
+    for v in c.versions:
+        present = [i for i in range(6) if i + 1 not in v.absent]
+        from hobs.core.graph import from_neighbor_lists
+
+        adj = from_neighbor_lists(v.neighbors, 6)[np.ix_(present, present)]
+        assert is_strongly_connected(adj)
+        if 3.0 <= v.at < 6.0:
+            assert v.absent == [4] and all(4 not in n for k, n in enumerate(v.neighbors) if k != 3)
+        else:
+            assert v.absent == []
