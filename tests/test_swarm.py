@@ -236,7 +236,7 @@ def test_malformed_messages_are_rejected_and_change_nothing(tmp_path, monkeypatc
             async with joined(swarm, endpoints) as (link, keys):
                 await wait_for(link, keys, {"agent/1", "agent/2"}, 5.0)
                 for _ in range(20):
-                    for reason, items in cases.items():
+                    for items in cases.values():
                         for where, payload in items:
                             chunks = where.split("/")
                             key = (
