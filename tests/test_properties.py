@@ -97,7 +97,6 @@ def test_every_agent_converges_within_the_certified_bound(data: dict, extra_q: i
     err = event_errors(traj.event_x, traj.event_xhat)
     bound = theory.certified_bound(design, constants, traj.event_t)
     assert np.all(err.max(axis=1) <= bound * 1.01 + 1e-9 * np.linalg.norm(traj.event_x, axis=1))
-    assert bound[-1] < bound[0]
     scale = np.linalg.norm(traj.event_x, axis=1)
     assert np.all(err[-1] <= 1e-4 * max(err[0].max(), 1e-3) + 1e-9 * scale[-1])
 

@@ -31,7 +31,7 @@ log = logging.getLogger("hobs")
 DEADLINE = 0.75
 """Realtime: an iteration waits for its inputs at most this fraction of its slot."""
 FETCH_AFTER = 0.2
-"""Lockstep: seconds of waiting on a neighbour's z before asking its queryable for it."""
+"""Lockstep: how long the node may wait on a neighbour's z before asking its queryable."""
 HISTORY_EVENTS = 2
 
 
@@ -50,7 +50,7 @@ class AgentShell:
         self.finished = asyncio.Event()
         self.clock: Clock | None = None
         self.slot_timer: asyncio.TimerHandle | None = None
-        self.fetch_timer: asyncio.TimerHandle | None = None
+        self.loop: asyncio.AbstractEventLoop | None = None
         self.iteration_times: collections.deque[float] = collections.deque(maxlen=1000)
         self.slot_lateness: collections.deque[float] = collections.deque(maxlen=1000)
         self._last_iteration = 0.0
@@ -68,7 +68,6 @@ class AgentShell:
         if k > 0 and self._last_iteration:
             self.iteration_times.append(now - self._last_iteration)
         self._last_iteration = now
-        self._arm_fetch()
 
     def publish_estimate(self, j: int, t: float, x: np.ndarray) -> None:
         self.proc.link.put(
@@ -79,7 +78,7 @@ class AgentShell:
 
     def listen_to(self, agents: set[int]) -> None:
         for s in agents:
-            self.proc.link.subscribe(self.keys.z_of(s), self.on_z)
+            self.proc.link.subscribe(self.keys.z_of(s), self.on_z, inline=self.lockstep)
 
     # -- messages ------------------------------------------------------------------------
     def on_y(self, sample: zenoh.Sample) -> None:
@@ -89,7 +88,6 @@ class AgentShell:
             self.proc.reject(str(sample.key_expr), exc)
             return
         self.node.on_samples(msg.k0, msg.y)
-        self._arm_fetch()
 
     def on_z(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
@@ -104,7 +102,6 @@ class AgentShell:
         self.node.on_z(msg)
         if not self.lockstep and (self.node.event, self.node.done) != before:
             self._schedule_slot()
-        self._arm_fetch()
 
     def on_graph(self, sample: zenoh.Sample) -> None:
         try:
@@ -115,7 +112,6 @@ class AgentShell:
         self.node.on_graph(update)
         if len(self.node.timeline):
             self.graph_ready.set()
-        self._arm_fetch()
 
     def on_clock(self, sample: zenoh.Sample) -> None:
         try:
@@ -170,6 +166,10 @@ class AgentShell:
         )
 
     def _on_slot(self, j: int, k: int, deadline: bool, wall: float) -> None:
+        with self.proc.link.lock:
+            self._slot(j, k, deadline, wall)
+
+    def _slot(self, j: int, k: int, deadline: bool, wall: float) -> None:
         self.slot_timer = None
         self.slot_lateness.append(time.time() - wall)
         if time.time() - wall > 0.01:
@@ -184,28 +184,24 @@ class AgentShell:
             self.node.on_slot(j, k, deadline)
         self._schedule_slot()
 
-    def _arm_fetch(self) -> None:
-        """Lockstep: if the node waits on a neighbour, ask for the z after a while."""
-        if not self.lockstep or self.fetch_timer is not None or not self.node.waiting_for():
-            return
-        loop = asyncio.get_running_loop()
-        state = (self.node.event, self.node.done)
-        self.fetch_timer = loop.call_later(FETCH_AFTER, self._fetch, state)
-
-    def _fetch(self, state: tuple[int, int]) -> None:
-        self.fetch_timer = None
-        if (self.node.event, self.node.done) != state:
-            self._arm_fetch()
-            return
-        j, k = state
-        for s in self.node.waiting_for():
-            self.node.counts["fetched"] += 1
-            self.proc.link.spawn(self._fetch_one(s, j, k))
-        self._arm_fetch()
+    def _watch(self, seen: tuple[int, int]) -> None:
+        """Lockstep: every ``FETCH_AFTER`` s, ask the neighbours for a ``z`` the node has
+        waited on since the last look (a lost message must not stall the swarm)."""
+        with self.proc.link.lock:
+            node = self.node
+            state = (node.event, node.done)
+            if node.finished:
+                return
+            if state == seen:
+                for s in node.waiting_for():
+                    node.counts["fetched"] += 1
+                    self.proc.link.spawn(self._fetch_one(s, *state))
+        self.loop.call_later(FETCH_AFTER, self._watch, state)
 
     async def _fetch_one(self, s: int, j: int, k: int) -> None:
         for sample in await self.proc.link.get(self.keys.z(s, j, k), timeout=0.5):
-            self.on_z(sample)
+            with self.proc.link.lock:
+                self.on_z(sample)
 
     # -- status --------------------------------------------------------------------------
     def status(self) -> dict[str, Any]:
@@ -235,6 +231,7 @@ class AgentShell:
             self.on_graph(sample)
 
     async def run(self) -> None:
+        self.loop = asyncio.get_running_loop()
         link, keys = self.proc.link, self.keys
         link.watch_liveliness(keys.all_alive, self.on_alive)
         link.subscribe(keys.y(self.id), self.on_y)
@@ -244,6 +241,8 @@ class AgentShell:
         await self._query_graph()
         await self.graph_ready.wait()
         link.token(keys.alive("agent", self.id))
+        if self.lockstep:
+            self._watch((0, 0))
         log.info(
             "agent %d ready (graph version %s, horizon %.3g s)",
             self.id,

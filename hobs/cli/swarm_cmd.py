@@ -101,13 +101,22 @@ async def up(args: argparse.Namespace, design, constants, name: str, out: Path) 
                 monitor.attach()
             wanted = set(swarm.members)
             ready = asyncio.ensure_future(wait_for(link, keys, wanted, READY_TIMEOUT))
-            await _first(ready, interrupted, swarm.exited)
-            if swarm.failed_early() or not ready.done() or not wanted <= ready.result():
+            while not ready.done() and not interrupted.is_set() and not swarm.failed_early():
+                swarm.exited.clear()
+                await _first(ready, interrupted, swarm.exited)
+                if not swarm.running() and not swarm.failed_early():
+                    break  # a short lockstep run can be over before we saw every token
+            if (
+                interrupted.is_set()
+                or swarm.failed_early()
+                or (ready.done() and not wanted <= ready.result() and swarm.running())
+            ):
                 ready.cancel()
                 if interrupted.is_set():
                     return 130
                 _report_startup_failure(swarm, ready.result() if ready.done() else set())
                 return 1
+            ready.cancel()
             up_after = time.monotonic() - started
             if not args.quiet:
                 stderr.print(

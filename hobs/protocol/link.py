@@ -6,6 +6,14 @@ a drain wakes the loop with a single ``call_soon_threadsafe``, and the loop then
 pending handler in one go. Under load a wake-up carries many messages (one per batch, not
 per message), and an idle process costs nothing: there is no polling and no sleeping.
 
+One exception, for the lockstep hot path only: ``subscribe(..., inline=True)`` runs the
+handler on the Zenoh callback thread itself. Waking the loop for every neighbour's ``z``
+costs a thread hand-over per message; measured with three processes on two cores, a
+consensus iteration takes about 630 us through the loop and 200 us inline. Handlers, on the
+loop or inline, always run holding ``Link.lock``, so the state they share is never touched
+by two threads at once; loop code outside handlers (timers) takes ``Link.lock`` itself.
+An inline handler must not block (it holds up that subscription's deliveries).
+
 ``Link`` owns the session and everything declared on it, and undeclares all of it, then
 closes the session, on every exit path (``async with Link(...)``): a Zenoh process with live
 callbacks does not exit otherwise.
@@ -32,8 +40,9 @@ MAX_PENDING = 1_000_000
 class Inbox:
     """Zenoh threads -> asyncio loop, one wake-up per batch."""
 
-    def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
+    def __init__(self, loop: asyncio.AbstractEventLoop, handler_lock: threading.RLock) -> None:
         self._loop = loop
+        self._handler_lock = handler_lock
         self._lock = threading.Lock()
         self._items: collections.deque[tuple[Callable[[Any], None], Any]] = collections.deque()
         self._scheduled = False
@@ -65,11 +74,9 @@ class Inbox:
             self._scheduled = False
         self.wakeups += 1
         self.delivered += len(items)
-        for handler, item in items:
-            try:
-                handler(item)
-            except Exception:  # a handler's bug must not stop the others or the loop
-                log.exception("handler %s failed", getattr(handler, "__qualname__", handler))
+        with self._handler_lock:
+            for handler, item in items:
+                run_handler(handler, item)
 
     def close(self) -> None:
         with self._lock:
@@ -77,11 +84,19 @@ class Inbox:
             self._items.clear()
 
 
+def run_handler(handler: Callable[[Any], None], item: Any) -> None:
+    try:
+        handler(item)
+    except Exception:  # a handler's bug must not stop the others, the loop or Zenoh's thread
+        log.exception("handler %s failed", getattr(handler, "__qualname__", handler))
+
+
 class Link:
     """A peer session on loopback with its subscriptions, tokens and queryables."""
 
     def __init__(self, config: zenoh.Config) -> None:
         self._config = config
+        self.lock = threading.RLock()
         self.session: zenoh.Session | None = None
         self.inbox: Inbox | None = None
         self._declared: list[Any] = []
@@ -90,7 +105,7 @@ class Link:
 
     async def __aenter__(self) -> Link:
         loop = asyncio.get_running_loop()
-        self.inbox = Inbox(loop)
+        self.inbox = Inbox(loop, self.lock)
         self.session = await loop.run_in_executor(None, zenoh.open, self._config)
         return self
 
@@ -124,12 +139,27 @@ class Link:
         assert inbox is not None
         return zenoh.handlers.Callback(lambda item: inbox.push(handler, item), indirect=True)
 
+    def _inline(self, handler: Callable[[Any], None]) -> zenoh.handlers.Callback:
+        lock, inbox = self.lock, self.inbox
+
+        def deliver(item: Any) -> None:
+            with lock:
+                if not inbox.closed:
+                    run_handler(handler, item)
+
+        return zenoh.handlers.Callback(deliver, indirect=True)
+
     # -- declarations --------------------------------------------------------------------
-    def subscribe(self, key: str, handler: Callable[[zenoh.Sample], None]) -> None:
-        """Deliver samples on ``key`` to ``handler`` on the loop (idempotent per key)."""
+    def subscribe(
+        self, key: str, handler: Callable[[zenoh.Sample], None], inline: bool = False
+    ) -> None:
+        """Deliver samples on ``key`` to ``handler``: on the loop, or ``inline`` on Zenoh's
+        callback thread (see the module docstring). Idempotent per key."""
         if key in self._subscriptions:
             return
-        sub = self.session.declare_subscriber(key, self._callback(handler))
+        sub = self.session.declare_subscriber(
+            key, self._inline(handler) if inline else self._callback(handler)
+        )
         self._subscriptions[key] = sub
         self._declared.append(sub)
 
