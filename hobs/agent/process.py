@@ -28,7 +28,7 @@ from hobs.protocol.messages import Clock
 
 log = logging.getLogger("hobs")
 
-DEADLINE = 0.75
+DEADLINE = 0.9
 """Realtime: an iteration waits for its inputs at most this fraction of its slot."""
 FETCH_AFTER = 0.2
 """Lockstep: how long the node may wait on a neighbour's z before asking its queryable."""
@@ -251,13 +251,12 @@ class AgentShell:
         )
         await self.finished.wait()
         c = self.node.counts
-        log.info(
-            "slot lateness %s",
-            {k: round(v * 1e3, 2) for k, v in percentiles(self.slot_lateness).items()},
-        )
+        period = percentiles(self.iteration_times)
+        lateness = percentiles(self.slot_lateness)
         log.info(
             "agent %d finished %d events: %d iterations, %d late and %d missing z, %d samples "
-            "missing, rejected %s",
+            "missing, rejected %s; iteration period p50 %.0f us p99 %.0f us; slot lateness p99 %.2f ms; "
+            "peak rss %d kB",
             self.id,
             c["events"],
             c["iterations"],
@@ -265,7 +264,23 @@ class AgentShell:
             c["missing"],
             c["samples_missing"],
             dict(self.proc.rejected) or "none",
+            period.get("p50", 0) * 1e6,
+            period.get("p99", 0) * 1e6,
+            lateness.get("p99", 0) * 1e3,
+            peak_rss_kb(),
         )
+
+
+def peak_rss_kb() -> int:
+    """This process's peak resident memory (Linux ``VmHWM``), 0 where unknown."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1])
+    except OSError:
+        pass
+    return 0
 
 
 def percentiles(values: collections.deque[float]) -> dict[str, float]:

@@ -38,7 +38,7 @@ BLOCK = 250
 CLOCK_EVERY = 0.05
 """Simulated seconds between clock messages."""
 START_DELAY = 0.2
-FLUSH_WALL = 0.005
+FLUSH_WALL = 0.02
 """Realtime: most wall seconds a due sample waits to be sent."""
 """Realtime: wall seconds between announcing the start and sample 0."""
 
