@@ -78,39 +78,39 @@ def test_realtime_swarm_converges(tmp_path) -> None:
 
 
 def test_runtime_topology_change_is_applied_at_its_time(tmp_path) -> None:
-    """A change lands exactly from its ``at``; one that breaks strong connectivity is refused."""
-    with swarm_up(EXAMPLES / "paper.toml", tmp_path, "--duration", "11") as run:
+    """A change lands exactly from its ``at``; one that breaks strong connectivity is refused.
+
+    In lockstep the run is deterministic, so with the change it must equal the simulator
+    given the same graph schedule. The disturbed example keeps the error, and so its
+    dependence on the graph, visible after the change.
+    """
+    with swarm_up(EXAMPLES / "paper_disturbance.toml", tmp_path, "--mode", "lockstep", "--duration", "60") as run:
         run.wait_ready()
-        refused = run.hobs(
-            "topology", "set", "2", "--neighbors", "1,2", "--at", "7", "--swarm", run.name
-        )
+        refused = run.hobs("topology", "set", "2", "--neighbors", "1,2", "--at", "40", "--swarm", run.name)
         assert refused.returncode == 2
         assert "refused" in refused.stderr and "not be strongly connected" in refused.stderr
         assert "information from agent 3 would never reach agents 1, 2" in refused.stderr
-        accepted = run.hobs(
-            "topology", "set", "1", "--neighbors", "1,2,3", "--at", "7", "--swarm", run.name
-        )
+        accepted = run.hobs("topology", "set", "1", "--neighbors", "1,2,3", "--at", "40", "--swarm", run.name)
         assert accepted.returncode == 0, accepted.stderr
-        assert "set N_1 = [1, 2, 3] from t = 7 s" in accepted.stdout
+        assert "set N_1 = [1, 2, 3] from t = 40 s" in accepted.stdout
         late = run.hobs("topology", "remove", "3", "--at", "0.5", "--swarm", run.name)
         assert late.returncode == 2 and "too late" in late.stderr
         assert run.wait(timeout=60) == 0, "".join(run.stderr)
     graph = Recording(run.out).graph
     assert [(g["at"], g["neighbors"]) for g in graph] == [
         (0.0, [[1, 2], [1, 2, 3], [2, 3]]),
-        (7.0, [[1, 2, 3], [1, 2, 3], [2, 3]]),
+        (40.0, [[1, 2, 3], [1, 2, 3], [2, 3]]),
     ]
-    # with every z on time the realtime run is the simulator's, with the change from t = 7 s
-    assert all(agent_counts(run, i)["missing"] == 0 for i in (1, 2, 3))
-    data = json.loads(json.dumps(config.load(EXAMPLES / "paper.toml").model_dump()))
-    data["graph"] = {
-        "schedule": [
-            {"at": 0.0, "neighbors": [[1, 2], [1, 2, 3], [2, 3]]},
-            {"at": 7.0, "neighbors": [[1, 2, 3], [1, 2, 3], [2, 3]]},
-        ]
-    }
-    data["run"]["duration"] = 11.0
-    assert recorded_vs_simulated(run.out, build(config.parse(data))) < 1e-9
+    data = json.loads(json.dumps(config.load(EXAMPLES / "paper_disturbance.toml").model_dump()))
+    data["graph"] = {"schedule": [
+        {"at": 0.0, "neighbors": [[1, 2], [1, 2, 3], [2, 3]]},
+        {"at": 40.0, "neighbors": [[1, 2, 3], [1, 2, 3], [2, 3]]},
+    ]}
+    data["run"]["duration"] = 60.0
+    changed = build(config.parse(data))
+    assert recorded_vs_simulated(run.out, changed) < 1e-9
+    unchanged = build(config.parse({**data, "graph": {"neighbors": [[1, 2], [1, 2, 3], [2, 3]]}}))
+    assert recorded_vs_simulated(run.out, unchanged) > 1e-7  # 100x the tolerance: the change did matter
 
 
 def test_ctrl_c_stops_every_process_within_two_seconds(tmp_path) -> None:
