@@ -256,7 +256,7 @@ class AgentShell:
         log.info(
             "agent %d finished %d events: %d iterations, %d late and %d missing z, %d samples "
             "missing, rejected %s; iteration period p50 %.0f us p99 %.0f us; slot lateness p99 %.2f ms; "
-            "peak rss %d kB",
+            "peak rss %d kB; cpu %.3f s",
             self.id,
             c["events"],
             c["iterations"],
@@ -268,6 +268,7 @@ class AgentShell:
             period.get("p99", 0) * 1e6,
             lateness.get("p99", 0) * 1e3,
             peak_rss_kb(),
+            time.process_time(),
         )
 
 
