@@ -32,7 +32,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 PYTHON = sys.executable
 
-PING = textwrap.dedent('''
+PING = textwrap.dedent("""
     import sys, time, json, statistics, zenoh
     me, peers, n, express = int(sys.argv[1]), json.loads(sys.argv[2]), int(sys.argv[3]), sys.argv[4] == "1"
     ports = [int(p) for p in peers]
@@ -64,7 +64,7 @@ PING = textwrap.dedent('''
     if me == 0:
         gaps = [b - a for a, b in zip(marks[100:], marks[101:])]
         print(json.dumps({"median": statistics.median(gaps), "p99": sorted(gaps)[int(0.99 * len(gaps))]}))
-''')
+""")
 
 
 def free_ports(count: int) -> list[int]:
@@ -80,8 +80,14 @@ def exchange(processes: int, n: int, express: bool) -> dict:
     With two processes a round is one round trip (each answers the other's message).
     """
     ports = free_ports(processes)
-    procs = [subprocess.Popen([PYTHON, "-c", PING, str(i), json.dumps(ports), str(n), "1" if express else "0"],
-                              stdout=subprocess.PIPE, text=True) for i in range(processes)]
+    procs = [
+        subprocess.Popen(
+            [PYTHON, "-c", PING, str(i), json.dumps(ports), str(n), "1" if express else "0"],
+            stdout=subprocess.PIPE,
+            text=True,
+        )
+        for i in range(processes)
+    ]
     out = procs[0].communicate(timeout=120)[0]
     for p in procs[1:]:
         p.wait(timeout=30)
@@ -93,8 +99,26 @@ def swarm(config: Path, workdir: Path, *args: str, timeout: float = 300) -> dict
     name = f"b{uuid.uuid4().hex[:8]}"
     out = workdir / name
     env = {**os.environ, "HOBS_RUNTIME_DIR": str(workdir / "registry")}
-    proc = subprocess.run([PYTHON, "-m", "hobs", "swarm", "up", str(config), "--swarm", name, "--out", str(out),
-                           "--quiet", *args], capture_output=True, text=True, env=env, timeout=timeout)
+    proc = subprocess.run(
+        [
+            PYTHON,
+            "-m",
+            "hobs",
+            "swarm",
+            "up",
+            str(config),
+            "--swarm",
+            name,
+            "--out",
+            str(out),
+            "--quiet",
+            *args,
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=timeout,
+    )
     if proc.returncode != 0:
         raise RuntimeError(f"swarm failed ({proc.returncode}):\n{proc.stderr[-2000:]}")
     summary = json.loads((out / "summary.json").read_text())
@@ -113,7 +137,9 @@ def swarm(config: Path, workdir: Path, *args: str, timeout: float = 300) -> dict
     return {"summary": summary, "agents": agents, "out": out}
 
 
-def oscillators(m: int, q: int, tau: float, h: float, duration: float, path: Path, name: str) -> Path:
+def oscillators(
+    m: int, q: int, tau: float, h: float, duration: float, path: Path, name: str
+) -> Path:
     """m agents on a bidirectional ring; the plant is 5 oscillators, each agent sees one coordinate."""
     blocks = 5 if m >= 5 else 2
     n = 2 * blocks
@@ -122,20 +148,37 @@ def oscillators(m: int, q: int, tau: float, h: float, duration: float, path: Pat
         w = 1.0 + 0.37 * b
         A[2 * b][2 * b] = A[2 * b + 1][2 * b + 1] = 0.02
         A[2 * b][2 * b + 1], A[2 * b + 1][2 * b] = w, -w
-    lines = [f'name = "{name}"', "[system]", f"A = {A}", f"x0 = {[1.0 - 0.1 * i for i in range(n)]}"]
+    lines = [
+        f'name = "{name}"',
+        "[system]",
+        f"A = {A}",
+        f"x0 = {[1.0 - 0.1 * i for i in range(n)]}",
+    ]
     for i in range(m):
         c = [0] * n
         c[i % n] = 1
         lines += ["[[agents]]", f"C = [{c}]"]
     neighbors = [[(i - 1) % m + 1, (i + 1) % m + 1] for i in range(m)]
-    lines += ["[observer]", "T = 1.0", f"tau = {tau}", f"q = {q}", "omega = 1.5", f"h = {h}",
-              "[graph]", f"neighbors = {neighbors}", "[run]", f"duration = {duration}"]
+    lines += [
+        "[observer]",
+        "T = 1.0",
+        f"tau = {tau}",
+        f"q = {q}",
+        "omega = 1.5",
+        f"h = {h}",
+        "[graph]",
+        f"neighbors = {neighbors}",
+        "[run]",
+        f"duration = {duration}",
+    ]
     path.write_text("\n".join(lines) + "\n")
     return path
 
 
 def paper_variant(path: Path, name: str, **observer: float) -> Path:
-    text = (ROOT / "examples" / "paper.toml").read_text().replace('name = "paper"', f'name = "{name}"')
+    text = (
+        (ROOT / "examples" / "paper.toml").read_text().replace('name = "paper"', f'name = "{name}"')
+    )
     for key, value in observer.items():
         if key == "duration":
             text = re.sub(r"^duration = .*$", f"duration = {value}", text, flags=re.M)
@@ -146,7 +189,9 @@ def paper_variant(path: Path, name: str, **observer: float) -> Path:
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--quick", action="store_true")
     args = parser.parse_args()
     work = Path(tempfile.mkdtemp(prefix="hobs-bench-"))
@@ -163,10 +208,15 @@ def main() -> int:
     floor_express = exchange(2, rounds, express=True)
     bare3 = exchange(3, rounds, express=True)
     rtt = floor["median"]
-    row("round trip, 64 B, 2 processes, blocking recv (Zenoh defaults)",
-        f"median {rtt * 1e6:.0f} us, p99 {floor['p99'] * 1e6:.0f} us")
+    row(
+        "round trip, 64 B, 2 processes, blocking recv (Zenoh defaults)",
+        f"median {rtt * 1e6:.0f} us, p99 {floor['p99'] * 1e6:.0f} us",
+    )
     row("  the same with express=True", f"median {floor_express['median'] * 1e6:.0f} us")
-    row("  bare exchange among 3 processes (no hobs), per round", f"median {bare3['median'] * 1e6:.0f} us")
+    row(
+        "  bare exchange among 3 processes (no hobs), per round",
+        f"median {bare3['median'] * 1e6:.0f} us",
+    )
 
     # 2. lockstep iteration period
     q_iter = 200 if args.quick else 400
@@ -177,10 +227,17 @@ def main() -> int:
         run = swarm(cfg, work, "--mode", "lockstep")
         period = statistics.median(a["period_p50_us"] for a in run["agents"].values()) * 1e-6
         if m == 3:
-            row(f"lockstep iteration period, m = {m}", f"median {period * 1e6:.0f} us = {period / rtt:.2f} x RTT",
-                "<= 1.5 x RTT", period <= 1.5 * rtt)
+            row(
+                f"lockstep iteration period, m = {m}",
+                f"median {period * 1e6:.0f} us = {period / rtt:.2f} x RTT",
+                "<= 1.5 x RTT",
+                period <= 1.5 * rtt,
+            )
         else:
-            row(f"lockstep iteration period, m = {m}", f"median {period * 1e6:.0f} us = {period / rtt:.2f} x RTT")
+            row(
+                f"lockstep iteration period, m = {m}",
+                f"median {period * 1e6:.0f} us = {period / rtt:.2f} x RTT",
+            )
 
     # 3. paper.toml, 30 s lockstep
     walls = []
@@ -189,34 +246,59 @@ def main() -> int:
         walls.append(run["summary"]["wall"]["run_wall_s"])
         error = run["summary"]["final_relative_error"]
     wall = statistics.median(walls)
-    row("paper.toml, 30 s lockstep, wall time once up", f"median {wall:.2f} s ({len(walls)} runs), "
-        f"final rel. error {error:.1e}", "< 5 s", wall < 5.0)
+    row(
+        "paper.toml, 30 s lockstep, wall time once up",
+        f"median {wall:.2f} s ({len(walls)} runs), final rel. error {error:.1e}",
+        "< 5 s",
+        wall < 5.0,
+    )
 
     # 4. realtime, q = 45
     duration = 4.0 if args.quick else 6.0
     for m in (3, 10):
         smallest = None
         for tau in (0.5, 0.2, 0.1, 0.05, 0.02, 0.01):
-            cfg = (paper_variant(work / f"rt3-{tau}.toml", "rt3", tau=tau, duration=duration) if m == 3 else
-                   oscillators(10, 45, tau, 0.001, duration, work / f"rt10-{tau}.toml", "rt10"))
+            cfg = (
+                paper_variant(work / f"rt3-{tau}.toml", "rt3", tau=tau, duration=duration)
+                if m == 3
+                else oscillators(10, 45, tau, 0.001, duration, work / f"rt10-{tau}.toml", "rt10")
+            )
             run = swarm(cfg, work)
             missed = sum(a["missing"] for a in run["agents"].values())
             samples = sum(a["samples_missing"] for a in run["agents"].values())
-            print(f"    realtime m = {m}, tau = {tau}: {missed} missed z, {samples} samples missed", flush=True)
+            print(
+                f"    realtime m = {m}, tau = {tau}: {missed} missed z, {samples} samples missed",
+                flush=True,
+            )
             if m == 10 and tau == 0.5:
-                row("realtime m = 10, q = 45, tau = 0.5 s: missed slots", f"{missed} missed z, {samples} late samples",
-                    "0", missed == 0)
+                row(
+                    "realtime m = 10, q = 45, tau = 0.5 s: missed slots",
+                    f"{missed} missed z, {samples} late samples",
+                    "0",
+                    missed == 0,
+                )
                 rss = [a["rss_kb"] for a in run["agents"].values() if a["rss_kb"]]
                 startup = run["summary"]["wall"]["startup_s"]
-                row("swarm of 10 agents (13 processes): up and connected", f"{startup:.2f} s", "< 3 s", startup < 3.0)
-                row("resident memory per agent process", f"max {max(rss) / 1024:.0f} MB", "< 80 MB",
-                    max(rss) < 80 * 1024)
+                row(
+                    "swarm of 10 agents (13 processes): up and connected",
+                    f"{startup:.2f} s",
+                    "< 3 s",
+                    startup < 3.0,
+                )
+                row(
+                    "resident memory per agent process",
+                    f"max {max(rss) / 1024:.0f} MB",
+                    "< 80 MB",
+                    max(rss) < 80 * 1024,
+                )
             if missed == 0:
                 smallest = tau
             else:
                 break
-        row(f"realtime m = {m}, q = 45: smallest tau with no missed slot",
-            f"{smallest} s" if smallest else "none of those tried")
+        row(
+            f"realtime m = {m}, q = 45: smallest tau with no missed slot",
+            f"{smallest} s" if smallest else "none of those tried",
+        )
 
     print()
     print("| requirement | measured | limit | status |")

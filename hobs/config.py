@@ -104,6 +104,85 @@ class RunConfig(_Model):
     duration: Positive = 30.0
 
 
+Probability = Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)]
+Seconds = Annotated[float, Field(ge=0, allow_inf_nan=False)]
+
+
+class LinkFaultConfig(_Model):
+    """Faults of one link, sender ``from`` to receiver ``to`` (agent labels, 0 for the plant)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, populate_by_name=True)
+    sender: Annotated[int, Field(ge=0, alias="from")]
+    receiver: Annotated[int, Field(ge=1, alias="to")]
+    drop: Probability | None = None
+    delay: Seconds | None = None
+    jitter: Seconds | None = None
+    duplicate: Probability | None = None
+    reorder: Probability | None = None
+
+
+class NetworkConfig(_Model):
+    """Injected network faults, applied where messages are received (off by default)."""
+
+    drop: Probability = 0.0
+    delay: Seconds = 0.0
+    jitter: Seconds = 0.0
+    duplicate: Probability = 0.0
+    reorder: Probability = 0.0
+    seed: int = 0
+    links: list[LinkFaultConfig] = []
+
+
+FAULT_ACTIONS = (
+    "kill",
+    "restart",
+    "stop",
+    "cont",
+    "kill_plant",
+    "restart_plant",
+    "kill_topology",
+    "restart_topology",
+    "kill_recorder",
+    "restart_recorder",
+    "partition",
+)
+
+
+class FaultConfig(_Model):
+    """One scripted fault at simulated time ``at``: exactly one action."""
+
+    at: Seconds
+    kill: int | None = None
+    restart: int | None = None
+    stop: int | None = None
+    cont: int | None = None
+    kill_plant: bool = False
+    restart_plant: bool = False
+    kill_topology: bool = False
+    restart_topology: bool = False
+    kill_recorder: bool = False
+    restart_recorder: bool = False
+    partition: list[list[int]] | None = None
+    until: Seconds | None = None
+
+    @model_validator(mode="after")
+    def _one_action(self) -> FaultConfig:
+        given = [a for a in FAULT_ACTIONS if getattr(self, a) not in (None, False)]
+        if len(given) != 1:
+            raise ValueError(
+                "give exactly one action: kill, restart, stop, cont (= agent), kill_plant, restart_plant, "
+                "kill_topology, restart_topology, kill_recorder, restart_recorder (= true) or partition"
+                + (f" (found {', '.join(given)})" if given else "")
+            )
+        if self.partition is not None and (self.until is None or self.until <= self.at):
+            raise ValueError("a partition needs until, later than at")
+        return self
+
+    @property
+    def action(self) -> str:
+        return next(a for a in FAULT_ACTIONS if getattr(self, a) not in (None, False))
+
+
 NAME = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 
 
@@ -114,6 +193,8 @@ class Config(_Model):
     observer: ObserverConfig
     graph: GraphConfig
     run: RunConfig = RunConfig()
+    network: NetworkConfig = NetworkConfig()
+    faults: list[FaultConfig] = []
 
 
 def load(path: str | Path, **overrides: object) -> Config:

@@ -89,15 +89,26 @@ def test_runtime_topology_change_is_applied_at_its_time(tmp_path, monkeypatch) -
 
     from hobs.cli.topology_cmd import send
 
-    with swarm_up(EXAMPLES / "paper_disturbance.toml", tmp_path, "--mode", "lockstep", "--duration", "60") as run:
+    with swarm_up(
+        EXAMPLES / "paper_disturbance.toml", tmp_path, "--mode", "lockstep", "--duration", "60"
+    ) as run:
         run.wait_ready()
         # in this process, so that it lands while lockstep time is still early (a new
         # process takes longer to start than this run takes to reach t = 40 s)
         monkeypatch.setenv("HOBS_RUNTIME_DIR", run.env["HOBS_RUNTIME_DIR"])
-        change = argparse.Namespace(neighbors="1,2,3", agent=1, at=40.0, force=False, swarm=run.name,
-                                    connect=[], timeout=5.0)
+        change = argparse.Namespace(
+            neighbors="1,2,3",
+            agent=1,
+            at=40.0,
+            force=False,
+            swarm=run.name,
+            connect=[],
+            timeout=5.0,
+        )
         assert asyncio.run(send("set", change)) == 0
-        refused = run.hobs("topology", "set", "3", "--neighbors", "3", "--at", "59.5", "--swarm", run.name)
+        refused = run.hobs(
+            "topology", "set", "3", "--neighbors", "3", "--at", "59.5", "--swarm", run.name
+        )
         assert refused.returncode == 2
         assert "refused" in refused.stderr and "not be strongly connected" in refused.stderr
         assert "information from agent 1 would never reach agent 3" in refused.stderr
@@ -110,15 +121,19 @@ def test_runtime_topology_change_is_applied_at_its_time(tmp_path, monkeypatch) -
         (40.0, [[1, 2, 3], [1, 2, 3], [2, 3]]),
     ]
     data = json.loads(json.dumps(config.load(EXAMPLES / "paper_disturbance.toml").model_dump()))
-    data["graph"] = {"schedule": [
-        {"at": 0.0, "neighbors": [[1, 2], [1, 2, 3], [2, 3]]},
-        {"at": 40.0, "neighbors": [[1, 2, 3], [1, 2, 3], [2, 3]]},
-    ]}
+    data["graph"] = {
+        "schedule": [
+            {"at": 0.0, "neighbors": [[1, 2], [1, 2, 3], [2, 3]]},
+            {"at": 40.0, "neighbors": [[1, 2, 3], [1, 2, 3], [2, 3]]},
+        ]
+    }
     data["run"]["duration"] = 60.0
     changed = build(config.parse(data))
     assert recorded_vs_simulated(run.out, changed) < 1e-9
     unchanged = build(config.parse({**data, "graph": {"neighbors": [[1, 2], [1, 2, 3], [2, 3]]}}))
-    assert recorded_vs_simulated(run.out, unchanged) > 1e-7  # 100x the tolerance: the change did matter
+    assert (
+        recorded_vs_simulated(run.out, unchanged) > 1e-7
+    )  # 100x the tolerance: the change did matter
 
 
 def test_ctrl_c_stops_every_process_within_two_seconds(tmp_path) -> None:

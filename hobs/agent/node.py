@@ -10,6 +10,10 @@ Modes:
 - lockstep: iteration ``k`` of event ``j`` runs as soon as the window's snapshot
   ``w_i(t_j - tau)`` is taken, ``N_i(tau_k)`` is final (or the topology controller is gone),
   and ``z_s(k-1)`` is in from every neighbour in ``N_i(tau_k)`` that is alive.
+- membership: an agent waits only for neighbours that are alive and take part in the
+  current event. The agents the plant saw alive when it started take part from event 1;
+  one that joins later (or comes back after dying) takes part from the event of the first
+  ``z`` it sends, which is the ``z(0)`` of the first event it can join.
 - realtime: iteration ``k`` belongs to the slot ``[tau_k, tau_{k+1})``. It runs once the slot
   has opened and everything is in, or at the slot's deadline with whatever has arrived: a
   neighbour whose ``z_s(k-1)`` is not in by then is left out of that average (the arc is
@@ -24,11 +28,11 @@ from typing import Protocol
 import numpy as np
 
 from hobs.core.design import Design
-from hobs.core.estimator import AgentEstimator, iteration_time
+from hobs.core.estimator import AgentEstimator, iteration_time, propagator
 from hobs.protocol.messages import GraphUpdate, Z
 from hobs.topology.timeline import Timeline
 
-FUTURE_EVENTS = 2
+FUTURE_EVENTS = 3
 """z messages more than this many events ahead are rejected as implausible."""
 
 
@@ -50,6 +54,10 @@ class AgentNode:
         self.timeline = Timeline(design.m)
         self.alive: set[int] = set()
         """Other agents currently alive (liveliness)."""
+        self.first_event: dict[int, int] = {}
+        """Neighbours' first event: an agent is waited for only from there on."""
+        self.joined_at: int | None = None
+        """The sample this agent joined at, when it joined a running swarm."""
         self.topology_alive = True
         self.next_sample = 0
         self.snapshots: dict[int, np.ndarray] = {}
@@ -66,12 +74,33 @@ class AgentNode:
         """Realtime: the latest ``(event, iteration)`` whose slot has opened."""
 
     # -- inputs --------------------------------------------------------------------------
-    def start(self) -> None:
-        """The plant is streaming: send ``z_i(0)`` of the first event."""
+    def start(self, members: list[int] | None = None) -> None:
+        """The plant is streaming from sample 0 with ``members`` alive: send ``z_i(0)``."""
         if not self.started:
             self.started = True
+            for s in members if members is not None else range(1, self.design.m + 1):
+                self.first_event.setdefault(s, 1)
             self._send_initial()
             self._progress()
+
+    def join(self, k: int) -> None:
+        """Join a running swarm at sample ``k`` with the initial estimates: the first event
+        whose window is still ahead is this agent's first."""
+        if self.started:
+            return
+        d = self.design
+        self.started = True
+        self.joined_at = k
+        self.next_sample = k
+        self.event = max(1, -(-(k + d.window_samples) // d.event_samples))
+        self.done = 0
+        self.est.join(propagator(d.A, self.tau_k(1) - k * d.h))
+        self.counts["joined_at_sample"] = k
+        if self.event > d.events:
+            self.finished = True
+            return
+        self._send_initial()
+        self._progress()
 
     def on_samples(self, k0: int, y: np.ndarray) -> None:
         """Samples ``k0 .. k0 + len(y) - 1``: observed once each, in order."""
@@ -107,6 +136,8 @@ class AgentNode:
         if msg.agent in box:
             self.counts["rejected_duplicate"] += 1
             return
+        if msg.agent not in self.first_event and msg.agent in self.alive:
+            self.first_event[msg.agent] = msg.j  # a newcomer takes part from here
         box[msg.agent] = msg.z
         self.counts["z_received"] += 1
         self._progress()
@@ -119,8 +150,16 @@ class AgentNode:
     def on_alive(self, agent: int, alive: bool) -> None:
         if agent == self.id:
             return
-        (self.alive.add if alive else self.alive.discard)(agent)
+        if alive:
+            self.alive.add(agent)
+        else:
+            self.alive.discard(agent)
+            self.first_event.pop(agent, None)  # if it comes back, it joins anew
         self._progress()
+
+    def _awaited(self, s: int) -> bool:
+        """Whether a neighbour's ``z`` is expected in the current event."""
+        return s == self.id or (s in self.alive and self.first_event.get(s, 1 << 30) <= self.event)
 
     def on_topology_alive(self, alive: bool) -> None:
         self.topology_alive = alive
@@ -184,7 +223,7 @@ class AgentNode:
         neighbors = self._neighbors(k) or [self.id]
         box = self.inbox.get((self.event, k - 1), {})
         have = [s for s in neighbors if s in box]
-        expected = [s for s in neighbors if s != self.id and s in self.alive]
+        expected = [s for s in neighbors if s != self.id and self._awaited(s)]
         self.counts["missing"] += sum(1 for s in expected if s not in box)
         return have
 
@@ -197,7 +236,7 @@ class AgentNode:
             return None
         box = self.inbox.get((self.event, k - 1), {})
         use = [s for s in neighbors if s in box]
-        waiting = [s for s in neighbors if s not in box and (s == self.id or s in self.alive)]
+        waiting = [s for s in neighbors if s not in box and self._awaited(s)]
         return None if waiting else use
 
     def _progress(self) -> None:
@@ -217,7 +256,7 @@ class AgentNode:
             return []
         neighbors = self._neighbors(self.done + 1) or []
         box = self.inbox.get((self.event, self.done), {})
-        return [s for s in neighbors if s not in box and s in self.alive]
+        return [s for s in neighbors if s not in box and s != self.id and self._awaited(s)]
 
     def _iterate(self, senders: list[int]) -> None:
         d = self.design

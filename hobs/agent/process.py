@@ -16,15 +16,18 @@ import logging
 import time
 from typing import Any
 
+import msgpack
 import numpy as np
 import zenoh
 
 from hobs.agent.node import AgentNode
 from hobs.core.estimator import iteration_time
 from hobs.deploy.runtime import Process
+from hobs.protocol import codec
 from hobs.protocol.codec import Rejected
 from hobs.protocol.keys import member
 from hobs.protocol.messages import Clock
+from hobs.protocol.netfaults import NetFaults
 
 log = logging.getLogger("hobs")
 
@@ -78,7 +81,7 @@ class AgentShell:
 
     def listen_to(self, agents: set[int]) -> None:
         for s in agents:
-            self.proc.link.subscribe(self.keys.z_of(s), self.on_z, inline=self.lockstep)
+            self.proc.link.subscribe(self.keys.z_of(s), self.on_z, inline=self.lockstep, sender=s)
 
     # -- messages ------------------------------------------------------------------------
     def on_y(self, sample: zenoh.Sample) -> None:
@@ -87,6 +90,8 @@ class AgentShell:
         except Rejected as exc:
             self.proc.reject(str(sample.key_expr), exc)
             return
+        if not self.node.started and self.node.next_sample == 0 and msg.k0 > 0:
+            self._join(msg.k0)  # our first sample is not the stream's first: join it
         self.node.on_samples(msg.k0, msg.y)
 
     def on_z(self, sample: zenoh.Sample) -> None:
@@ -121,10 +126,21 @@ class AgentShell:
             return
         first = self.clock is None
         self.clock = clock
-        if first:
-            self.node.start()
-            if not self.lockstep:
-                self._schedule_slot()
+        if first and clock.k == 0:
+            self.node.start(clock.members)
+        if first and not self.lockstep and self.node.started:
+            self._schedule_slot()
+
+    def _join(self, k: int) -> None:
+        self.node.join(k)
+        log.info(
+            "joined the running swarm at sample %d (t = %.6g s): first event %d",
+            k,
+            k * self.proc.design.h,
+            self.node.event,
+        )
+        if not self.lockstep and self.clock is not None:
+            self._schedule_slot()
 
     def on_alive(self, key: str, alive: bool) -> None:
         who = member(self.keys.parse(key) or ())
@@ -138,6 +154,24 @@ class AgentShell:
             self.node.on_topology_alive(alive)
             if alive and not self.graph_ready.is_set():
                 self.proc.link.spawn(self._query_graph())
+
+    def on_network(self, sample: zenoh.Sample) -> None:
+        """The launcher starts or heals a partition (``{"groups": [[...], ...]}`` or ``None``)."""
+        try:
+            body = msgpack.unpackb(sample.payload.to_bytes(), raw=False)
+            groups = body.get("groups")
+            if groups is not None:
+                groups = [
+                    codec.neighbor_table([g] * self.proc.design.m, self.proc.design.m)[0]
+                    for g in groups
+                ]
+        except (Rejected, ValueError, AttributeError, TypeError, msgpack.UnpackException) as exc:
+            self.proc.reject(
+                str(sample.key_expr), exc if isinstance(exc, Rejected) else Rejected("malformed")
+            )
+            return
+        self.proc.link.faults.partition(groups)
+        log.warning("network partition %s", groups if groups is not None else "healed")
 
     def on_z_query(self, query: zenoh.Query) -> None:
         chunks = self.keys.parse(str(query.key_expr)) or ()
@@ -223,6 +257,11 @@ class AgentShell:
             "slot_lateness_s": percentiles(self.slot_lateness),
             "alive": dict(self.alive_members),
             "listening": sorted(node.listening),
+            "network_faults": dict(self.proc.link.faults.counts) if self.proc.link.faults else {},
+            "first_event": {str(s): j for s, j in node.first_event.items()},
+            "clock": None
+            if self.clock is None
+            else {"wall0": self.clock.wall0, "speed": self.clock.speed},
             "estimate": node.est.estimate.tolist(),
         }
 
@@ -234,7 +273,9 @@ class AgentShell:
         self.loop = asyncio.get_running_loop()
         link, keys = self.proc.link, self.keys
         link.watch_liveliness(keys.all_alive, self.on_alive)
-        link.subscribe(keys.y(self.id), self.on_y)
+        link.faults = NetFaults(self.proc.network, self.id)
+        link.subscribe(keys.network, self.on_network)
+        link.subscribe(keys.y(self.id), self.on_y, sender=0)
         link.subscribe(keys.graph, self.on_graph)
         link.subscribe(keys.clock, self.on_clock)
         link.queryable(f"{keys.prefix}/agent/{self.id}/z/*/*", self.on_z_query)

@@ -6,10 +6,18 @@ import argparse
 import sys
 
 from hobs import __version__
-from hobs.cli import design_cmd, process_cmds, report_cmd, simulate_cmd, swarm_cmd, topology_cmd
+from hobs.cli import (
+    check_cmd,
+    design_cmd,
+    process_cmds,
+    report_cmd,
+    simulate_cmd,
+    swarm_cmd,
+    topology_cmd,
+)
 from hobs.errors import HobsError
 
-COMMANDS = (design_cmd, simulate_cmd, swarm_cmd, process_cmds, topology_cmd, report_cmd)
+COMMANDS = (design_cmd, check_cmd, simulate_cmd, swarm_cmd, process_cmds, topology_cmd, report_cmd)
 
 
 def build_parser() -> argparse.ArgumentParser:

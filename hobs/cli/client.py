@@ -63,12 +63,16 @@ def resolve(swarm: str | None, connect: list[str]) -> tuple[str, list[str], dict
 
 @contextlib.asynccontextmanager
 async def joined(
-    swarm: str, endpoints: list[str], listen: bool = True
+    swarm: str, endpoints: list[str], listen: bool | list[str] = True
 ) -> AsyncIterator[tuple[Link, Keys]]:
-    """A session in the swarm. With ``listen=False`` it only talks to the ``endpoints`` it
-    connects to, and the other members never link to it: a command for one process then
-    costs the rest nothing (a new peer makes every member it links to exchange state)."""
-    ports = [session.endpoint(session.free_ports(1)[0])] if listen else []
+    """A session in the swarm, listening on a free port, on ``listen`` when it is a list, or
+    not at all. Without listening it only talks to the ``endpoints`` it connects to, and the
+    other members never link to it: a command for one process then costs the rest nothing
+    (a new peer makes every member it links to exchange state)."""
+    if isinstance(listen, list):
+        ports = listen
+    else:
+        ports = [session.endpoint(session.free_ports(1)[0])] if listen else []
     async with Link(session.config(ports, endpoints)) as link:
         yield link, Keys(swarm)
 

@@ -1,4 +1,5 @@
-"""``hobs swarm up CONFIG``: the whole swarm as processes on this machine, with a live view."""
+"""``hobs swarm up CONFIG``: the whole swarm as processes on this machine, with a live view;
+``hobs swarm kill|restart|stop|cont WHO``: faults on a running swarm."""
 
 from __future__ import annotations
 
@@ -10,9 +11,9 @@ import signal
 import sys
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
-from hobs.cli.client import joined, wait_for
+from hobs.cli.client import add_client_arguments, joined, member_endpoint, resolve, wait_for
 from hobs.cli.common import add_command, analyze_and_warn, fmt, load_design, stderr, stdout
 from hobs.deploy import registry
 from hobs.errors import HobsError
@@ -22,6 +23,8 @@ if TYPE_CHECKING:
     from hobs.deploy.swarm import Swarm
 
 READY_TIMEOUT = 30.0
+FAULT_FLAGS = ("kill", "restart", "stop", "cont")
+NETWORK_FLAGS = ("drop", "delay", "jitter", "duplicate", "reorder")
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -36,7 +39,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         actions,
         "up",
         "Start plant, agents, topology controller and recorder; watch; stop.",
-        "hobs swarm up examples/paper.toml --mode lockstep --out runs/paper",
+        "hobs swarm up examples/resilient4.toml --kill 2@8 --restart 2@15",
     )
     up.add_argument("config", metavar="CONFIG", help="the TOML config file")
     up.add_argument(
@@ -54,32 +57,91 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     up.add_argument("--out", metavar="RUN", help="run directory (default: runs/NAME)")
     up.add_argument("--swarm", metavar="NAME", help="swarm name (default: the config's name)")
     up.add_argument("--quiet", action="store_true", help="no live view, only the final summary")
+    faults = up.add_argument_group(
+        "scripted faults (WHO is an agent label, plant, topology or recorder; "
+        "T in simulated seconds; repeatable; added to the config's [[faults]])"
+    )
+    for flag, what in (
+        ("kill", "SIGKILL"),
+        ("restart", "kill if alive, then start again"),
+        ("stop", "SIGSTOP: freeze"),
+        ("cont", "SIGCONT: thaw"),
+    ):
+        faults.add_argument(f"--{flag}", action="append", default=[], metavar="WHO@T", help=what)
+    network = up.add_argument_group("network faults (override the config's [network] table)")
+    network.add_argument(
+        "--drop", type=float, metavar="P", help="drop probability of every y and z"
+    )
+    network.add_argument("--delay", type=float, metavar="S", help="added delay, seconds")
+    network.add_argument(
+        "--jitter", type=float, metavar="S", help="uniform +- jitter on the delay, seconds"
+    )
+    network.add_argument(
+        "--duplicate", type=float, metavar="P", help="probability of a second copy"
+    )
+    network.add_argument(
+        "--reorder", type=float, metavar="P", help="probability of being overtaken"
+    )
     up.set_defaults(func=run_up)
+
+    for action, what in (
+        ("kill", "SIGKILL a member of a running swarm (as kill -9 PID would)"),
+        ("restart", "restart a member: it rejoins and converges again"),
+        ("stop", "freeze a member (SIGSTOP): only the lease notices"),
+        ("cont", "thaw a frozen member (SIGCONT)"),
+    ):
+        cmd = add_command(actions, action, what.capitalize() + ".", f"hobs swarm {action} 2")
+        cmd.add_argument("who", metavar="WHO", help="an agent label, plant, topology or recorder")
+        add_client_arguments(cmd)
+        cmd.set_defaults(func=run_control)
 
 
 def run_up(args: argparse.Namespace) -> int:
+    from hobs import config as config_module
+    from hobs.deploy import faults as fault_module
+
     if args.speed <= 0:
         raise HobsError("--speed: must be positive")
     if args.duration is not None and args.duration <= 0:
         raise HobsError("--duration: must be positive")
+    for flag in NETWORK_FLAGS:
+        value = getattr(args, flag)
+        if value is not None and (
+            value < 0 or (flag in ("drop", "duplicate", "reorder") and value > 1)
+        ):
+            raise HobsError(f"--{flag}: {value:g} is out of range")
     design = load_design(args.config, args.duration)
-    swarm_name = args.swarm or design.name
+    cfg = config_module.load(args.config)
+    scripted = fault_module.from_config(cfg)
+    for flag in FAULT_FLAGS:
+        scripted += [fault_module.from_cli(flag, text, design.m) for text in getattr(args, flag)]
+    network = cfg.network.model_dump(by_alias=True)
+    network.update({f: getattr(args, f) for f in NETWORK_FLAGS if getattr(args, f) is not None})
+    name = args.swarm or design.name
     try:
-        check_swarm(swarm_name)
+        check_swarm(name)
     except ValueError as exc:
         raise HobsError(f"--swarm: {exc}") from None
-    if registry.lookup(swarm_name) is not None:
-        raise HobsError(f"a swarm named {swarm_name!r} is already running here; give --swarm NAME")
+    if registry.lookup(name) is not None:
+        raise HobsError(f"a swarm named {name!r} is already running here; give --swarm NAME")
     constants = analyze_and_warn(design)
-    out = Path(args.out) if args.out else Path("runs") / swarm_name
-    return asyncio.run(up(args, design, constants, swarm_name, out))
+    out = Path(args.out) if args.out else Path("runs") / name
+    return asyncio.run(up(args, design, constants, name, out, scripted, network))
 
 
-async def up(args: argparse.Namespace, design, constants, name: str, out: Path) -> int:
+async def up(
+    args: argparse.Namespace,
+    design,
+    constants,
+    name: str,
+    out: Path,
+    scripted: list,
+    network: dict[str, Any],
+) -> int:
     from rich.live import Live
 
     from hobs.deploy.monitor import Monitor, refresh
-    from hobs.deploy.swarm import Swarm
+    from hobs.deploy.swarm import FaultClock, Swarm
     from hobs.protocol.messages import Wire
     from hobs.report.runs import report_run
 
@@ -87,18 +149,24 @@ async def up(args: argparse.Namespace, design, constants, name: str, out: Path) 
     interrupted = asyncio.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, interrupted.set)
-    swarm = Swarm(Path(args.config), design, name, args.mode, args.speed, out)
+    swarm = Swarm(Path(args.config), design, name, args.mode, args.speed, out, network)
     swarm.prepare()
     started = time.monotonic()
     await swarm.start()
     wire = Wire(name, design.n, [a.s_i for a in design.agents], design.q, design.events)
+    clock = FaultClock(args.mode, args.speed)
     code = 0
+    timing: dict[str, float] = {}
     try:
-        async with joined(name, swarm.endpoints) as (link, keys):
+        async with joined(name, swarm.endpoints, listen=[swarm.launcher_endpoint]) as (link, keys):
+            swarm.link = link
             live_view = stdout.is_terminal and not args.quiet
             monitor = Monitor(link, keys, design, wire)
             if live_view:
                 monitor.attach()
+            link.subscribe(keys.clock, lambda s: _on_clock(wire, clock, monitor, s))
+            link.queryable(keys.launcher, lambda q: _on_control(swarm, design.m, q))
+            link.token(keys.alive("launcher"))
             wanted = set(swarm.members)
             ready = asyncio.ensure_future(wait_for(link, keys, wanted, READY_TIMEOUT))
             while not ready.done() and not interrupted.is_set() and not swarm.failed_early():
@@ -124,6 +192,7 @@ async def up(args: argparse.Namespace, design, constants, name: str, out: Path) 
                     f"({args.mode}{'' if args.mode == 'lockstep' else f', speed {args.speed:g}'}); "
                     f"run directory {out}"
                 )
+            faults = asyncio.ensure_future(swarm.run_faults(scripted, clock))
             stop_view = asyncio.Event()
             poller = asyncio.ensure_future(
                 refresh(monitor, 0.25, stop_view) if live_view else stop_view.wait()
@@ -140,20 +209,67 @@ async def up(args: argparse.Namespace, design, constants, name: str, out: Path) 
             else:
                 await _first(finished, interrupted)
             stop_view.set()
-            with contextlib.suppress(Exception):
+            faults.cancel()
+            with contextlib.suppress(Exception, asyncio.CancelledError):
                 await poller
+                await faults
             if interrupted.is_set():
                 code = 130
             timing = {"startup_s": up_after, "run_wall_s": time.monotonic() - started - up_after}
+            swarm.link = None
     finally:
         await swarm.stop()
         swarm.write_manifest()
     if code == 130:
         stderr.print("interrupted: every process stopped")
-    summary, written = report_run(out, design, constants, plot=True, extra={"wall": timing})
+    summary, written = report_run(
+        out,
+        design,
+        constants,
+        plot=True,
+        extra={"wall": timing, "faults_injected": swarm.faults_done},
+    )
     (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
     _show(summary, out, written, timing)
     return code
+
+
+def _on_clock(wire, clock, monitor, sample) -> None:
+    from hobs.protocol.codec import Rejected
+
+    with contextlib.suppress(Rejected):
+        c = wire.read_clock(sample.payload.to_bytes())
+        clock.on_clock(c.t, c.wall0)
+
+
+def _on_control(swarm: Swarm, m: int, query) -> None:
+    """``control/launcher``: ``{"op": "kill" | "restart" | "stop" | "cont", "who": ...}``."""
+    import msgpack
+
+    from hobs.deploy.faults import Fault, member
+
+    def reply(ok: bool, message: str) -> None:
+        query.reply(
+            swarm.keys.launcher, msgpack.packb({"ok": ok, "message": message}, use_bin_type=True)
+        )
+
+    try:
+        body = msgpack.unpackb(
+            query.payload.to_bytes() if query.payload is not None else b"", raw=False
+        )
+        op = body["op"]
+        if op not in FAULT_FLAGS:
+            raise ValueError(f"unknown operation {op!r}")
+        target = member(str(body["who"]), m, "who")
+    except Exception as exc:  # any malformed request gets an answer, never a crash
+        reply(False, f"bad request: {exc}")
+        return
+
+    async def carry_out() -> None:
+        result = await swarm.act(Fault(swarm.sim_time, op, target))
+        reply(not result.startswith(("no member", f"{target} is not")), result)
+
+    swarm.link.spawn(carry_out())
 
 
 async def _first(*aws: asyncio.Future | asyncio.Event) -> None:
@@ -182,7 +298,39 @@ def _show(summary: dict, out: Path, written: list[Path], timing: dict) -> None:
         f"{summary['name']}: {len(summary['event_times'])} events recorded; final relative error "
         f"{fmt(summary['final_relative_error'], 3)}, empirical rate {fmt(summary['empirical_rate'], 3)}/s "
         f"(simulator's local observers {fmt(summary['observer_rate'], 3)}/s); run took "
-        f"{timing['run_wall_s']:.2f} s after a {timing['startup_s']:.2f} s start-up"
+        f"{timing.get('run_wall_s', 0.0):.2f} s after a {timing.get('startup_s', 0.0):.2f} s start-up"
     )
+    for fault in summary.get("faults_injected", []):
+        stdout.print(f"  {fault}")
     for path in [out / "recording.db", out / "summary.json", *written, out / "logs"]:
         stdout.print(f"wrote {path}")
+
+
+def run_control(args: argparse.Namespace) -> int:
+    return asyncio.run(control(args))
+
+
+async def control(args: argparse.Namespace) -> int:
+    import msgpack
+
+    swarm, endpoints, entry = resolve(args.swarm, args.connect)
+    async with joined(swarm, member_endpoint(entry, "launcher", endpoints), listen=False) as (
+        link,
+        keys,
+    ):
+        if "launcher/0" not in await wait_for(link, keys, {"launcher/0"}, args.timeout):
+            raise HobsError(
+                f"swarm {swarm!r} has no launcher answering (was it started with 'hobs swarm up'?)"
+            )
+        payload = msgpack.packb({"op": args.action, "who": args.who}, use_bin_type=True)
+        replies = await link.get(keys.launcher, payload, timeout=args.timeout)
+    if not replies:
+        raise HobsError(
+            f"swarm {swarm!r} has no launcher answering (was it started with 'hobs swarm up'?)"
+        )
+    reply = msgpack.unpackb(replies[0].payload.to_bytes(), raw=False)
+    if not reply.get("ok"):
+        print(f"hobs: error: {reply.get('message')}", file=sys.stderr)
+        return 2
+    print(reply["message"])
+    return 0

@@ -54,6 +54,13 @@ def event_update(expA_tau: np.ndarray, Zq: np.ndarray) -> np.ndarray:
     return Zq @ expA_tau.T
 
 
+def propagator(A: np.ndarray, dt: float) -> np.ndarray:
+    """``e^{A dt}``."""
+    from scipy.linalg import expm
+
+    return expm(A * dt)
+
+
 def predict(expA: np.ndarray, X: np.ndarray) -> np.ndarray:
     """``x_i(t + s) = e^{A s} x_i(t)``, given ``expA = e^{A s}``: the estimates between events."""
     return X @ expA.T
@@ -80,6 +87,15 @@ class AgentEstimator:
         """``x_i`` at the last event (``x_i(0)`` before the first)."""
         self.z: np.ndarray | None = None
         self._offset: np.ndarray | None = None
+        self._to_window = expA_rest
+        """``e^{A (t_j - tau - s)}``, ``s`` the time of ``estimate``: ``e^{A (T - tau)}`` but after a join."""
+
+    def join(self, to_window: np.ndarray) -> None:
+        """Start afresh mid-run: ``x_i = xhat_i(0)`` and ``w_i = w_i(0)`` now, and
+        ``to_window = e^{A (t_j - tau - now)}`` carries the estimate to the next window."""
+        self.estimate = self.design.xhat0.copy()
+        self.w = self.design.w0.copy()
+        self._to_window = to_window
 
     def observe(self, y: np.ndarray) -> None:
         """Advance the local observer over one sample with measurement ``y_i``."""
@@ -91,7 +107,7 @@ class AgentEstimator:
 
     def initial_z(self) -> np.ndarray:
         """``z_i(0) = x_i(t_j - tau) = e^{A (T - tau)} x_i(t_{j-1})``."""
-        return predict(self._expA_rest, self.estimate[None])[0]
+        return predict(self._to_window, self.estimate[None])[0]
 
     def start_window(self, w_window: np.ndarray) -> np.ndarray:
         """Open the window with ``w_i(t_j - tau)``; returns ``z_i(0)``."""
@@ -109,4 +125,5 @@ class AgentEstimator:
         """At ``t_j``: ``x_i(t_j) = e^{A tau} z_i(q)``."""
         self.estimate = event_update(self._expA_tau, self.z[None])[0]
         self.z = None
+        self._to_window = self._expA_rest
         return self.estimate

@@ -51,30 +51,32 @@ def is_strongly_connected(adj: Adjacency) -> bool:
     return count == 1
 
 
-def unreachable(adj: Adjacency) -> dict[int, list[int]]:
-    """For each source label, the labels its information never reaches (empty when none)."""
+def unreachable(adj: Adjacency, labels: Sequence[int] | None = None) -> dict[int, list[int]]:
+    """For each source, the agents its information never reaches (by ``labels``, default 1..m)."""
     from scipy.sparse.csgraph import breadth_first_order
 
     m = adj.shape[0]
+    labels = list(range(1, m + 1)) if labels is None else list(labels)
     flow = adj.T.astype(np.int8)
     result: dict[int, list[int]] = {}
     for j in range(m):
         reached = set(breadth_first_order(flow, j, directed=True, return_predecessors=False))
-        missing = [i + 1 for i in range(m) if i not in reached]
+        missing = [labels[i] for i in range(m) if i not in reached]
         if missing:
-            result[j + 1] = missing
+            result[labels[j]] = missing
     return result
 
 
-def describe_unreachable(adj: Adjacency, limit: int = 3) -> str:
+def describe_unreachable(
+    adj: Adjacency, limit: int = 3, labels: Sequence[int] | None = None, verb: str = "never reaches"
+) -> str:
     """One phrase naming which agents cannot reach which, for error messages."""
-    gaps = unreachable(adj)
+    gaps = unreachable(adj, labels)
     parts = []
     for source, targets in list(gaps.items())[:limit]:
         noun = "agent" if len(targets) == 1 else "agents"
         parts.append(
-            f"information from agent {source} never reaches {noun} "
-            + ", ".join(str(t) for t in targets)
+            f"information from agent {source} {verb} {noun} " + ", ".join(str(t) for t in targets)
         )
     more = len(gaps) - limit
     text = "; ".join(parts)
@@ -118,6 +120,24 @@ class GraphSchedule:
     def is_fixed(self) -> bool:
         return False
 
+    @property
+    def settles_at(self) -> float | None:
+        """The time from which the graph no longer changes (None: it never settles)."""
+        return None
+
+    def among(self, version: int, absent: set[int]) -> Adjacency:
+        """Version ``version`` with the ``absent`` agents (labels) taken out: they neither
+        hear nor are heard (each stays its own neighbour)."""
+        adj = self.graph(version)
+        if not absent:
+            return adj
+        adj = adj.copy()
+        out = [a - 1 for a in absent]
+        adj[out, :] = False
+        adj[:, out] = False
+        np.fill_diagonal(adj, True)
+        return adj
+
 
 class FixedGraph(GraphSchedule):
     """One graph for all time (``graph.neighbors``)."""
@@ -139,6 +159,10 @@ class FixedGraph(GraphSchedule):
     @property
     def is_fixed(self) -> bool:
         return True
+
+    @property
+    def settles_at(self) -> float | None:
+        return 0.0
 
 
 class PiecewiseGraph(GraphSchedule):
@@ -163,6 +187,10 @@ class PiecewiseGraph(GraphSchedule):
     @property
     def last_version(self) -> int:
         return len(self._starts) - 1
+
+    @property
+    def settles_at(self) -> float | None:
+        return self._starts[-1]
 
 
 class RandomGraph(GraphSchedule):
@@ -198,3 +226,42 @@ class RandomGraph(GraphSchedule):
         adj = random_strongly_connected(self.m, self.arc_probability, rng)
         adj.setflags(write=False)
         return adj
+
+    def among(self, version: int, absent: set[int]) -> Adjacency:
+        """Drawn among the present agents only, so it stays strongly connected."""
+        if not absent:
+            return self.graph(version)
+        present = [i for i in range(self.m) if i + 1 not in absent]
+        rng = np.random.default_rng([self.seed, version, *sorted(absent)])
+        adj = np.eye(self.m, dtype=bool)
+        adj[np.ix_(present, present)] = random_strongly_connected(
+            len(present), self.arc_probability, rng
+        )
+        return adj
+
+
+class Without(GraphSchedule):
+    """A schedule with some agents gone, on the remaining ones (relabelled in order)."""
+
+    def __init__(self, base: GraphSchedule, absent: set[int]) -> None:
+        self.base = base
+        self.absent = set(absent)
+        self.present = [i for i in range(base.m) if i + 1 not in self.absent]
+        self.m = len(self.present)
+
+    def version_at(self, t: float) -> int:
+        return self.base.version_at(t)
+
+    def start(self, version: int) -> float:
+        return self.base.start(version)
+
+    def graph(self, version: int) -> Adjacency:
+        return self.base.among(version, self.absent)[np.ix_(self.present, self.present)]
+
+    @property
+    def is_fixed(self) -> bool:
+        return self.base.is_fixed
+
+    @property
+    def settles_at(self) -> float | None:
+        return self.base.settles_at

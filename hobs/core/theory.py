@@ -22,7 +22,7 @@ import numpy as np
 
 from hobs.core.design import Design
 from hobs.core.estimator import iteration_time
-from hobs.core.graph import PiecewiseGraph, flocking_matrix
+from hobs.core.graph import flocking_matrix
 from hobs.core.linalg import mixed_norm
 
 RHO_NODE_BUDGET = 20_000
@@ -222,8 +222,8 @@ def events_to_check(design: Design) -> int:
     g = design.graph
     if g.is_fixed:
         return 1
-    if isinstance(g, PiecewiseGraph):
-        settled = math.ceil((g.start(g.last_version) + design.tau) / design.T) + 1
+    if g.settles_at is not None:
+        settled = math.ceil((g.settles_at + design.tau) / design.T) + 1
         return max(1, min(runs, settled, 200))
     return min(runs, RANDOM_EVENTS_CHECKED)
 

@@ -76,7 +76,7 @@ class Monitor:
 
     def _on_alive(self, key: str, alive: bool) -> None:
         who = member(self.keys.parse(key) or ())
-        if who is None or who[0] == "cli":
+        if who is None or who[0] in ("cli", "launcher"):
             return
         name = f"{who[0]}/{who[1]}"
         if name in self.alive and self.alive[name] != alive:

@@ -14,6 +14,7 @@ import asyncio
 import contextlib
 import ctypes
 import faulthandler
+import json
 import logging
 import os
 import pickle
@@ -58,6 +59,8 @@ class Process:
     started_wall: float = field(default_factory=time.time)
     rejected: Counter[str] = field(default_factory=Counter)
     status_extra: Callable[[], dict[str, Any]] | None = None
+    network: dict[str, Any] = field(default_factory=dict)
+    """Injected network faults (the config's ``[network]`` table, or the launcher's)."""
 
     @property
     def name(self) -> str:
@@ -121,6 +124,7 @@ def add_process_arguments(p: argparse.ArgumentParser) -> None:
         help="a swarm member to connect to (repeatable; default: from the local registry)",
     )
     p.add_argument("--design", metavar="FILE", help=argparse.SUPPRESS)
+    p.add_argument("--network", metavar="JSON", help=argparse.SUPPRESS)
     p.add_argument("--parent", type=int, metavar="PID", help=argparse.SUPPRESS)
     p.add_argument("--log-level", default="INFO", help=argparse.SUPPRESS)
 
@@ -134,6 +138,15 @@ def load(args: argparse.Namespace) -> Design:
     from hobs.core.design import build
 
     return build(config_module.load(args.config))
+
+
+def network_settings(args: argparse.Namespace) -> dict[str, Any]:
+    """The injected network faults: from the launcher, else the config's ``[network]`` table."""
+    if args.network:
+        return json.loads(args.network)
+    from hobs import config as config_module
+
+    return config_module.load(args.config).network.model_dump(by_alias=True)
 
 
 def endpoints(args: argparse.Namespace, swarm: str) -> tuple[list[str], list[str]]:
@@ -184,6 +197,7 @@ def serve(
     design = load(args)
     swarm = args.swarm or design.name
     listen, connect = endpoints(args, swarm)
+    network = network_settings(args) if role == "agent" else {}
     if args.speed <= 0:
         raise HobsError("--speed: must be positive")
 
@@ -195,7 +209,17 @@ def serve(
         wire = Wire(swarm, design.n, [a.s_i for a in design.agents], design.q, design.events)
         async with Link(session.config(listen, connect)) as link:
             proc = Process(
-                role, ident, design, swarm, args.mode, args.speed, link, wire, Keys(swarm), stop
+                role,
+                ident,
+                design,
+                swarm,
+                args.mode,
+                args.speed,
+                link,
+                wire,
+                Keys(swarm),
+                stop,
+                network=network,
             )
             status_key = proc.keys.status(role, ident)
             link.queryable(

@@ -16,9 +16,11 @@ records and at every event; ``plant/clock`` tells the others how far the stream 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import time
 
+import msgpack
 import numpy as np
 import zenoh
 
@@ -38,6 +40,8 @@ BLOCK = 250
 CLOCK_EVERY = 0.05
 """Simulated seconds between clock messages."""
 START_DELAY = 0.2
+RESUME_WAIT = 0.5
+"""Seconds a starting plant looks for running agents before it starts the run afresh."""
 FLUSH_WALL = 0.02
 """Realtime: most wall seconds a due sample waits to be sent."""
 """Realtime: wall seconds between announcing the start and sample 0."""
@@ -53,7 +57,12 @@ class Plant:
         self.x = design.x0.copy()
         self.k = 0
 
-    def advance(self, count: int) -> tuple[np.ndarray, np.ndarray]:
+    def skip(self, until: int) -> None:
+        """Advance the true state to sample ``until`` without producing measurements."""
+        while self.k < until:
+            self.advance(min(until - self.k, 10_000), measure=False)
+
+    def advance(self, count: int, measure: bool = True) -> tuple[np.ndarray, np.ndarray]:
         """The next ``count`` samples: states ``(count, n)`` and stacked outputs ``(count, sum s_i)``."""
         d = self.design
         xs = np.empty((count, d.n))
@@ -65,6 +74,9 @@ class Plant:
             xs[r] = x
             x = d.Ad @ x + (d.bd * nu[r] if nu is not None else 0.0)
         self.x = x
+        if not measure:
+            self.k += count
+            return xs, np.zeros((0, self.C.shape[0]))
         ys = xs @ self.C.T
         if d.noise is not None:
             ys = ys + d.noise.samples(self.k, count)
@@ -87,6 +99,9 @@ class PlantShell:
             self.expected.add("recorder/0")
         self.changed = asyncio.Event()
         self.done_events: dict[int, int] = {}
+        self.members: list[int] = []
+        """Agents alive when the stream started; the throttle waits for them from the start,
+        and for an agent that joins later from its first estimate on."""
         self.wall0 = 0.0
         self.last_clock = -1
         proc.status_extra = lambda: {
@@ -102,6 +117,10 @@ class PlantShell:
             return
         name = f"{who[0]}/{who[1]}"
         (self.alive.add if alive else self.alive.discard)(name)
+        if not alive and who[0] == "agent":
+            self.done_events.pop(who[1], None)
+            if who[1] in self.members:
+                self.members.remove(who[1])
         self.changed.set()
 
     def on_estimate(self, sample: zenoh.Sample) -> None:
@@ -119,9 +138,10 @@ class PlantShell:
     def allowed(self) -> int:
         """Lockstep: how far the stream may go now."""
         live = [int(a.split("/")[1]) for a in self.alive if a.startswith("agent/")]
-        if not live:
+        pacing = [a for a in live if a in self.members or a in self.done_events]
+        if not pacing:
             return self.total
-        slowest = min(self.done_events.get(a, 0) for a in live)
+        slowest = min(self.done_events.get(a, 0) for a in pacing)
         return min(self.total, (slowest + LOOKAHEAD) * self.design.event_samples)
 
     def publish(self, count: int) -> None:
@@ -147,7 +167,9 @@ class PlantShell:
     def _clock(self, k: int, end: bool = False) -> None:
         d, proc = self.design, self.proc
         self.last_clock = k
-        clock = Clock(k, k * d.h, proc.mode, proc.speed, self.wall0, end or k >= self.total)
+        clock = Clock(
+            k, k * d.h, proc.mode, proc.speed, self.wall0, end or k >= self.total, self.members
+        )
         proc.link.put(proc.keys.clock, proc.wire.clock(clock), block=True)
 
     async def run(self) -> None:
@@ -156,10 +178,15 @@ class PlantShell:
         link.watch_liveliness(keys.all_alive, self.on_alive)
         link.subscribe(keys.estimates, self.on_estimate)
         link.token(keys.alive("plant"))
-        await self._wait_for_members()
+        resumed = await self._resume()
+        if not resumed:
+            await self._wait_for_members()
+            self.members = sorted(
+                int(a.split("/")[1]) for a in self.alive if a.startswith("agent/")
+            )
         d = self.design
         if proc.mode == "lockstep":
-            self._clock(0)
+            self._clock(self.plant.k)
             while self.plant.k < self.total:
                 room = self.allowed() - self.plant.k
                 if room <= 0:
@@ -169,8 +196,9 @@ class PlantShell:
                 self.publish(min(BLOCK, room))
                 await asyncio.sleep(0)
         else:
-            self.wall0 = time.time() + START_DELAY
-            self._clock(0)
+            if not resumed:
+                self.wall0 = time.time() + START_DELAY
+            self._clock(self.plant.k)
             step = d.h / proc.speed
             E, W = d.event_samples, d.window_samples
             while self.plant.k < self.total:
@@ -185,6 +213,49 @@ class PlantShell:
                 wake = self.wall0 + min(critical * step, k * step + FLUSH_WALL)
                 await asyncio.sleep(max(0.0, wake - time.time()))
         log.info("plant streamed %d samples (%.6g s)", self.plant.k, self.plant.k * d.h)
+
+    async def _resume(self) -> bool:
+        """A plant started while the agents are already running (it died and came back) picks
+        up the true system where it is now: at the wall clock's time in realtime, where the
+        slowest agent is in lockstep. Returns whether it resumed."""
+        proc, d = self.proc, self.design
+        try:  # the agents, if any are running, show up within the first moments
+            self.changed.clear()
+            await asyncio.wait_for(self._agent_seen(), RESUME_WAIT)
+        except TimeoutError:
+            return False
+        statuses = []
+        for sample in await proc.link.get(proc.keys.all_status, timeout=1.0):
+            with contextlib.suppress(Exception):
+                status = msgpack.unpackb(sample.payload.to_bytes(), raw=False)
+                if (
+                    isinstance(status, dict)
+                    and status.get("role") == "agent"
+                    and status.get("sample", 0) > 0
+                ):
+                    statuses.append(status)
+        if not statuses:
+            return False
+        if proc.mode == "realtime":
+            clock = next((s["clock"] for s in statuses if s.get("clock")), None)
+            if clock is None:
+                return False
+            self.wall0 = float(clock["wall0"])
+            k = int((time.time() - self.wall0) * proc.speed / d.h) + 1
+        else:
+            k = min(int(s["sample"]) for s in statuses)
+            for s in statuses:
+                self.done_events[int(s["id"])] = max(0, int(s["event"]) - 1)
+        k = min(max(k, 0), self.total)
+        self.plant.skip(k)
+        self.members = sorted(int(s["id"]) for s in statuses)
+        log.info("resumed the running swarm at sample %d (t = %.6g s)", k, k * d.h)
+        return True
+
+    async def _agent_seen(self) -> None:
+        while not any(a.startswith("agent/") for a in self.alive):
+            self.changed.clear()
+            await self.changed.wait()
 
     async def _wait_for_members(self) -> None:
         announced = time.monotonic()

@@ -12,6 +12,9 @@ key                                    publisher    payload
 ``hobs/<swarm>/topology/command``      (queryable)  runtime changes: set, remove, add
 ``hobs/<swarm>/alive/<role>/<id>``     everyone     liveliness token
 ``hobs/<swarm>/status/<role>/<id>``    (queryable)  a process's status
+``hobs/<swarm>/fault``                 launcher     an injected fault (for the recording)
+``hobs/<swarm>/control/network``       launcher     a network partition starts or heals
+``hobs/<swarm>/control/launcher``      (queryable)  kill, restart, stop or cont a member
 =====================================  ===========  =============================================
 
 Roles are ``plant``, ``agent``, ``topology``, ``recorder`` and ``cli``; ids are agent labels
@@ -25,7 +28,7 @@ import re
 from dataclasses import dataclass
 
 ROOT = "hobs"
-ROLES = ("plant", "agent", "topology", "recorder", "cli")
+ROLES = ("plant", "agent", "topology", "recorder", "launcher", "cli")
 _NAME = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 
 
@@ -99,6 +102,18 @@ class Keys:
     @property
     def all_status(self) -> str:
         return f"{self.prefix}/status/*/*"
+
+    @property
+    def fault(self) -> str:
+        return f"{self.prefix}/fault"
+
+    @property
+    def network(self) -> str:
+        return f"{self.prefix}/control/network"
+
+    @property
+    def launcher(self) -> str:
+        return f"{self.prefix}/control/launcher"
 
     def parse(self, key: str) -> tuple[str, ...] | None:
         """The chunks of ``key`` after ``hobs/<swarm>/``, or None if it is not this swarm's."""

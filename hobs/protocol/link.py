@@ -31,6 +31,8 @@ from typing import Any
 
 import zenoh
 
+from hobs.protocol.netfaults import NetFaults
+
 log = logging.getLogger(__name__)
 
 MAX_PENDING = 1_000_000
@@ -97,6 +99,9 @@ class Link:
     def __init__(self, config: zenoh.Config) -> None:
         self._config = config
         self.lock = threading.RLock()
+        self.faults: NetFaults | None = None
+        """Injected network faults on subscriptions that name their sender (off: None)."""
+        self.loop: asyncio.AbstractEventLoop | None = None
         self.session: zenoh.Session | None = None
         self.inbox: Inbox | None = None
         self._declared: list[Any] = []
@@ -105,6 +110,7 @@ class Link:
 
     async def __aenter__(self) -> Link:
         loop = asyncio.get_running_loop()
+        self.loop = loop
         self.inbox = Inbox(loop, self.lock)
         self.session = await loop.run_in_executor(None, zenoh.open, self._config)
         return self
@@ -139,7 +145,7 @@ class Link:
         assert inbox is not None
         return zenoh.handlers.Callback(lambda item: inbox.push(handler, item), indirect=True)
 
-    def _inline(self, handler: Callable[[Any], None]) -> zenoh.handlers.Callback:
+    def _locked(self, handler: Callable[[Any], None]) -> Callable[[Any], None]:
         lock, inbox = self.lock, self.inbox
 
         def deliver(item: Any) -> None:
@@ -147,19 +153,41 @@ class Link:
                 if not inbox.closed:
                     run_handler(handler, item)
 
-        return zenoh.handlers.Callback(deliver, indirect=True)
+        return deliver
+
+    def _through_faults(
+        self, deliver: Callable[[Any], None], handler: Callable[[Any], None], sender: int
+    ) -> Callable[[Any], None]:
+        """``deliver`` as the injected network faults of the link from ``sender`` decide."""
+        faults, loop, later = self.faults, self.loop, self._locked(handler)
+
+        def arrive(item: Any) -> None:
+            for delay in faults.decide(sender):
+                if delay <= 0:
+                    deliver(item)
+                else:
+                    loop.call_soon_threadsafe(loop.call_later, delay, later, item)
+
+        return arrive
 
     # -- declarations --------------------------------------------------------------------
     def subscribe(
-        self, key: str, handler: Callable[[zenoh.Sample], None], inline: bool = False
+        self,
+        key: str,
+        handler: Callable[[zenoh.Sample], None],
+        inline: bool = False,
+        sender: int | None = None,
     ) -> None:
         """Deliver samples on ``key`` to ``handler``: on the loop, or ``inline`` on Zenoh's
-        callback thread (see the module docstring). Idempotent per key."""
+        callback thread (see the module docstring). ``sender`` names the link for injected
+        network faults (an agent label, 0 for the plant). Idempotent per key."""
         if key in self._subscriptions:
             return
-        sub = self.session.declare_subscriber(
-            key, self._inline(handler) if inline else self._callback(handler)
-        )
+        inbox = self.inbox
+        deliver = self._locked(handler) if inline else (lambda item: inbox.push(handler, item))
+        if self.faults is not None and sender is not None:
+            deliver = self._through_faults(deliver, handler, sender)
+        sub = self.session.declare_subscriber(key, zenoh.handlers.Callback(deliver, indirect=True))
         self._subscriptions[key] = sub
         self._declared.append(sub)
 

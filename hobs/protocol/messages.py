@@ -45,6 +45,8 @@ class Clock:
     speed: float
     wall0: float
     end: bool = False
+    members: list[int] = field(default_factory=list)
+    """The agents alive when the stream started: they take part from event 1."""
 
 
 @dataclass(frozen=True)
@@ -154,6 +156,7 @@ class Wire:
             speed=c.speed,
             wall0=c.wall0,
             end=c.end,
+            members=c.members,
         )
 
     def read_clock(self, payload: bytes) -> Clock:
@@ -161,6 +164,7 @@ class Wire:
         mode = body.get("mode")
         if mode not in ("lockstep", "realtime") or not isinstance(body.get("end"), bool):
             raise Rejected("malformed", "clock mode or end")
+        members = codec.neighbor_table([body.get("members")] * self.m, self.m)[0]
         return Clock(
             codec.integer(body, "k"),
             body["t"],
@@ -168,6 +172,7 @@ class Wire:
             codec.real(body, "speed"),
             codec.real(body, "wall0"),
             body["end"],
+            members,
         )
 
     # -- agents --------------------------------------------------------------------------

@@ -16,6 +16,7 @@ from pathlib import Path
 import zenoh
 
 from hobs.deploy.runtime import Process
+from hobs.protocol import codec
 from hobs.protocol.codec import Rejected
 from hobs.protocol.keys import member
 from hobs.recorder.store import FILENAME, Store, vector
@@ -32,6 +33,7 @@ class RecorderShell:
         out.mkdir(parents=True, exist_ok=True)
         self.store = Store(out / FILENAME)
         self.now = 0.0
+        self.clock = None
         self.timer: asyncio.TimerHandle | None = None
         self.last_estimate: dict[int, int] = {}
         for key, value in {
@@ -104,11 +106,38 @@ class RecorderShell:
                 self.store.add("faults", (time.time(), v.at, "graph", v.reason))
         self._queued()
 
+    def on_clock(self, sample: zenoh.Sample) -> None:
+        try:
+            self.clock = self.proc.wire.read_clock(sample.payload.to_bytes())
+        except Rejected as exc:
+            self.proc.reject(str(sample.key_expr), exc)
+            return
+        self.now = max(self.now, self.clock.t)
+
+    def sim_time(self) -> float:
+        """Now in simulated seconds: by the wall clock in realtime (the plant may be down)."""
+        c = self.clock
+        if c is not None and c.mode == "realtime" and c.wall0:
+            return max(self.now, (time.time() - c.wall0) * c.speed)
+        return self.now
+
+    def on_fault(self, sample: zenoh.Sample) -> None:
+        try:
+            body = codec.decode(sample.payload.to_bytes(), "fault", self.proc.swarm, "launcher/0")
+            detail = body.get("detail")
+            if not isinstance(detail, str) or not isinstance(body.get("action"), str):
+                raise Rejected("malformed", "fault")
+        except Rejected as exc:
+            self.proc.reject(str(sample.key_expr), exc)
+            return
+        self.store.add("faults", (time.time(), body["t"], body["action"], detail))
+        self._queued()
+
     def on_alive(self, key: str, alive: bool) -> None:
         who = member(self.proc.keys.parse(key) or ())
-        if who is None or who[0] == "cli":
+        if who is None or who[0] in ("cli", "launcher"):
             return
-        self.store.add("membership", (time.time(), self.now, who[0], who[1], int(alive)))
+        self.store.add("membership", (time.time(), self.sim_time(), who[0], who[1], int(alive)))
         self._queued()
         if who[0] == "topology" and alive:  # what it published before we could hear it
             self.proc.link.spawn(self._query_graph())
@@ -122,6 +151,8 @@ class RecorderShell:
         link.subscribe(keys.truth, self.on_truth)
         link.subscribe(keys.estimates, self.on_estimate)
         link.subscribe(keys.graph, self.on_graph)
+        link.subscribe(keys.fault, self.on_fault)
+        link.subscribe(keys.clock, self.on_clock)
         link.watch_liveliness(keys.all_alive, self.on_alive)
         await self._query_graph()
         self.flush()

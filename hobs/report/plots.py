@@ -76,8 +76,11 @@ def paper_figure(
         )
     for (label, values), style in zip(bounds, BOUND_STYLES, strict=False):
         ax.semilogy(t, np.maximum(values, TINY), label=label, **style)
-    low = max(np.min(np.maximum(err, TINY)) / 10, TINY)
-    high = max([np.max(err)] + [float(np.max(v)) for _, v in bounds]) * 10
+    finite = err[np.isfinite(err)]
+    low = max(float(np.min(np.maximum(finite, TINY))) / 10 if finite.size else TINY, TINY)
+    tops = [float(np.max(finite))] if finite.size else [1.0]
+    tops += [float(np.nanmax(v)) for _, v in bounds if np.isfinite(v).any()]
+    high = max(tops) * 10
     ax.set_ylim(low, high)
     ax.set_ylabel("$|x_i - x|_2$")
     ax.set_xlabel("time t (s)")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import warnings
 from typing import Any
 
 import numpy as np
@@ -26,7 +27,8 @@ def decaying_part(t: np.ndarray, error: np.ndarray, scale: np.ndarray) -> np.nda
     """
     if error.size == 0:
         return np.arange(0)
-    tail = float(np.min(error[-max(1, error.size // 4) :]))
+    last = error[-max(1, error.size // 4) :]
+    tail = float(np.nanmin(last)) if np.isfinite(last).any() else 0.0
     floor = np.maximum(MACHINE_FLOOR * scale, tail)
     below = np.flatnonzero(error <= 10 * floor)
     end = int(below[0]) if below.size else error.size
@@ -36,7 +38,7 @@ def decaying_part(t: np.ndarray, error: np.ndarray, scale: np.ndarray) -> np.nda
 def empirical_rate(t: np.ndarray, error: np.ndarray, scale: np.ndarray) -> float | None:
     """Least-squares slope of ``-ln error`` against time over the decaying part."""
     idx = decaying_part(t, error, scale)
-    idx = idx[error[idx] > 0]
+    idx = idx[np.isfinite(error[idx]) & (error[idx] > 0)]
     if idx.size < 3:
         return None
     slope = np.polyfit(t[idx], -np.log(error[idx]), 1)[0]
@@ -53,7 +55,9 @@ def build_summary(
 ) -> dict[str, Any]:
     """The summary object: errors at every event, rates, and ``extra`` fields as given."""
     per_agent = event_errors(event_x, event_xhat)
-    error = per_agent.max(axis=1) if per_agent.size else np.zeros(0)
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # an event no agent reported is NaN
+        error = np.nanmax(per_agent, axis=1) if per_agent.size else np.zeros(0)
     scale = np.linalg.norm(event_x, axis=1)
     with np.errstate(divide="ignore", invalid="ignore"):
         relative = np.where(scale > 0, error / scale, np.inf)
@@ -63,6 +67,7 @@ def build_summary(
         "relative_error": relative.tolist(),
         "per_agent_error": {str(i): per_agent[:, k].tolist() for k, i in enumerate(agent_ids)},
         "empirical_rate": empirical_rate(event_t, error, scale),
+        "agents_reporting": np.isfinite(per_agent).sum(axis=1).tolist() if per_agent.size else [],
         "final_error": float(error[-1]) if error.size else None,
         "final_relative_error": float(relative[-1]) if error.size else None,
         "lambda": lambda_,

@@ -85,15 +85,7 @@ class Controller:
 
     def _base(self, t: float, absent: set[int]) -> np.ndarray:
         g = self.design.graph
-        version = g.version_at(t)
-        if not isinstance(g, graphs.RandomGraph) or not absent:
-            return g.graph(version)
-        present = [i for i in range(self.m) if i + 1 not in absent]
-        rng = np.random.default_rng([g.seed, version, *sorted(absent)])
-        sub = graphs.random_strongly_connected(len(present), g.arc_probability, rng)
-        adj = np.eye(self.m, dtype=bool)
-        adj[np.ix_(present, present)] = sub
-        return adj
+        return g.among(g.version_at(t), absent)
 
     def change_points(
         self, t0: float, t1: float, changes: list[Change] | None = None
@@ -192,12 +184,9 @@ class Controller:
             present = [i for i in range(self.m) if i + 1 not in absent]
             adj = graphs.from_neighbor_lists(lists, self.m)[np.ix_(present, present)]
             if not graphs.is_strongly_connected(adj):
-                labels = {k + 1: present[k] + 1 for k in range(len(present))}
-                gaps = graphs.unreachable(adj)
-                source, targets = next(iter(gaps.items()))
+                gaps = graphs.describe_unreachable(
+                    adj, limit=1, labels=[i + 1 for i in present], verb="would never reach"
+                )
                 raise Refused(
-                    f"the graph from t = {t:g} s would not be strongly connected: information from "
-                    f"agent {labels[source]} would never reach agent"
-                    f"{'s' if len(targets) > 1 else ''} {', '.join(str(labels[x]) for x in targets)}"
-                    " (--force to apply anyway)"
+                    f"the graph from t = {t:g} s would not be strongly connected: {gaps} (--force to apply anyway)"
                 )

@@ -14,6 +14,8 @@ import zenoh
 
 from hobs.deploy.runtime import Process
 from hobs.protocol.codec import Rejected
+from hobs.protocol.keys import member
+from hobs.protocol.messages import Command
 from hobs.topology.controller import Controller, Refused
 
 log = logging.getLogger("hobs")
@@ -26,6 +28,8 @@ class TopologyShell:
         self.now = 0.0
         self.accepted: list[str] = []
         self.refused = 0
+        self.alive: set[int] = set()
+        self.removed: set[int] = set()
         proc.status_extra = self.status
 
     def status(self) -> dict:
@@ -92,9 +96,53 @@ class TopologyShell:
                 reply = {"ok": True, "message": text, "at": change.at}
         query.reply(self.proc.keys.command, msgpack.packb(reply, use_bin_type=True))
 
+    def on_alive(self, key: str, alive: bool) -> None:
+        """An agent died: take it out of the graph (and say if the rest cannot estimate x);
+        it came back: put it in again. Both from the first window after the horizon."""
+        who = member(self.proc.keys.parse(key) or ())
+        if who is None or who[0] != "agent" or not 1 <= who[1] <= self.proc.design.m:
+            return
+        agent = who[1]
+        if self.controller.default_time() > self.proc.design.duration:
+            return  # the run is over (agents leave when they are done)
+        if alive:
+            self.alive.add(agent)
+            if agent in self.removed:
+                self.removed.discard(agent)
+                self._change(Command("add", agent, None, None, True), "came back")
+            return
+        if agent not in self.alive:
+            return
+        self.alive.discard(agent)
+        self.removed.add(agent)
+        self._change(Command("remove", agent, None, None, True), "died")
+        from hobs.core.resilience import check_loss
+
+        loss = check_loss(self.proc.design, set(self.removed), certify=False)
+        if not loss.survivable:
+            log.warning(
+                "without agent%s %s the swarm cannot estimate the whole state: %s",
+                "s" if len(self.removed) > 1 else "",
+                ", ".join(map(str, sorted(self.removed))),
+                loss.reason(),
+            )
+        else:
+            log.info("agents %s can still estimate the whole state", sorted(self.alive))
+
+    def _change(self, cmd: Command, why: str) -> None:
+        try:
+            change = self.controller.apply(cmd)
+        except Refused as exc:
+            log.warning("agent %d %s, but the graph is not changed: %s", cmd.agent, why, exc)
+            return
+        text = f"{change.describe()} from t = {change.at:.6g} s (agent {cmd.agent} {why})"
+        self.accepted.append(text)
+        log.info("%s", text)
+
     async def run(self) -> None:
         link, keys = self.proc.link, self.proc.keys
         self.publish(0.0)
+        link.watch_liveliness(f"{keys.prefix}/alive/agent/*", self.on_alive)
         link.queryable(keys.graph, self.on_graph_query)
         link.queryable(keys.command, self.on_command)
         link.subscribe(keys.clock, self.on_clock)

@@ -1,0 +1,93 @@
+"""Scripted faults: what happens to which process at which simulated time.
+
+From the config (``[[faults]]``) or the command line (``--kill 2@8``). Targets are members:
+``agent/<i>``, ``plant/0``, ``topology/0``, ``recorder/0``; a partition is two faults, one
+that splits the agents into groups and one that heals it.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+from hobs.config import Config, FaultConfig
+from hobs.errors import ConfigError, HobsError
+
+AGENT_ACTIONS = ("kill", "restart", "stop", "cont")
+PROCESS_ACTIONS = {
+    "kill_plant": ("kill", "plant/0"),
+    "restart_plant": ("restart", "plant/0"),
+    "kill_topology": ("kill", "topology/0"),
+    "restart_topology": ("restart", "topology/0"),
+    "kill_recorder": ("kill", "recorder/0"),
+    "restart_recorder": ("restart", "recorder/0"),
+}
+
+
+@dataclass(frozen=True)
+class Fault:
+    at: float
+    action: str
+    """``kill``, ``restart``, ``stop`` (SIGSTOP), ``cont`` (SIGCONT), ``partition`` or ``heal``."""
+    target: str
+    groups: tuple[tuple[int, ...], ...] | None = None
+
+    def describe(self) -> str:
+        if self.action == "partition":
+            return "partition " + " | ".join(",".join(map(str, g)) for g in self.groups)
+        if self.action == "heal":
+            return "heal the partition"
+        return f"{self.action} {self.target}"
+
+
+def member(text: str, m: int, field: str) -> str:
+    """``"2"`` -> ``agent/2``; ``plant``, ``topology``, ``recorder`` -> ``<role>/0``."""
+    text = text.strip().lower()
+    if text in ("plant", "topology", "recorder"):
+        return f"{text}/0"
+    name = text[len("agent/") :] if text.startswith("agent/") else text
+    if not name.isdigit() or not 1 <= int(name) <= m:
+        raise ConfigError(
+            field, f"{text!r} is not an agent (agents are 1..{m}) nor plant, topology or recorder"
+        )
+    return f"agent/{int(name)}"
+
+
+def from_config(config: Config) -> list[Fault]:
+    m = len(config.agents)
+    out: list[Fault] = []
+    for k, f in enumerate(config.faults, start=1):
+        out += _expand(f, m, f"faults[{k}]")
+    return sorted(out, key=lambda f: f.at)
+
+
+def _expand(f: FaultConfig, m: int, field: str) -> list[Fault]:
+    action = f.action
+    if action in AGENT_ACTIONS:
+        return [Fault(f.at, action, member(str(getattr(f, action)), m, f"{field}.{action}"))]
+    if action in PROCESS_ACTIONS:
+        what, target = PROCESS_ACTIONS[action]
+        return [Fault(f.at, what, target)]
+    groups = tuple(tuple(sorted(set(g))) for g in f.partition)
+    for g in groups:
+        for a in g:
+            if not 1 <= a <= m:
+                raise ConfigError(f"{field}.partition", f"{a} is not an agent (agents are 1..{m})")
+    return [Fault(f.at, "partition", "network", groups), Fault(f.until, "heal", "network")]
+
+
+CLI_FAULT = re.compile(r"^\s*([A-Za-z0-9/]+)\s*@\s*([0-9.eE+-]+)\s*$")
+
+
+def from_cli(action: str, text: str, m: int) -> Fault:
+    """``--kill 2@8`` -> kill agent 2 at t = 8 s (``--kill plant@8`` for the plant)."""
+    match = CLI_FAULT.match(text)
+    try:
+        at = float(match.group(2)) if match else -1.0
+    except ValueError:
+        at = -1.0
+    if match is None or at < 0:
+        raise HobsError(
+            f"--{action}: {text!r} is not WHO@TIME (for example 2@8: agent 2 at t = 8 s)"
+        )
+    return Fault(at, action, member(match.group(1), m, f"--{action}"))
