@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hobs.agent.node import AgentNode
+from hobs.agent.node import BEFORE_START, AgentNode
 from hobs.core.graph import is_strongly_connected
 from hobs.protocol import codec
 from hobs.protocol.codec import Rejected
@@ -257,6 +257,11 @@ def test_node_counts_stale_duplicate_and_future() -> None:
 
     node = AgentNode(design, 1, True, Out())
     z = np.zeros(4)
+    for j in range(1, 200):  # before it starts, a node cannot tell the future: it keeps a few
+        node.on_z(Z(3, j, 0, 0.5, z))
+    assert len(node.inbox) == BEFORE_START
+    node.start()
+    assert list(node.inbox) == [(1, 0)]  # only its own z(0): event 1 is the first
     node.on_z(Z(2, 1, 0, 0.5, z))
     node.on_z(Z(2, 1, 0, 0.5, z))
     node.on_z(Z(2, 9, 0, 0.5, z))
@@ -306,3 +311,33 @@ def test_removing_an_agent_keeps_random_graphs_strongly_connected() -> None:
             assert v.absent == [4] and all(4 not in n for k, n in enumerate(v.neighbors) if k != 3)
         else:
             assert v.absent == []
+
+
+def test_lockstep_node_waits_for_a_block_that_was_overtaken() -> None:
+    design = example("paper", run={"duration": 3.0})
+    nodes = {}
+    ys = np.arange(40.0).reshape(40, 1)
+
+    class Out:
+        def publish_z(self, *a):
+            pass
+
+        def publish_estimate(self, *a):
+            pass
+
+        def listen_to(self, agents):
+            pass
+
+    for lockstep in (True, False):
+        node = nodes[lockstep] = AgentNode(design, 1, lockstep, Out())
+        node.on_samples(0, ys[:10])
+        node.on_samples(20, ys[20:30])  # came before the block it follows
+        node.on_samples(10, ys[10:20])
+        node.on_samples(30, ys[30:])
+    assert nodes[True].next_sample == 40 and nodes[True].counts["samples_missing"] == 0
+    assert nodes[False].counts["samples_missing"] == 10  # realtime does not wait: time moves on
+    stuck = nodes[True]
+    stuck.on_samples(50, ys[:10])  # 40..49 never come
+    assert stuck.next_sample == 40
+    stuck.skip_gap()
+    assert stuck.next_sample == 60 and stuck.counts["samples_missing"] == 10

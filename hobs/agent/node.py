@@ -34,6 +34,10 @@ from hobs.topology.timeline import Timeline
 
 FUTURE_EVENTS = 3
 """z messages more than this many events ahead are rejected as implausible."""
+REORDER_BLOCKS = 16
+"""Lockstep: blocks of samples held back while an earlier one is still to come."""
+BEFORE_START = 64
+"""Iterations' worth of z kept before this agent joins (it does not yet know the event)."""
 
 
 class Outputs(Protocol):
@@ -67,6 +71,10 @@ class AgentNode:
         self.started = False
         self.finished = False
         self.inbox: dict[tuple[int, int], dict[int, np.ndarray]] = defaultdict(dict)
+        self.pending: dict[int, np.ndarray] = {}
+        """Lockstep: blocks of samples that came before the ones ahead of them."""
+        self.used: dict[tuple[int, int], list[int]] = {}
+        """Whose ``z`` each past iteration of this event and the last averaged."""
         self.counts: Counter[str] = Counter()
         self.listening: set[int] = set()
         self.neighbors_used: list[int] = []
@@ -80,6 +88,9 @@ class AgentNode:
             self.started = True
             for s in members if members is not None else range(1, self.design.m + 1):
                 self.first_event.setdefault(s, 1)
+                if s != self.id:
+                    self.alive.add(s)  # the plant saw it alive; its token may reach us later
+            self._keep_plausible()
             self._send_initial()
             self._progress()
 
@@ -96,14 +107,50 @@ class AgentNode:
         self.done = 0
         self.est.join(propagator(d.A, self.tau_k(1) - k * d.h))
         self.counts["joined_at_sample"] = k
+        self._keep_plausible()
         if self.event > d.events:
             self.finished = True
             return
         self._send_initial()
         self._progress()
 
+    def _keep_plausible(self) -> None:
+        """On starting: forget what was kept before of events that are not plausible now."""
+        for s, first in self.first_event.items():
+            self.first_event[s] = min(first, self.event + FUTURE_EVENTS)
+        for key in list(self.inbox):
+            if not self.event <= key[0] <= self.event + FUTURE_EVENTS:
+                del self.inbox[key]
+
     def on_samples(self, k0: int, y: np.ndarray) -> None:
-        """Samples ``k0 .. k0 + len(y) - 1``: observed once each, in order."""
+        """Samples ``k0 .. k0 + len(y) - 1``: observed once each, in order.
+
+        In lockstep a block that comes before the ones ahead of it (a copy of it overtook
+        them) waits for them, up to ``REORDER_BLOCKS`` blocks; in realtime, and past that, the
+        gap is predicted over and counted missing (so it is when ``skip_gap`` is called: the
+        process does when the node has waited for a while)."""
+        if self.lockstep and k0 > self.next_sample:
+            self.pending.setdefault(k0, y)
+            if len(self.pending) <= REORDER_BLOCKS:
+                return
+            k0 = min(self.pending)
+            y = self.pending.pop(k0)
+        self._take_samples(k0, y)
+        self._take_pending()
+
+    def skip_gap(self) -> None:
+        """Lockstep: stop waiting for samples that did not come; predict over them."""
+        if self.pending:
+            k0 = min(self.pending)
+            self._take_samples(k0, self.pending.pop(k0))
+            self._take_pending()
+
+    def _take_pending(self) -> None:
+        while self.pending and min(self.pending) <= self.next_sample:
+            k = min(self.pending)
+            self._take_samples(k, self.pending.pop(k))
+
+    def _take_samples(self, k0: int, y: np.ndarray) -> None:
         end = k0 + y.shape[0]
         if end <= self.next_sample:
             self.counts["samples_stale"] += y.shape[0]
@@ -126,26 +173,38 @@ class AgentNode:
     def on_z(self, msg: Z) -> None:
         """A neighbour's ``z_s(k)`` of event ``j`` (already validated against its key)."""
         key = (msg.j, msg.k)
-        if msg.j > self.event + FUTURE_EVENTS:
+        if self.started and msg.j > self.event + FUTURE_EVENTS:
             self.counts["rejected_future"] += 1
             return
+        if msg.agent not in self.first_event and msg.agent in self.alive:
+            # a newcomer takes part from here; so, to an agent about to join, does a running
+            # one. Registered even from a late z: a neighbour that is not waited for would
+            # never catch up.
+            self.first_event[msg.agent] = msg.j
         if key < (self.event, self.done):
-            self.counts["late" if msg.j == self.event else "rejected_stale"] += 1
+            if msg.agent in self.used.get(key, ()):
+                self.counts["rejected_duplicate"] += 1
+            else:
+                self.counts["late" if msg.j == self.event else "rejected_stale"] += 1
             return
         box = self.inbox[key]
         if msg.agent in box:
             self.counts["rejected_duplicate"] += 1
             return
-        if msg.agent not in self.first_event and msg.agent in self.alive:
-            self.first_event[msg.agent] = msg.j  # a newcomer takes part from here
         box[msg.agent] = msg.z
+        if not self.started and len(self.inbox) > BEFORE_START:
+            del self.inbox[min(self.inbox)]
         self.counts["z_received"] += 1
         self._progress()
 
-    def on_graph(self, update: GraphUpdate) -> None:
-        self.timeline.update(update)
+    def on_graph(self, update: GraphUpdate) -> bool:
+        """Merge a graph update; False if it told nothing new (a replay)."""
+        horizon = self.timeline.horizon
+        if not self.timeline.update(update) and self.timeline.horizon == horizon:
+            return False
         self._update_listening()
         self._progress()
+        return True
 
     def on_alive(self, agent: int, alive: bool) -> None:
         if agent == self.id:
@@ -268,6 +327,7 @@ class AgentNode:
         self.neighbors_used = senders
         z = self.est.iterate(np.stack([box[s] for s in senders]))
         del self.inbox[(j, k - 1)]
+        self.used[(j, k - 1)] = senders
         self.done = k
         self.counts["iterations"] += 1
         if k < d.q:
@@ -281,6 +341,7 @@ class AgentNode:
         if self.finished:
             return
         self.event, self.done = j + 1, 0
+        self.used = {key: s for key, s in self.used.items() if key[0] == j}
         self.timeline.forget_before(self.tau_k(1) - d.T)
         self._send_initial()
         self._update_listening()

@@ -20,7 +20,7 @@ import msgpack
 import numpy as np
 import zenoh
 
-from hobs.agent.node import AgentNode
+from hobs.agent.node import FUTURE_EVENTS, AgentNode
 from hobs.core.estimator import iteration_time
 from hobs.deploy.runtime import Process
 from hobs.protocol import codec
@@ -36,6 +36,9 @@ DEADLINE = 0.9
 FETCH_AFTER = 0.2
 """Lockstep: how long the node may wait on a neighbour's z before asking its queryable."""
 HISTORY_EVENTS = 2
+"""Events of this agent's own z kept for neighbours that ask for one they missed."""
+AHEAD_SAMPLES_S = 1.0
+"""Samples further ahead of the plant's clock than this (simulated seconds) are rejected."""
 
 
 class AgentShell:
@@ -90,9 +93,31 @@ class AgentShell:
         except Rejected as exc:
             self.proc.reject(str(sample.key_expr), exc)
             return
+        if self.node.started and msg.k0 > self._plausible_sample():
+            self.proc.reject(str(sample.key_expr), Rejected("future", f"samples from {msg.k0}"))
+            return
         if not self.node.started and self.node.next_sample == 0 and msg.k0 > 0:
             self._join(msg.k0)  # our first sample is not the stream's first: join it
         self.node.on_samples(msg.k0, msg.y)
+
+    def _plausible_sample(self) -> int:
+        """The furthest sample the plant can have sent by now: in lockstep a few events past
+        ours (the plant never runs further ahead), in realtime the clock's sample now."""
+        d, node = self.proc.design, self.node
+        if self.lockstep or self.clock is None:
+            return node.next_sample + FUTURE_EVENTS * d.event_samples
+        now = (time.time() - self.clock.wall0) * self.clock.speed
+        return max(node.next_sample, int((now + AHEAD_SAMPLES_S) / d.h))
+
+    def rejected(self) -> dict[str, int]:
+        """Messages turned away, by reason: malformed on the wire (the codec's reasons), or
+        implausible to the estimator (``future``, ``stale``, ``duplicate``)."""
+        out = collections.Counter(self.proc.rejected)
+        c = self.node.counts
+        for reason in ("future", "stale", "duplicate"):
+            out[reason] += c[f"rejected_{reason}"]
+        out["stale"] += c["samples_stale"]
+        return {reason: n for reason, n in sorted(out.items()) if n}
 
     def on_z(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
@@ -114,7 +139,8 @@ class AgentShell:
         except Rejected as exc:
             self.proc.reject(str(sample.key_expr), exc)
             return
-        self.node.on_graph(update)
+        if not self.node.on_graph(update):
+            self.node.counts["graph_repeated"] += 1  # as the answer to our query, or a replay
         if len(self.node.timeline):
             self.graph_ready.set()
 
@@ -125,6 +151,9 @@ class AgentShell:
             self.proc.reject(str(sample.key_expr), exc)
             return
         first = self.clock is None
+        if not first and clock.k < self.clock.k:
+            self.proc.reject(str(sample.key_expr), Rejected("stale", f"clock at sample {clock.k}"))
+            return
         self.clock = clock
         if first and clock.k == 0:
             self.node.start(clock.members)
@@ -147,7 +176,16 @@ class AgentShell:
         if who is None:
             return
         role, ident = who
-        self.alive_members[f"{role}/{ident}"] = alive
+        name = f"{role}/{ident}"
+        if self.node.started and self.alive_members.get(name) != alive and role != "cli":
+            log.info(
+                "%s %s (event %d, iteration %d)",
+                name,
+                "is alive" if alive else "left",
+                self.node.event,
+                self.node.done,
+            )
+        self.alive_members[name] = alive
         if role == "agent":
             self.node.on_alive(ident, alive)
         elif role == "topology":
@@ -218,18 +256,20 @@ class AgentShell:
             self.node.on_slot(j, k, deadline)
         self._schedule_slot()
 
-    def _watch(self, seen: tuple[int, int]) -> None:
+    def _watch(self, seen: tuple[int, int, int]) -> None:
         """Lockstep: every ``FETCH_AFTER`` s, ask the neighbours for a ``z`` the node has
-        waited on since the last look (a lost message must not stall the swarm)."""
+        waited on since the last look, and stop waiting for samples that did not come (a
+        lost message must not stall the swarm)."""
         with self.proc.link.lock:
             node = self.node
-            state = (node.event, node.done)
+            state = (node.event, node.done, node.next_sample)
             if node.finished:
                 return
             if state == seen:
                 for s in node.waiting_for():
                     node.counts["fetched"] += 1
-                    self.proc.link.spawn(self._fetch_one(s, *state))
+                    self.proc.link.spawn(self._fetch_one(s, node.event, node.done))
+                node.skip_gap()
         self.loop.call_later(FETCH_AFTER, self._watch, state)
 
     async def _fetch_one(self, s: int, j: int, k: int) -> None:
@@ -250,6 +290,7 @@ class AgentShell:
             "neighbors": node.neighbors_used,
             "graph_version": None if version is None else version.version,
             "horizon": node.timeline.horizon if np.isfinite(node.timeline.horizon) else None,
+            "rejected": self.rejected(),
             "counts": dict(node.counts),
             "late": node.counts["late"],
             "missing": node.counts["missing"],
@@ -283,7 +324,7 @@ class AgentShell:
         await self.graph_ready.wait()
         link.token(keys.alive("agent", self.id))
         if self.lockstep:
-            self._watch((0, 0))
+            self._watch((0, 0, 0))
         log.info(
             "agent %d ready (graph version %s, horizon %.3g s)",
             self.id,
@@ -304,7 +345,7 @@ class AgentShell:
             c["late"],
             c["missing"],
             c["samples_missing"],
-            dict(self.proc.rejected) or "none",
+            self.rejected() or "none",
             period.get("p50", 0) * 1e6,
             period.get("p99", 0) * 1e6,
             lateness.get("p99", 0) * 1e3,

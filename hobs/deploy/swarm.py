@@ -88,6 +88,8 @@ class Swarm:
     faults_done: list[str] = field(default_factory=list)
     pending_restart: bool = False
     """A scripted restart of the plant is due: the run is not over while it is down."""
+    clock: Any = None
+    """The ``FaultClock`` the scripted faults run on."""
 
     @property
     def endpoints(self) -> list[str]:
@@ -185,6 +187,8 @@ class Swarm:
         if member.process is process:
             member.exit_code = code
         self.exited.set()
+        if self.clock is not None:
+            self.clock.poke()  # a fault may wait for this (a restart of the plant in lockstep)
 
     def register(self) -> None:
         registry.register(
@@ -265,6 +269,10 @@ class Swarm:
                 member.stopped = fault.action == "stop"
                 done = f"{fault.action} {member.name} (pid {member.pid})"
             else:
+                if self.mode == "lockstep" and member.role == "agent" and self.link is not None:
+                    self.link.put(
+                        self.keys.hold, msgpack.packb({"hold_for": member.name}, use_bin_type=True)
+                    )
                 if member.running:
                     self.signal(member, signal.SIGCONT)
                     self.signal(member, signal.SIGKILL)
@@ -295,6 +303,7 @@ class Swarm:
     async def run_faults(self, faults: list[Fault], clock: FaultClock) -> None:
         """Each fault when simulated time reaches its ``at``. In lockstep, time stands still
         while the plant is down, so a restart of the plant happens as soon as it is down."""
+        self.clock = clock
         for fault in sorted(faults, key=lambda f: f.at):
             self.pending_restart = fault.action == "restart" and fault.target == "plant/0"
             while clock.t < fault.at:

@@ -40,6 +40,7 @@ BLOCK = 250
 CLOCK_EVERY = 0.05
 """Simulated seconds between clock messages."""
 START_DELAY = 0.2
+HOLD_TIMEOUT = 10.0
 RESUME_WAIT = 0.5
 """Seconds a starting plant looks for running agents before it starts the run afresh."""
 FLUSH_WALL = 0.02
@@ -100,6 +101,7 @@ class PlantShell:
         self.changed = asyncio.Event()
         self.done_events: dict[int, int] = {}
         self.members: list[int] = []
+        self.holding: dict[str, float] = {}
         """Agents alive when the stream started; the throttle waits for them from the start,
         and for an agent that joins later from its first estimate on."""
         self.wall0 = 0.0
@@ -117,6 +119,9 @@ class PlantShell:
             return
         name = f"{who[0]}/{who[1]}"
         (self.alive.add if alive else self.alive.discard)(name)
+        if alive and who[0] == "agent" and self.plant.k > 0:
+            # a newcomer joins at about the current sample: pace the stream by it from now
+            self.done_events.setdefault(who[1], self.plant.k // self.design.event_samples)
         if not alive and who[0] == "agent":
             self.done_events.pop(who[1], None)
             if who[1] in self.members:
@@ -135,8 +140,25 @@ class PlantShell:
         self.done_events[est.agent] = max(self.done_events.get(est.agent, 0), est.j)
         self.changed.set()
 
+    def on_hold(self, sample: zenoh.Sample) -> None:
+        """Lockstep: the launcher restarts a member; hold the stream until it is alive (at most
+        ``HOLD_TIMEOUT`` s), so that it can join where the agents are."""
+        with contextlib.suppress(Exception):
+            body = msgpack.unpackb(sample.payload.to_bytes(), raw=False)
+            name = str(body["hold_for"])
+            if member(tuple(["alive", *name.split("/")])):
+                self.holding[name] = time.monotonic() + HOLD_TIMEOUT
+                asyncio.get_running_loop().call_later(HOLD_TIMEOUT, self.changed.set)
+                log.info("holding the stream for %s", name)
+
     def allowed(self) -> int:
         """Lockstep: how far the stream may go now."""
+        now = time.monotonic()
+        for name, until in list(self.holding.items()):
+            if name in self.alive or now > until:
+                del self.holding[name]
+        if self.holding:
+            return self.plant.k
         live = [int(a.split("/")[1]) for a in self.alive if a.startswith("agent/")]
         pacing = [a for a in live if a in self.members or a in self.done_events]
         if not pacing:
@@ -177,6 +199,7 @@ class PlantShell:
         link, keys = proc.link, proc.keys
         link.watch_liveliness(keys.all_alive, self.on_alive)
         link.subscribe(keys.estimates, self.on_estimate)
+        link.subscribe(keys.hold, self.on_hold)
         link.token(keys.alive("plant"))
         resumed = await self._resume()
         if not resumed:

@@ -15,6 +15,7 @@ key                                    publisher    payload
 ``hobs/<swarm>/fault``                 launcher     an injected fault (for the recording)
 ``hobs/<swarm>/control/network``       launcher     a network partition starts or heals
 ``hobs/<swarm>/control/launcher``      (queryable)  kill, restart, stop or cont a member
+``hobs/<swarm>/control/plant``         launcher     lockstep: hold the stream until a member is back
 =====================================  ===========  =============================================
 
 Roles are ``plant``, ``agent``, ``topology``, ``recorder`` and ``cli``; ids are agent labels
@@ -114,6 +115,10 @@ class Keys:
     @property
     def launcher(self) -> str:
         return f"{self.prefix}/control/launcher"
+
+    @property
+    def hold(self) -> str:
+        return f"{self.prefix}/control/plant"
 
     def parse(self, key: str) -> tuple[str, ...] | None:
         """The chunks of ``key`` after ``hobs/<swarm>/``, or None if it is not this swarm's."""

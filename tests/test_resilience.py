@@ -1,0 +1,251 @@
+"""Resilience: agents die, freeze and come back; the plant, the controller and the recorder
+die; bad traffic floods the agents; the swarm survives and converges."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from hobs.cli import main
+from hobs.recorder.store import Recording
+from hobs.report.runs import from_recording, load_run_design
+from tests.conftest import EXAMPLES
+from tests.swarm import swarm_up
+from tests.test_swarm import recorded_vs_simulated
+
+pytestmark = pytest.mark.timeout(120)
+
+
+def relative(run) -> tuple[np.ndarray, np.ndarray]:
+    """Event times and each agent's relative error (E, m); NaN where an agent did not report."""
+    design = load_run_design(run)
+    traj = from_recording(design, Recording(run))
+    err = np.linalg.norm(traj.event_xhat - traj.event_x[:, None, :], axis=2)
+    return traj.event_t, err / np.linalg.norm(traj.event_x, axis=1)[:, None]
+
+
+def write_config(tmp_path, base: str, extra: str, duration: float):
+    text = (EXAMPLES / f"{base}.toml").read_text()
+    text = text.replace("duration = 30.0", f"duration = {duration}")
+    path = tmp_path / f"{base}-faults.toml"
+    path.write_text(text + "\n" + extra)
+    return path
+
+
+KILLS = [(1, 10.0, 16.0), (2, 24.0, 30.0), (3, 38.0, 44.0), (4, 52.0, 58.0)]
+"""Each agent in turn: dead for 6 s, then 8 s for everyone to converge again after it rejoins
+(a restarted agent starts from its initial estimates, and its fresh local observer error
+reaches the others through the parameter estimator until it has decayed)."""
+KILL_EACH = "".join(
+    f"[[faults]]\nat = {at}\nkill = {i}\n\n[[faults]]\nat = {back}\nrestart = {i}\n\n"
+    for i, at, back in KILLS
+)
+
+
+def assert_survivors_and_rejoined(run, kills: list[tuple[int, float, float]]) -> None:
+    """While agent i is dead (from ``at`` to ``back``) the others are below 1e-6 relative just
+    before it returns; at the end everyone, the restarted ones too, is below 1e-6."""
+    t, rel = relative(run)
+    for agent, _at, back in kills:
+        before = np.flatnonzero(t < back)[-1]
+        others = [a for a in range(rel.shape[1]) if a != agent - 1]
+        assert np.all(rel[before, others] < 1e-6), (agent, t[before], rel[before])
+    assert np.all(rel[-1] < 1e-6), rel[-1]
+
+
+def test_lockstep_survives_each_agent_killed_and_restarted(tmp_path) -> None:
+    config = write_config(tmp_path, "resilient4", KILL_EACH, 70.0)
+    with swarm_up(config, tmp_path, "--mode", "lockstep") as run:
+        assert run.wait(timeout=100) == 0, "".join(run.stderr)
+    assert_survivors_and_rejoined(run.out, KILLS)
+    for i in (1, 2, 3, 4):
+        assert "joined the running swarm" in run.log(f"agent/{i}")
+    faults = [(kind, detail) for _, _, kind, detail in Recording(run.out).faults]
+    assert [k for k, _ in faults if k in ("kill", "restart")] == ["kill", "restart"] * 4
+    assert any(k == "graph" and d == "remove agent 3" for k, d in faults)
+
+
+def test_realtime_survives_each_agent_killed_and_restarted(tmp_path) -> None:
+    config = write_config(tmp_path, "resilient4", KILL_EACH, 70.0)
+    with swarm_up(config, tmp_path, "--speed", "4") as run:
+        assert run.wait(timeout=100) == 0, "".join(run.stderr)
+    assert_survivors_and_rejoined(run.out, KILLS)
+
+
+def test_a_frozen_agent_is_dropped_within_a_second_and_rejoins(tmp_path) -> None:
+    with swarm_up(
+        EXAMPLES / "resilient4.toml",
+        tmp_path,
+        "--duration",
+        "26",
+        "--speed",
+        "2",
+        "--stop",
+        "2@10",
+        "--cont",
+        "2@14",
+    ) as run:
+        assert run.wait(timeout=100) == 0, "".join(run.stderr)
+    rec = Recording(run.out)
+    stopped = next(wall for wall, _, kind, _ in rec.faults if kind == "stop")
+    dropped = next(
+        wall
+        for wall, _, role, ident, alive in rec.membership
+        if role == "agent" and ident == 2 and not alive and wall > stopped
+    )
+    assert 0.5 < dropped - stopped < 1.5  # the lease (1 s, keep-alive every 250 ms) noticed it
+    t, rel = relative(run.out)
+    assert np.all(rel[(t >= 12) & (t <= 14)][:, [0, 2, 3]] < 1e-6)  # the others go on
+    assert np.all(rel[-1] < 1e-6)  # and after SIGCONT agent 2 converges again too
+
+
+def test_plant_topology_and_recorder_can_die(tmp_path) -> None:
+    faults = """
+[[faults]]
+at = 4.0
+kill_plant = true
+[[faults]]
+at = 7.0
+restart_plant = true
+[[faults]]
+at = 9.0
+kill_topology = true
+[[faults]]
+at = 11.0
+kill_recorder = true
+[[faults]]
+at = 13.0
+restart_recorder = true
+"""
+    config = write_config(tmp_path, "resilient4", faults, 24.0)
+    with swarm_up(config, tmp_path, "--speed", "3") as run:
+        assert run.wait(timeout=100) == 0, "".join(run.stderr)
+    assert "resumed the running swarm" in run.log("plant/0")
+    for i in (1, 2, 3, 4):
+        assert "finished 24 events" in run.log(f"agent/{i}")  # nobody crashed or stalled
+    rec = Recording(run.out)
+    assert len(rec.estimates) > 4 * 15
+    assert {kind for _, _, kind, _ in rec.faults} >= {"kill", "restart"}
+    _t, rel = relative(run.out)
+    assert np.all(rel[-1] < 1e-6)  # the plant came back and the agents caught up
+    summary = json.loads((run.out / "summary.json").read_text())
+    assert len(summary["faults_injected"]) == 5
+
+
+def test_lockstep_waits_out_a_dead_plant(tmp_path) -> None:
+    faults = (
+        "[[faults]]\nat = 6.0\nkill_plant = true\n\n[[faults]]\nat = 9.0\nrestart_plant = true\n"
+    )
+    config = write_config(tmp_path, "paper", faults, 20.0)
+    with swarm_up(config, tmp_path, "--mode", "lockstep") as run:
+        assert run.wait(timeout=100) == 0, "".join(run.stderr)
+    assert "resumed the running swarm" in run.log("plant/0")
+    # nothing was lost: the plant resumed where the agents were, so the run is exact
+    assert recorded_vs_simulated(run.out) < 1e-9
+
+
+def test_hobs_swarm_kill_and_restart_act_on_a_running_swarm(tmp_path) -> None:
+    with swarm_up(
+        EXAMPLES / "resilient4.toml", tmp_path, "--duration", "16", "--speed", "2"
+    ) as run:
+        run.wait_ready()
+        killed = run.hobs("swarm", "kill", "3", "--swarm", run.name)
+        assert killed.returncode == 0, killed.stderr
+        assert killed.stdout.startswith("kill agent/3")
+        bad = run.hobs("swarm", "kill", "9", "--swarm", run.name)
+        assert bad.returncode == 2 and "9" in bad.stderr
+        again = run.hobs("swarm", "restart", "3", "--swarm", run.name)
+        assert again.returncode == 0 and again.stdout.startswith("restart agent/3")
+        assert run.wait(timeout=100) == 0
+    assert "joined the running swarm" in run.log("agent/3")
+    _t, rel = relative(run.out)
+    assert np.all(rel[-1] < 1e-6)
+
+
+def test_a_plain_kill_9_is_handled_like_a_fault(tmp_path) -> None:
+    import os
+    import signal
+
+    with swarm_up(
+        EXAMPLES / "resilient4.toml", tmp_path, "--duration", "12", "--speed", "2"
+    ) as run:
+        run.wait_ready()
+        os.kill(run.entry()["pids"]["agent/1"], signal.SIGKILL)
+        assert run.wait(timeout=100) == 0
+    assert "remove agent 1" in run.log("topology/0")
+    _t, rel = relative(run.out)
+    assert np.all(rel[-1, 1:] < 1e-6)
+
+
+def test_check_names_what_the_swarm_can_lose(capsys) -> None:
+    assert main(["check", str(EXAMPLES / "resilient4.toml"), "--json", "--pairs"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["any_one_agent_can_be_lost"] is True and report["critical_agents"] == []
+    assert sorted(map(tuple, report["critical_pairs"])) == [(1, 2), (2, 3)]
+    single = [l for l in report["losses"] if len(l["lost"]) == 1]
+    assert all(l["contraction"] < 1 and l["certified_rate"] > 0 for l in single)
+
+    assert main(["check", str(EXAMPLES / "paper.toml"), "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["critical_agents"] == [1, 2, 3]
+    why = {l["lost"][0]: l["reason"] for l in report["losses"]}
+    assert "no agent sees [1, 0, 0, 0]" in why[1]
+    assert "information from agent 1 never reaches agent 3" in why[2]
+
+
+def test_check_finds_the_critical_agent_of_a_config_built_to_fail(tmp_path) -> None:
+    """Agent 4 alone sees the third oscillator: losing it leaves that mode unseen."""
+    text = (EXAMPLES / "resilient4.toml").read_text()
+    text = text.replace("C = [[1, 0, 0, 0, 1, 0]]", "C = [[1, 0, 1, 0, 0, 0]]")  # agent 3: a + b
+    text = text.replace("C = [[0, 0, 1, 0, 1, 0]]", "C = [[0, 0, 1, 0, 0, 0]]")  # agent 2: b only
+    path = tmp_path / "fragile.toml"
+    path.write_text(text)
+    out = subprocess.run(
+        [sys.executable, "-m", "hobs", "check", str(path)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert out.returncode == 0
+    assert "Critical agent: 4" in out.stdout
+
+
+def test_a_rogue_peer_flooding_every_key_changes_no_estimate(tmp_path, monkeypatch) -> None:
+    """Random bytes, truncated and re-shaped messages, NaN and Inf, other swarms, senders that
+    are not the key's, replays, far-future indices and duplicates, on every key an agent
+    reads, thousands a second through a lockstep run: the agents' estimates are those of an
+    undisturbed run, and each agent counts what it turned away by reason."""
+    import ast
+    import asyncio
+    import re
+
+    from hobs.cli.client import joined, resolve, wait_for
+    from tests.rogue import Rogue
+
+    with swarm_up(
+        EXAMPLES / "paper.toml", tmp_path, "--mode", "lockstep", "--duration", "60"
+    ) as run:
+        run.wait_ready()
+        monkeypatch.setenv("HOBS_RUNTIME_DIR", run.env["HOBS_RUNTIME_DIR"])
+
+        async def attack() -> Rogue:
+            swarm, endpoints, _ = resolve(run.name, [])
+            async with joined(swarm, endpoints) as (link, keys):
+                await wait_for(link, keys, {"agent/1", "agent/2", "agent/3"}, 5.0)
+                rogue = Rogue(link, keys, 3)
+                await rogue.flood(lambda: run.process.poll() is not None, seconds=60.0)
+                return rogue
+
+        rogue = asyncio.run(attack())
+        assert run.wait(timeout=90) == 0, "".join(run.stderr)
+    assert sum(rogue.sent.values()) > 5000, rogue.sent
+    assert recorded_vs_simulated(run.out) < 1e-9  # the estimates are those of an undisturbed run
+    for agent in (1, 2, 3):
+        line = re.search(r"finished 60 events: .*", run.log(f"agent/{agent}")).group(0)
+        rejected = ast.literal_eval(re.search(r"rejected (\{.*?\})", line).group(1))
+        assert set(rogue.sent) <= set(rejected), (agent, rogue.sent, rejected)
+        assert " 0 samples missing" in line  # a copy that overtook a block waited for it
