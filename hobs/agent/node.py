@@ -154,6 +154,7 @@ class AgentNode:
         end = k0 + y.shape[0]
         if end <= self.next_sample:
             self.counts["samples_stale"] += y.shape[0]
+            self.counts["blocks_stale"] += 1
             return
         if k0 > self.next_sample:
             self.counts["samples_missing"] += k0 - self.next_sample

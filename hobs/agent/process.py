@@ -116,7 +116,7 @@ class AgentShell:
         c = self.node.counts
         for reason in ("future", "stale", "duplicate"):
             out[reason] += c[f"rejected_{reason}"]
-        out["stale"] += c["samples_stale"]
+        out["stale"] += c["blocks_stale"]
         return {reason: n for reason, n in sorted(out.items()) if n}
 
     def on_z(self, sample: zenoh.Sample) -> None:
