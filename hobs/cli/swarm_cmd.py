@@ -85,12 +85,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     up.set_defaults(func=run_up)
 
     for action, what in (
-        ("kill", "SIGKILL a member of a running swarm (as kill -9 PID would)"),
-        ("restart", "restart a member: it rejoins and converges again"),
-        ("stop", "freeze a member (SIGSTOP): only the lease notices"),
-        ("cont", "thaw a frozen member (SIGCONT)"),
+        ("kill", "SIGKILL a member of a running swarm (as kill -9 PID would)."),
+        ("restart", "Restart a member: it rejoins and converges again."),
+        ("stop", "Freeze a member (SIGSTOP): only the lease notices."),
+        ("cont", "Thaw a frozen member (SIGCONT)."),
     ):
-        cmd = add_command(actions, action, what.capitalize() + ".", f"hobs swarm {action} 2")
+        cmd = add_command(actions, action, what, f"hobs swarm {action} 2")
         cmd.add_argument("who", metavar="WHO", help="an agent label, plant, topology or recorder")
         add_client_arguments(cmd)
         cmd.set_defaults(func=run_control)

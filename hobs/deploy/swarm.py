@@ -244,6 +244,7 @@ class Swarm:
     # -- faults --------------------------------------------------------------------------
     async def act(self, fault: Fault) -> str:
         """Carry out one fault now; returns what was done (or why nothing was)."""
+        acted = time.time()
         if fault.action in ("partition", "heal"):
             groups = [list(g) for g in fault.groups] if fault.groups else None
             if self.link is not None:
@@ -281,12 +282,12 @@ class Swarm:
                 await self.spawn(member)
                 self.register()
                 done = f"restart {member.name} (pid {member.pid})"
-        self.publish_fault(fault, done)
+        self.publish_fault(fault, done, acted)
         self.faults_done.append(f"t = {self.sim_time:.6g} s: {done}")
         log.warning("fault at t = %.6g s: %s", self.sim_time, done)
         return done
 
-    def publish_fault(self, fault: Fault, detail: str) -> None:
+    def publish_fault(self, fault: Fault, detail: str, wall: float) -> None:
         if self.link is None:
             return
         payload = codec.encode(
@@ -297,6 +298,7 @@ class Swarm:
             action=fault.action,
             target=fault.target,
             detail=detail,
+            wall=wall,
         )
         self.link.put(self.keys.fault, payload)
 

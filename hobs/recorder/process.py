@@ -10,6 +10,7 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
+import math
 import time
 from pathlib import Path
 
@@ -130,7 +131,10 @@ class RecorderShell:
         except Rejected as exc:
             self.proc.reject(str(sample.key_expr), exc)
             return
-        self.store.add("faults", (time.time(), body["t"], body["action"], detail))
+        wall = body.get("wall")  # when the launcher acted (same host)
+        if not isinstance(wall, float) or not math.isfinite(wall):
+            wall = time.time()
+        self.store.add("faults", (wall, body["t"], body["action"], detail))
         self._queued()
 
     def on_alive(self, key: str, alive: bool) -> None:
