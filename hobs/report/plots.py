@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import math
+import re
 from pathlib import Path
+from typing import Any
 
 import matplotlib
 
@@ -88,22 +90,51 @@ def paper_figure(
     ax.legend(loc="upper right", fontsize=8)
     for ax in axes:
         ax.grid(True, alpha=0.3)
-        for when, label in marks or []:
-            ax.axvline(when, color="tab:purple", lw=0.8, alpha=0.7)
-            if ax is axes[0]:
-                ax.annotate(
-                    label,
-                    (when, 1.0),
-                    xycoords=("data", "axes fraction"),
-                    rotation=90,
-                    fontsize=7,
-                    va="top",
-                    ha="right",
-                    color="tab:purple",
-                )
+        draw_marks(ax, marks or [], labelled=ax is axes[0])
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def short_label(mark: str) -> str:
+    """``kill: kill agent/2 (pid 812)`` -> ``kill 2``; ``graph: remove agent 2`` -> ``graph -2``."""
+    kind, _, detail = mark.partition(": ")
+    if not detail:
+        return re.sub(r"agent/(\d+)", r"agent \1", mark).replace("/0", "")
+    detail = re.sub(r" \(pid \d+\)", "", detail)
+    detail = re.sub(r"agent/(\d+)", r"\1", detail).replace("/0", "")
+    if kind == "graph":
+        detail = re.sub(r"^remove agent (\d+)$", r"-\1", detail)
+        detail = re.sub(r"^add agent (\d+)$", r"+\1", detail)
+        return f"graph {detail}"
+    return detail if detail.startswith(kind) else f"{kind}: {detail}"
+
+
+MARK_STYLE = {
+    "fault": {"color": "tab:purple", "ls": "-"},
+    "graph": {"color": "tab:gray", "ls": "--"},
+    "member": {"color": "tab:red", "ls": ":"},
+}
+
+
+def draw_marks(ax: Any, marks: list[tuple[float, str]], labelled: bool = True) -> None:
+    """Faults (solid), graph changes (dashed) and membership changes (dotted) as vertical
+    lines, labelled at the top of the axes."""
+    for when, mark in marks:
+        kind = "graph" if mark.startswith("graph:") else "fault" if ": " in mark else "member"
+        style = MARK_STYLE[kind]
+        ax.axvline(when, lw=0.8, alpha=0.7, **style)
+        if labelled:
+            ax.annotate(
+                short_label(mark),
+                (when, 1.0),
+                xycoords=("data", "axes fraction"),
+                rotation=90,
+                fontsize=7,
+                va="top",
+                ha="right",
+                color=style["color"],
+            )
 
 
 def agents_figure(
@@ -118,18 +149,7 @@ def agents_figure(
     for label, errors in per_agent.items():
         e = np.array([math.nan if v is None else v for v in errors], dtype=float)
         ax.semilogy(event_t, np.maximum(e, TINY), marker=".", lw=1, label=f"agent {label}")
-    for when, text in marks or []:
-        ax.axvline(when, color="tab:purple", lw=0.8, alpha=0.7)
-        ax.annotate(
-            text,
-            (when, 1.0),
-            xycoords=("data", "axes fraction"),
-            rotation=90,
-            fontsize=7,
-            va="top",
-            ha="right",
-            color="tab:purple",
-        )
+    draw_marks(ax, marks or [])
     ax.set_xlabel("event time $t_j$ (s)")
     ax.set_ylabel("$|x_i(t_j) - x(t_j)|_2$")
     ax.set_title(f"{title}: every agent's error at the event times")

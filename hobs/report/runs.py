@@ -150,18 +150,32 @@ def marks_of(rec: Recording, design: Design) -> list[tuple[float, str]]:
     after the plant's last sample) is not a fault and is not marked.
     """
     marks = [(t, f"{kind}: {detail}") for _, t, kind, detail in rec.faults if t is not None]
+    injected = [(wall, detail) for wall, _, _, detail in rec.faults]
     finished = {agent for j, agent, _, _ in rec.estimates if j == design.events}
     end = design.events * design.T
     seen: dict[str, int] = {}
-    for _, t, role, ident, alive in rec.membership:
+    for wall, t, role, ident, alive in rec.membership:
         name = f"{role}/{ident}"
         done = (role == "agent" and ident in finished) or (
-            role != "agent" and t is not None and t >= end
+            role != "agent" and t is not None and t >= end - design.T  # its clock may lag
         )
-        if name in seen and seen[name] != alive and t is not None and not (done and not alive):
+        explained = any(  # a fault did it: its own mark says so
+            name in detail and 0 <= wall - when < EXPLAINED_WITHIN for when, detail in injected
+        )
+        if (
+            name in seen
+            and seen[name] != alive
+            and t is not None
+            and not (done and not alive)
+            and not explained
+        ):
             marks.append((t, f"{name} {'back' if alive else 'lost'}"))
         seen[name] = alive
     return sorted(marks)
+
+
+EXPLAINED_WITHIN = 3.0
+"""Wall seconds after a fault within which its member's membership change is its effect."""
 
 
 def report_run(
