@@ -166,19 +166,38 @@ def test_hobs_swarm_kill_and_restart_act_on_a_running_swarm(tmp_path) -> None:
     assert np.all(rel[-1] < 1e-6)
 
 
-def test_a_plain_kill_9_is_handled_like_a_fault(tmp_path) -> None:
+def test_a_plain_kill_9_is_handled_like_a_fault_and_hobs_agent_brings_it_back(tmp_path) -> None:
+    """kill -9 from outside, then ``hobs agent CONFIG --id 1`` by hand: the new process takes
+    the running swarm's mode, speed and duration, joins and converges."""
     import os
     import signal
+    import time
 
     with swarm_up(
-        EXAMPLES / "resilient4.toml", tmp_path, "--duration", "12", "--speed", "2"
+        EXAMPLES / "resilient4.toml", tmp_path, "--duration", "20", "--speed", "2"
     ) as run:
         run.wait_ready()
         os.kill(run.entry()["pids"]["agent/1"], signal.SIGKILL)
+        time.sleep(1.0)
+        command = ["agent", str(EXAMPLES / "resilient4.toml"), "--id", "1", "--swarm", run.name]
+        by_hand = subprocess.Popen(
+            [sys.executable, "-m", "hobs", *command],
+            env=run.env,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        try:
+            _, log = by_hand.communicate(timeout=60)
+        finally:
+            by_hand.kill()
         assert run.wait(timeout=100) == 0
-    assert "remove agent 1" in run.log("topology/0")
+    assert by_hand.returncode == 0, log
+    assert "the running swarm's run lasts 20 s, not the config's 30 s" in log
+    assert "joined the running swarm" in log and "finished" in log
+    assert "remove agent 1" in run.log("topology/0") and "add agent 1" in run.log("topology/0")
     _t, rel = relative(run.out)
-    assert np.all(rel[-1, 1:] < 1e-6)
+    assert np.all(rel[-1] < 1e-6), rel[-1]
 
 
 def test_check_names_what_the_swarm_can_lose(capsys) -> None:

@@ -107,11 +107,13 @@ def add_process_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--mode",
         choices=("lockstep", "realtime"),
-        default="realtime",
-        help="lockstep: as fast as data flows; realtime: simulated time = wall time x speed",
+        help="lockstep: as fast as data flows; realtime: simulated time = wall time x speed "
+        "(default: the running swarm's, else realtime)",
     )
     p.add_argument(
-        "--speed", type=float, default=1.0, help="realtime: simulated seconds per wall second"
+        "--speed",
+        type=float,
+        help="realtime: simulated seconds per wall second (default: the running swarm's, else 1)",
     )
     p.add_argument(
         "--listen", metavar="ENDPOINT", help="where to listen (default: a free port on 127.0.0.1)"
@@ -163,6 +165,31 @@ def endpoints(args: argparse.Namespace, swarm: str) -> tuple[list[str], list[str
     return listen, connect
 
 
+def like_the_running_swarm(args: argparse.Namespace, swarm: str, design: Design) -> Design:
+    """A process started by hand into a swarm of this machine takes the swarm's mode and
+    speed (unless given) and its run's duration (which the launcher may have overridden),
+    so that ``hobs agent CONFIG --id I`` is all it takes to bring an agent back."""
+    entry = None if args.design or args.connect else registry.lookup(swarm)
+    entry = entry or {}
+    args.mode = args.mode or entry.get("mode") or "realtime"
+    args.speed = args.speed if args.speed is not None else float(entry.get("speed") or 1.0)
+    if entry.get("design"):
+        try:
+            with open(entry["design"], "rb") as f:
+                running: Design = pickle.load(f)
+        except (OSError, pickle.UnpicklingError, EOFError, AttributeError):
+            return design
+        if running.duration != design.duration:
+            log.info(
+                "the running swarm's run lasts %g s, not the config's %g s: using %g s",
+                running.duration,
+                design.duration,
+                running.duration,
+            )
+            design = design.replace(duration=running.duration)
+    return design
+
+
 def die_with_parent(parent: int | None) -> None:
     """Ask Linux to SIGTERM this process when the launcher dies, so none is orphaned."""
     if parent is None:
@@ -197,6 +224,7 @@ def serve(
     design = load(args)
     swarm = args.swarm or design.name
     listen, connect = endpoints(args, swarm)
+    design = like_the_running_swarm(args, swarm, design)
     network = network_settings(args) if role == "agent" else {}
     if args.speed <= 0:
         raise HobsError("--speed: must be positive")
