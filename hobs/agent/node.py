@@ -62,6 +62,8 @@ class AgentNode:
         """Neighbours' first event: an agent is waited for only from there on."""
         self.joined_at: int | None = None
         """The sample this agent joined at, when it joined a running swarm."""
+        self.joined_event = 1
+        """Its first event."""
         self.topology_alive = True
         self.next_sample = 0
         self.snapshots: dict[int, np.ndarray] = {}
@@ -104,6 +106,7 @@ class AgentNode:
         self.joined_at = k
         self.next_sample = k
         self.event = max(1, -(-(k + d.window_samples) // d.event_samples))
+        self.joined_event = self.event
         self.done = 0
         self.est.join(propagator(d.A, self.tau_k(1) - k * d.h))
         self.counts["joined_at_sample"] = k
@@ -183,7 +186,9 @@ class AgentNode:
             # never catch up.
             self.first_event[msg.agent] = msg.j
         if key < (self.event, self.done):
-            if msg.agent in self.used.get(key, ()):
+            if self.joined_at is not None and msg.j < self.joined_event:
+                self.counts["z_before_join"] += 1  # the neighbours' event before ours: expected
+            elif msg.agent in self.used.get(key, ()):
                 self.counts["rejected_duplicate"] += 1
             else:
                 self.counts["late" if msg.j == self.event else "rejected_stale"] += 1

@@ -61,12 +61,14 @@ class AgentShell:
         self.slot_lateness: collections.deque[float] = collections.deque(maxlen=1000)
         self._last_iteration = 0.0
         self.alive_members: dict[str, bool] = {}
+        self.last_z: tuple[int, int, np.ndarray] | None = None
         proc.status_extra = self.status
 
     # -- Outputs of the node -------------------------------------------------------------
     def publish_z(self, j: int, k: int, t: float, z: np.ndarray) -> None:
         payload = self.wire.z(self.id, j, k, t, z)
         self.history[(j, k)] = payload
+        self.last_z = (j, k, z.copy())
         while len(self.history) > HISTORY_EVENTS * self.proc.design.q:
             self.history.popitem(last=False)
         self.proc.link.put(self.keys.z(self.id, j, k), payload, block=self.lockstep, express=True)
@@ -304,6 +306,9 @@ class AgentShell:
             if self.clock is None
             else {"wall0": self.clock.wall0, "speed": self.clock.speed},
             "estimate": node.est.estimate.tolist(),
+            "last_z": None
+            if self.last_z is None
+            else {"j": self.last_z[0], "k": self.last_z[1], "z": self.last_z[2].tolist()},
         }
 
     async def _query_graph(self) -> None:

@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
+import os
 import sys
 
 from hobs import __version__
 from hobs.cli import (
     check_cmd,
     design_cmd,
+    inspect_cmds,
     process_cmds,
     report_cmd,
     simulate_cmd,
@@ -17,7 +20,16 @@ from hobs.cli import (
 )
 from hobs.errors import HobsError
 
-COMMANDS = (design_cmd, check_cmd, simulate_cmd, swarm_cmd, process_cmds, topology_cmd, report_cmd)
+COMMANDS = (
+    design_cmd,
+    check_cmd,
+    simulate_cmd,
+    swarm_cmd,
+    inspect_cmds,
+    process_cmds,
+    topology_cmd,
+    report_cmd,
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -43,3 +55,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except KeyboardInterrupt:
         return 130
+    except BrokenPipeError:  # the reader went away (``| head``): not an error of ours
+        with contextlib.suppress(OSError):
+            sys.stdout = open(os.devnull, "w")
+        return 0

@@ -84,6 +84,19 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     up.set_defaults(func=run_up)
 
+    watch = add_command(
+        actions,
+        "watch",
+        "A live view of a running swarm: per agent liveness, error, iterations/s, late and missing.",
+        "hobs swarm watch --swarm resilient4",
+    )
+    watch.add_argument(
+        "--config", metavar="CONFIG", help="the swarm's config (default: from the local registry)"
+    )
+    watch.add_argument("--once", action="store_true", help="print the view once and exit")
+    add_client_arguments(watch)
+    watch.set_defaults(func=lambda a: asyncio.run(run_watch(a)))
+
     for action, what in (
         ("kill", "SIGKILL a member of a running swarm (as kill -9 PID would)."),
         ("restart", "Restart a member: it rejoins and converges again."),
@@ -155,6 +168,7 @@ async def up(
     await swarm.start()
     wire = Wire(name, design.n, [a.s_i for a in design.agents], design.q, design.events)
     clock = FaultClock(args.mode, args.speed)
+    swarm.clock = clock
     code = 0
     timing: dict[str, float] = {}
     try:
@@ -166,6 +180,9 @@ async def up(
                 monitor.attach()
             link.subscribe(keys.clock, lambda s: _on_clock(wire, clock, monitor, s))
             link.queryable(keys.launcher, lambda q: _on_control(swarm, design.m, q))
+            link.queryable(
+                keys.status("launcher"), lambda q: _launcher_status(swarm, link, started, q)
+            )
             link.token(keys.alive("launcher"))
             wanted = set(swarm.members)
             ready = asyncio.ensure_future(wait_for(link, keys, wanted, READY_TIMEOUT))
@@ -242,6 +259,28 @@ def _on_clock(wire, clock, monitor, sample) -> None:
         clock.on_clock(c.t, c.wall0)
 
 
+def _launcher_status(swarm: Swarm, link: Any, started: float, query) -> None:
+    import os
+    import socket
+
+    import msgpack
+
+    status = {
+        "role": "launcher",
+        "id": 0,
+        "swarm": swarm.swarm,
+        "pid": os.getpid(),
+        "host": socket.gethostname(),
+        "uptime_s": time.monotonic() - started,
+        "mode": swarm.mode,
+        "t": swarm.clock.t if swarm.clock is not None else 0.0,
+        "members": {m.name: {"pid": m.pid, "running": m.running} for m in swarm.members.values()},
+        "faults_done": list(swarm.faults_done),
+        "queryables": list(link.queryables),
+    }
+    query.reply(swarm.keys.status("launcher"), msgpack.packb(status, use_bin_type=True))
+
+
 def _on_control(swarm: Swarm, m: int, query) -> None:
     """``control/launcher``: ``{"op": "kill" | "restart" | "stop" | "cont", "who": ...}``."""
     import msgpack
@@ -304,6 +343,78 @@ def _show(summary: dict, out: Path, written: list[Path], timing: dict) -> None:
         stdout.print(f"  {fault}")
     for path in [out / "recording.db", out / "summary.json", *written, out / "logs"]:
         stdout.print(f"wrote {path}")
+
+
+async def run_watch(args: argparse.Namespace) -> int:
+    """The view of ``swarm up``, from another terminal, until the run ends or Ctrl-C."""
+    import pickle
+
+    from rich.live import Live
+
+    from hobs.deploy.monitor import Monitor
+    from hobs.protocol.messages import Wire
+
+    swarm, endpoints, entry = resolve(args.swarm, args.connect)
+    if args.config:
+        design = load_design(args.config)
+    elif entry and entry.get("design"):
+        try:
+            with open(entry["design"], "rb") as f:
+                design = pickle.load(f)
+        except (OSError, pickle.UnpicklingError, EOFError) as exc:
+            raise HobsError(
+                f"--config: the swarm's design is unreadable ({exc}); give CONFIG"
+            ) from None
+    else:
+        raise HobsError("--config: give the swarm's config for a swarm started elsewhere")
+    wire = Wire(swarm, design.n, [a.s_i for a in design.agents], design.q, design.events)
+    loop = asyncio.get_running_loop()
+    interrupted = asyncio.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, interrupted.set)
+    async with joined(swarm, endpoints, listen=False) as (link, keys):
+        monitor = Monitor(link, keys, design, wire)
+        if entry and entry.get("run"):
+            from hobs.recorder.store import recent_faults
+
+            monitor.events += [
+                f"{kind} at t = {t:.4g} s: {detail}"
+                for t, kind, detail in recent_faults(entry["run"])
+            ]
+        monitor.attach()
+        seen = await wait_for(link, keys, {"plant/0"}, args.timeout)
+        if not seen:
+            raise HobsError(f"swarm {swarm!r}: no process answered within {args.timeout:g} s")
+        title = f"swarm {swarm}"
+        await monitor.poll()
+        monitor.settled = True  # from now on, an agent without a token is dead
+        if args.once:  # long enough for an estimate of every live agent, and a rate
+            deadline = time.monotonic() + args.timeout
+            while time.monotonic() < deadline and not monitor.ended:
+                await asyncio.sleep(0.25)
+                await monitor.poll(timeout=0.3)
+                live = [a.id for a in design.agents if monitor.alive.get(f"agent/{a.id}")]
+                if all(
+                    monitor.error(a) is not None and f"agent/{a}" in monitor.rates for a in live
+                ):
+                    break
+            stdout.print(monitor.render(title))
+            return 0
+        quiet_since: float | None = None
+        with Live(monitor.render(title), console=stdout, refresh_per_second=4) as live:
+            while not interrupted.is_set():
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(interrupted.wait(), 0.25)
+                await monitor.poll(timeout=0.3)
+                live.update(monitor.render(title))
+                gone = not any(monitor.alive.get(f"agent/{a.id}") for a in design.agents)
+                if monitor.ended or gone:
+                    quiet_since = quiet_since or time.monotonic()
+                    if time.monotonic() - quiet_since > 2.0 and (gone or monitor.ended):
+                        break
+                else:
+                    quiet_since = None
+    return 0
 
 
 def run_control(args: argparse.Namespace) -> int:

@@ -8,6 +8,7 @@ the view of ``hobs swarm up`` and of ``hobs swarm watch``.
 from __future__ import annotations
 
 import asyncio
+import collections
 import contextlib
 import time
 from typing import Any
@@ -19,10 +20,14 @@ from rich.table import Table
 from rich.text import Text
 
 from hobs.core.design import Design
+from hobs.protocol import codec
 from hobs.protocol.codec import Rejected
 from hobs.protocol.keys import Keys, member
 from hobs.protocol.link import Link
 from hobs.protocol.messages import Wire
+
+RATE_WINDOW = 2.0
+"""Wall seconds the iteration rate is averaged over (iterations come in bursts)."""
 
 
 class Monitor:
@@ -32,13 +37,15 @@ class Monitor:
         self.estimates: dict[int, tuple[int, np.ndarray]] = {}
         self.alive: dict[str, bool] = {}
         self.status: dict[str, dict[str, Any]] = {}
-        self.previous: dict[str, tuple[float, int]] = {}
+        self.previous: dict[str, collections.deque[tuple[float, int]]] = {}
         self.rates: dict[str, float] = {}
         self.t = 0.0
         self.ended = False
         self.graph_version: int | None = None
         self.events: list[str] = []
         self.started = time.monotonic()
+        self.settled = False
+        """Whether every live member has been heard of (an agent without a token is dead)."""
 
     def attach(self) -> None:
         keys, link = self.keys, self.link
@@ -46,7 +53,15 @@ class Monitor:
         link.subscribe(keys.estimates, self._on_estimate)
         link.subscribe(keys.clock, self._on_clock)
         link.subscribe(keys.graph, self._on_graph)
+        link.subscribe(keys.fault, self._on_fault)
         link.watch_liveliness(keys.all_alive, self._on_alive)
+
+    def _on_fault(self, sample: zenoh.Sample) -> None:
+        with contextlib.suppress(Rejected):
+            body = codec.decode(sample.payload.to_bytes(), "fault", self.keys.swarm, "launcher/0")
+            self.events.append(
+                f"{body.get('action')} at t = {body['t']:.4g} s: {body.get('detail')}"
+            )
 
     def _on_truth(self, sample: zenoh.Sample) -> None:
         with contextlib.suppress(Rejected):
@@ -72,7 +87,7 @@ class Monitor:
             update = self.wire.read_graph(sample.payload.to_bytes())
             for v in update.versions:
                 if v.reason != "config":
-                    self.events.append(f"t = {v.at:.6g} s: {v.reason}")
+                    self.events.append(f"graph at t = {v.at:.4g} s: {v.reason}")
 
     def _on_alive(self, key: str, alive: bool) -> None:
         who = member(self.keys.parse(key) or ())
@@ -80,7 +95,7 @@ class Monitor:
             return
         name = f"{who[0]}/{who[1]}"
         if name in self.alive and self.alive[name] != alive:
-            self.events.append(f"{'joined' if alive else 'left'}: {name} (t = {self.t:.4g} s)")
+            self.events.append(f"{name} {'is back' if alive else 'left'} at t = {self.t:.4g} s")
         self.alive[name] = alive
 
     async def poll(self, timeout: float = 0.5) -> None:
@@ -96,11 +111,16 @@ class Monitor:
             name = f"{status.get('role')}/{status.get('id')}"
             self.status[name] = status
             done = int(status.get("counts", {}).get("iterations", 0))
-            if name in self.previous:
-                t0, d0 = self.previous[name]
-                if now > t0:
-                    self.rates[name] = (done - d0) / (now - t0)
-            self.previous[name] = (now, done)
+            seen = self.previous.setdefault(name, collections.deque())
+            seen.append((now, done))
+            while len(seen) > 2 and now - seen[1][0] >= RATE_WINDOW:
+                seen.popleft()
+            t0, d0 = seen[0]
+            if now - t0 >= RATE_WINDOW / 2 and done >= d0:  # a restarted agent counts anew
+                self.rates[name] = (done - d0) / (now - t0)
+            elif done < d0:
+                seen.clear()
+                seen.append((now, done))
 
     def error(self, agent: int) -> tuple[int, float] | None:
         """``(j, |x_i(t_j) - x(t_j)| / |x(t_j)|)`` for the agent's latest estimate with known truth."""
@@ -133,9 +153,8 @@ class Monitor:
             name = f"agent/{a.id}"
             alive = self.alive.get(name)
             status = self.status.get(name, {}) if alive else {}
-            state = (
-                Text("alive", "green") if alive else Text("dead" if alive is False else "-", "red")
-            )
+            known = alive is not None or self.settled
+            state = Text("alive", "green") if alive else Text("dead" if known else "-", "red")
             err = self.error(a.id)
             if status.get("finished") or (err is not None and err[0] >= d.events):
                 state = Text("done", "cyan")

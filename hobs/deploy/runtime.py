@@ -89,6 +89,7 @@ class Process:
             "uptime_s": now - self.started_wall,
             "mode": self.mode,
             "rejected": dict(self.rejected),
+            "queryables": list(self.link.queryables),
             "inbox": {
                 "wakeups": self.link.inbox.wakeups,
                 "delivered": self.link.inbox.delivered,

@@ -245,6 +245,8 @@ class Swarm:
     async def act(self, fault: Fault) -> str:
         """Carry out one fault now; returns what was done (or why nothing was)."""
         acted = time.time()
+        if self.clock is not None:
+            self.sim_time = max(self.sim_time, self.clock.t)
         if fault.action in ("partition", "heal"):
             groups = [list(g) for g in fault.groups] if fault.groups else None
             if self.link is not None:

@@ -9,6 +9,7 @@ names) on the first problem, so nothing malformed reaches the estimator.
 
 from __future__ import annotations
 
+import contextlib
 import math
 from collections.abc import Mapping
 from typing import Any
@@ -134,4 +135,27 @@ def neighbor_table(value: Any, m: int) -> list[list[int]]:
             isinstance(j, int) and not isinstance(j, bool) and 1 <= j <= m for j in row
         ):
             raise Rejected("malformed", "neighbour labels")
+    return value
+
+
+def inspect(payload: bytes) -> dict[str, Any]:
+    """Any hobs message as a plain map, arrays as numpy arrays (for tools that show
+    messages: nothing is checked beyond the framing). Raises ``Rejected``."""
+    try:
+        body = msgpack.unpackb(payload, raw=False)
+    except Exception as exc:
+        raise Rejected("malformed", f"not msgpack ({type(exc).__name__})") from None
+    if not isinstance(body, dict):
+        return {"value": body}
+    return {str(k): _arrays(v) for k, v in body.items()}
+
+
+def _arrays(value: Any) -> Any:
+    if isinstance(value, dict):
+        if value.keys() == {"dtype", "shape", "data"} and isinstance(value["data"], bytes):
+            with contextlib.suppress(Exception):
+                return np.frombuffer(value["data"], dtype=value["dtype"]).reshape(value["shape"])
+        return {str(k): _arrays(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_arrays(v) for v in value]
     return value

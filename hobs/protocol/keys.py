@@ -120,6 +120,14 @@ class Keys:
     def hold(self) -> str:
         return f"{self.prefix}/control/plant"
 
+    def pattern(self, key: str) -> str:
+        """The documented key ``key`` is an instance of: a ``z`` key without its event and
+        iteration (``hobs/<swarm>/agent/2/z/*/*``), every other key as it is."""
+        chunks = self.parse(key)
+        if chunks and len(chunks) == 5 and chunks[0] == "agent" and chunks[2] == "z":
+            return f"{self.prefix}/agent/{chunks[1]}/z/*/*"
+        return key
+
     def parse(self, key: str) -> tuple[str, ...] | None:
         """The chunks of ``key`` after ``hobs/<swarm>/``, or None if it is not this swarm's."""
         head = self.prefix + "/"

@@ -106,6 +106,8 @@ class Link:
         self.inbox: Inbox | None = None
         self._declared: list[Any] = []
         self._subscriptions: dict[str, Any] = {}
+        self.queryables: list[str] = []
+        """The key expressions this link answers queries on (for ``hobs keys``)."""
         self._tasks: set[asyncio.Task] = set()
 
     async def __aenter__(self) -> Link:
@@ -215,6 +217,7 @@ class Link:
     def queryable(self, key: str, handler: Callable[[zenoh.Query], None]) -> None:
         """``handler(query)`` on the loop; it must reply at once (the query ends when dropped)."""
         self._declared.append(self.session.declare_queryable(key, self._callback(handler)))
+        self.queryables.append(key)
 
     # -- traffic -------------------------------------------------------------------------
     def put(self, key: str, payload: bytes, *, block: bool = True, express: bool = False) -> None:

@@ -137,3 +137,24 @@ class Recording:
             "membership": len(self.membership),
             "faults": len(self.faults),
         }
+
+
+def recent_faults(path: str | Path, count: int = 4) -> list[tuple[float, str, str]]:
+    """The last ``count`` faults and graph changes of a recording, ``(t, kind, detail)``,
+    oldest first (cheap: for a view that joins a running swarm)."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / FILENAME
+    try:
+        conn = sqlite3.connect(f"file:{path}?mode=ro", uri=True, timeout=2.0)
+    except sqlite3.Error:
+        return []
+    try:
+        rows = conn.execute(
+            "SELECT t, kind, detail FROM faults ORDER BY wall DESC LIMIT ?", (count,)
+        ).fetchall()
+    except sqlite3.Error:
+        return []
+    finally:
+        conn.close()
+    return list(reversed(rows))

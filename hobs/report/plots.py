@@ -159,3 +159,44 @@ def agents_figure(
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def graph_figure(neighbors: list[list[int]], dead: list[int], path: str | Path, title: str) -> Path:
+    """The neighbour graph: agents on a circle, an arrow ``s -> i`` for every ``s`` in
+    ``N_i`` (``i`` listens to ``s``), dead agents and their arcs greyed out."""
+    m = len(neighbors)
+    angle = np.pi / 2 - 2 * np.pi * np.arange(m) / m
+    pos = np.stack([np.cos(angle), np.sin(angle)], axis=1)
+    fig, ax = plt.subplots(figsize=(5, 5), constrained_layout=True)
+    for i in range(1, m + 1):
+        for s in neighbors[i - 1]:
+            if s == i:
+                continue
+            gone = s in dead or i in dead
+            ax.annotate(
+                "",
+                xy=pos[i - 1],
+                xytext=pos[s - 1],
+                arrowprops={
+                    "arrowstyle": "-|>",
+                    "color": "0.8" if gone else "tab:blue",
+                    "lw": 1.2,
+                    "shrinkA": 14,
+                    "shrinkB": 14,
+                    "connectionstyle": "arc3,rad=0.12",
+                },
+            )
+    for i in range(1, m + 1):
+        down = i in dead
+        ax.scatter(*pos[i - 1], s=700, color="0.85" if down else "tab:green", zorder=3)
+        ax.text(*pos[i - 1], str(i), ha="center", va="center", fontsize=11, zorder=4)
+        if down:
+            ax.text(pos[i - 1, 0], pos[i - 1, 1] - 0.2, "dead", ha="center", color="tab:red")
+    ax.set_xlim(-1.4, 1.4)
+    ax.set_ylim(-1.4, 1.4)
+    ax.set_aspect("equal")
+    ax.axis("off")
+    ax.set_title(f"{title}\n(arrow s -> i: agent i listens to s)", fontsize=10)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return Path(path)

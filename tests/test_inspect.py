@@ -1,0 +1,234 @@
+"""Looking inside a live swarm from the command line: ls, keys, echo, get, graph, watch."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+import time
+
+import pytest
+
+from hobs import config
+from tests.conftest import EXAMPLES
+from tests.swarm import swarm_up
+
+pytestmark = pytest.mark.timeout(120)
+
+CONFIG = EXAMPLES / "resilient4.toml"
+MEMBERS = {"plant/0", "agent/1", "agent/2", "agent/3", "agent/4", "topology/0", "recorder/0"}
+
+
+@pytest.fixture(scope="module")
+def live(tmp_path_factory):
+    """resilient4 in realtime, long enough to outlast every test of this module."""
+    with swarm_up(CONFIG, tmp_path_factory.mktemp("inspect"), "--duration", "600") as run:
+        run.wait_ready()
+        yield run
+
+
+def cells(line: str) -> list[str]:
+    """The cells of one row of a table as rich draws it."""
+    return [c.strip() for c in line.strip().strip("│┃").split("│")]
+
+
+def hobs(run, *args: str, timeout: float = 30.0) -> subprocess.CompletedProcess:
+    return run.hobs(*args, "--swarm", run.name, timeout=timeout)
+
+
+def json_of(result: subprocess.CompletedProcess):
+    assert result.returncode == 0, result.stderr
+    return json.loads(result.stdout)
+
+
+def test_ls_lists_every_process_with_its_pid(live) -> None:
+    rows = json_of(hobs(live, "ls", "--json"))
+    assert {f"{r['role']}/{r['id']}" for r in rows} == MEMBERS
+    pids = live.pids()
+    for r in rows:
+        assert r["pid"] == pids[f"{r['role']}/{r['id']}"]
+        assert r["host"] and r["uptime_s"] > 0
+        if r["role"] == "agent":
+            assert r["event"] >= 1 and 0 <= r["iteration"] <= 30
+    table = live.hobs("ls").stdout  # one swarm running: --swarm may be left out
+    for name in MEMBERS:
+        role, ident = name.split("/")
+        assert any(cells(line)[:2] == [role, ident] for line in table.splitlines()), table
+
+
+def test_keys_shows_every_documented_key_that_is_in_use(live) -> None:
+    space = json_of(hobs(live, "keys", "--json"))
+    p = f"hobs/{live.name}"
+    published = {row["key"]: row for row in space["publications"]}
+    expected = {f"{p}/plant/y/{i}" for i in range(1, 5)} | {f"{p}/plant/truth", f"{p}/plant/clock"}
+    expected |= {f"{p}/agent/{i}/z/*/*" for i in range(1, 5)}
+    expected |= {f"{p}/agent/{i}/estimate" for i in range(1, 5)} | {f"{p}/topology/graph"}
+    assert expected <= set(published), sorted(published)
+    z = published[f"{p}/agent/1/z/*/*"]
+    assert 20 < z["rate_hz"] < 40 and z["distinct_keys"] > 1  # q = 30 iterations a second
+    queryables = {q["key"] for q in space["queryables"]}
+    assert {f"{p}/status/agent/{i}" for i in range(1, 5)} <= queryables
+    assert {f"{p}/topology/graph", f"{p}/topology/command", f"{p}/control/launcher"} <= queryables
+    assert f"{p}/agent/3/z/*/*" in queryables
+    assert {f"{p}/alive/{m}" for m in MEMBERS} <= set(space["tokens"])
+    tree = hobs(live, "keys", "agent/2/**").stdout
+    assert "estimate" in tree and "queryable (agent/2)" in tree and "plant" not in tree
+
+
+def test_echo_decodes_z_to_the_numbers_the_agent_reports(live) -> None:
+    echo = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "hobs",
+            "echo",
+            "agent/1/z/**",
+            "--json",
+            "--count",
+            "90",
+            "--swarm",
+            live.name,
+        ],
+        env=live.env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        reported = []
+        time.sleep(0.5)
+        for _ in range(4):
+            reported.append(json_of(hobs(live, "get", "agent/1", "--json"))["last_z"])
+        out, err = echo.communicate(timeout=30)
+    finally:
+        echo.kill()
+    assert echo.returncode == 0, err
+    seen = {(m["j"], m["k"]): m for m in map(json.loads, out.splitlines())}
+    assert len(seen) == 90
+    matched = [r for r in reported if (r["j"], r["k"]) in seen]
+    assert matched, (reported, sorted(seen)[:3])
+    for r in matched:
+        message = seen[(r["j"], r["k"])]
+        assert message["from"] == "agent/1" and message["kind"] == "z"
+        assert message["z"] == r["z"]  # the same float64 numbers
+
+
+def test_echo_prints_one_line_a_message_and_rates_with_hz(live) -> None:
+    lines = hobs(live, "echo", "plant/clock", "--count", "3").stdout.splitlines()
+    assert len(lines) == 3 and all(f"hobs/{live.name}/plant/clock" in line for line in lines)
+    assert all(" k=" in line and " t=" in line for line in lines)
+    rates = [
+        json.loads(line)
+        for line in hobs(
+            live, "echo", "plant/**", "--hz", "--json", "--count", "2"
+        ).stdout.splitlines()
+    ]
+    clock = [r["rate_hz"] for r in rates if r["key"].endswith("/plant/clock")]
+    assert len(clock) == 2 and all(10 < r < 30 for r in clock)  # every 0.05 s
+
+
+def test_get_shows_a_status_with_counts_timing_and_neighbours(live) -> None:
+    status = json_of(hobs(live, "get", "2", "--json"))
+    assert status["role"] == "agent" and status["id"] == 2
+    assert status["neighbors"] == [1, 2, 3, 4]  # resilient4: N_2 = {1, 2, 3, 4}
+    assert status["counts"]["z_received"] > 0 and status["rejected"] == {}
+    assert {"p50", "p99"} <= set(status["iteration_period_s"])
+    assert all(status["alive"][f"agent/{i}"] for i in (1, 3, 4))
+    text = hobs(live, "get", "agent/2").stdout
+    for field in ("neighbours in use", "iteration period", "rejected", "alive"):
+        assert field in text
+    plant = json_of(hobs(live, "get", "plant", "--json"))
+    assert plant["role"] == "plant" and plant["sample"] > 0
+
+
+def test_graph_is_the_config_s_and_draws(live, tmp_path) -> None:
+    png = tmp_path / "graph.png"
+    graph = json_of(hobs(live, "graph", "--json", "--plot", str(png)))
+    neighbors = config.load(CONFIG).graph.neighbors
+    assert [graph["neighbors"][str(i)] for i in range(1, 5)] == [sorted(n) for n in neighbors]
+    assert graph["dead"] == [] and graph["version"] == 1
+    assert png.stat().st_size > 5_000
+
+
+def test_errors_are_one_line_with_status_2_and_nothing_hangs(live) -> None:
+    from hobs.protocol.session import endpoint, free_ports
+
+    cases = [
+        (["ls", "--swarm", "nosuch"], "no swarm named 'nosuch' is running here"),
+        (
+            ["echo", "agent//z", "--swarm", live.name],
+            "KEYEXPR: 'agent//z' is not a valid key expression (empty chunks are forbidden",
+        ),
+        (["echo", "agent/#", "--swarm", live.name], "(`#` and `?` are forbidden characters)"),
+        (["get", "agent/x", "--swarm", live.name], "KEY: 'agent/x' names no process"),
+        (["keys", "--window", "0", "--swarm", live.name], "--window: must be positive"),
+    ]
+    for args, message in cases:
+        result = live.hobs(*args)
+        assert result.returncode == 2, (args, result.stderr)
+        assert result.stderr.count("\n") == 1 and message in result.stderr, result.stderr
+    nowhere = endpoint(free_ports(1)[0])
+    for command in ("ls", "keys", "get plant", "graph"):
+        started = time.monotonic()
+        result = live.hobs(
+            *command.split(), "--swarm", "ghost", "--connect", nowhere, "--timeout", "1"
+        )
+        assert result.returncode == 2 and result.stderr.startswith("hobs: error:"), result.stderr
+        assert time.monotonic() - started < 8, command
+    silent = live.hobs("echo", "nothing/here", "--swarm", live.name, "--timeout", "1")
+    assert silent.returncode == 1 and "no message on" in silent.stderr
+
+
+@pytest.mark.parametrize("command", ["ls", "keys", "echo", "get", "graph", "swarm watch"])
+def test_every_command_has_help_with_an_example(command) -> None:
+    result = subprocess.run(
+        [sys.executable, "-m", "hobs", *command.split(), "--help"], capture_output=True, text=True
+    )
+    assert result.returncode == 0 and "example:\n  hobs " in result.stdout
+
+
+@pytest.mark.skipif(shutil.which("tmux") is None, reason="needs tmux")
+def test_watch_in_a_terminal_shows_every_agent_and_a_killed_one_dead(live) -> None:
+    """Run last: it kills agent 4 (and brings it back)."""
+    session = f"hobs-{live.name}"
+    command = (
+        f"env HOBS_RUNTIME_DIR={live.env['HOBS_RUNTIME_DIR']} {sys.executable} -m hobs "
+        f"swarm watch --swarm {live.name}"
+    )
+    subprocess.run(
+        ["tmux", "new-session", "-d", "-s", session, "-x", "110", "-y", "32", command], check=True
+    )
+
+    def screen() -> str:
+        return subprocess.run(
+            ["tmux", "capture-pane", "-p", "-t", session], capture_output=True, text=True
+        ).stdout
+
+    def row(text: str, agent: int) -> list[str]:
+        return next((c for c in map(cells, text.splitlines()) if c[0] == str(agent)), [])
+
+    def wait_until(predicate, timeout: float) -> str:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            text = screen()
+            if predicate(text):
+                return text
+            time.sleep(0.2)
+        raise AssertionError(f"screen never showed it:\n{text}")
+
+    try:
+        wait_until(lambda s: all(row(s, a)[1:2] == ["alive"] for a in (1, 2, 3, 4)), 15)
+        killed = time.monotonic()
+        assert hobs(live, "swarm", "kill", "4").returncode == 0
+        text = wait_until(lambda s: row(s, 4)[1:2] == ["dead"], 5)
+        assert time.monotonic() - killed < 3  # a SIGKILL is seen in milliseconds
+        assert all(row(text, a)[1:2] == ["alive"] for a in (1, 2, 3)) and "kill agent/4" in text
+        assert "agent/4" not in {
+            f"{r['role']}/{r['id']}" for r in json_of(hobs(live, "ls", "--json"))
+        }
+        assert json_of(hobs(live, "graph", "--json"))["dead"] == [4]
+        assert hobs(live, "swarm", "restart", "4").returncode == 0
+        wait_until(lambda s: row(s, 4)[1:2] == ["alive"], 15)
+    finally:
+        subprocess.run(["tmux", "kill-session", "-t", session], capture_output=True)
