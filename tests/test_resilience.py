@@ -177,6 +177,11 @@ def test_a_plain_kill_9_is_handled_like_a_fault_and_hobs_agent_brings_it_back(tm
         EXAMPLES / "resilient4.toml", tmp_path, "--duration", "20", "--speed", "2"
     ) as run:
         run.wait_ready()
+        for _ in range(50):  # until the plant streams: then agent 1 has to join a running swarm
+            status = run.hobs("get", "plant", "--json", "--swarm", run.name)
+            if status.returncode == 0 and json.loads(status.stdout)["sample"] > 1000:
+                break
+            time.sleep(0.2)
         os.kill(run.entry()["pids"]["agent/1"], signal.SIGKILL)
         time.sleep(1.0)
         command = ["agent", str(EXAMPLES / "resilient4.toml"), "--id", "1", "--swarm", run.name]

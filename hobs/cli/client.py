@@ -84,9 +84,12 @@ def member_endpoint(entry: dict[str, Any] | None, name: str, endpoints: list[str
     return endpoints
 
 
-async def wait_for(link: Link, keys: Keys, wanted: set[str], timeout: float) -> set[str]:
-    """Wait until the ``role/id`` members in ``wanted`` are seen alive; returns those seen."""
-    seen: set[str] = set()
+async def wait_for(
+    link: Link, keys: Keys, wanted: set[str], timeout: float, seen: set[str] | None = None
+) -> set[str]:
+    """Wait until the ``role/id`` members in ``wanted`` are seen alive; returns those seen
+    (``seen``, when given, fills as they come)."""
+    seen = set() if seen is None else seen
     event = asyncio.Event()
 
     def on_alive(key: str, alive: bool) -> None:

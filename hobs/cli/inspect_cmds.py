@@ -399,7 +399,8 @@ async def _echo_hz(args: argparse.Namespace, keys: Keys, queue: asyncio.Queue) -
                     if row["min_gap_s"] is not None
                     else ""
                 )
-                print(f"{row['key']}: {row['rate_hz']:g} Hz ({row['messages']} messages){gap}")
+                n = row["messages"]
+                print(f"{row['key']}: {row['rate_hz']:g} Hz ({n} message{'s' * (n != 1)}){gap}")
         sys.stdout.flush()
         arrivals.clear()
         if rows:

@@ -184,22 +184,25 @@ async def up(
                 keys.status("launcher"), lambda q: _launcher_status(swarm, link, started, q)
             )
             link.token(keys.alive("launcher"))
-            wanted = set(swarm.members)
-            ready = asyncio.ensure_future(wait_for(link, keys, wanted, READY_TIMEOUT))
+            wanted, seen = set(swarm.members), set()
+            ready = asyncio.ensure_future(wait_for(link, keys, wanted, READY_TIMEOUT, seen))
+
+            def up() -> bool:  # a short lockstep run can be over before we saw every token
+                done = {m.name for m in swarm.members.values() if m.exit_code == 0}
+                return wanted <= seen | done
+
             while not ready.done() and not interrupted.is_set() and not swarm.failed_early():
                 swarm.exited.clear()
-                await _first(ready, interrupted, swarm.exited)
-                if not swarm.running() and not swarm.failed_early():
-                    break  # a short lockstep run can be over before we saw every token
-            if (
-                interrupted.is_set()
-                or swarm.failed_early()
-                or (ready.done() and not wanted <= ready.result() and swarm.running())
-            ):
+                await _first(
+                    ready, interrupted, swarm.exited, asyncio.ensure_future(asyncio.sleep(0.1))
+                )
+                if up() or (not swarm.running() and not swarm.failed_early()):
+                    break
+            if interrupted.is_set() or swarm.failed_early() or (not up() and swarm.running()):
                 ready.cancel()
                 if interrupted.is_set():
                     return 130
-                _report_startup_failure(swarm, ready.result() if ready.done() else set())
+                _report_startup_failure(swarm, seen)
                 return 1
             ready.cancel()
             up_after = time.monotonic() - started

@@ -11,7 +11,7 @@ key                                    publisher    payload
 ``hobs/<swarm>/topology/graph``        topology     graph versions and the horizon (also queryable)
 ``hobs/<swarm>/topology/command``      (queryable)  runtime changes: set, remove, add
 ``hobs/<swarm>/alive/<role>/<id>``     everyone     liveliness token
-``hobs/<swarm>/status/<role>/<id>``    (queryable)  a process's status
+``hobs/<swarm>/status/<role>/<id>``    (queryable)  a process's status (the launcher's too)
 ``hobs/<swarm>/fault``                 launcher     an injected fault (for the recording)
 ``hobs/<swarm>/control/network``       launcher     a network partition starts or heals
 ``hobs/<swarm>/control/launcher``      (queryable)  kill, restart, stop or cont a member
