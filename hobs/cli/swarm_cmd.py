@@ -205,6 +205,7 @@ async def up(
                 _report_startup_failure(swarm, seen)
                 return 1
             ready.cancel()
+            monitor.settled = True
             up_after = time.monotonic() - started
             if not args.quiet:
                 stderr.print(
