@@ -242,20 +242,23 @@ def test_realtime_node_leaves_a_missing_z_out_of_that_average() -> None:
     assert all(n.finished for n in transport.nodes.values())
 
 
+class NoOutputs:
+    """A node's outputs, thrown away."""
+
+    def publish_z(self, *a):
+        pass
+
+    def publish_estimate(self, *a):
+        pass
+
+    def listen_to(self, agents):
+        pass
+
+
 def test_node_counts_stale_duplicate_and_future() -> None:
     design = example("paper", run={"duration": 3.0})
 
-    class Out:
-        def publish_z(self, *a):
-            pass
-
-        def publish_estimate(self, *a):
-            pass
-
-        def listen_to(self, agents):
-            pass
-
-    node = AgentNode(design, 1, True, Out())
+    node = AgentNode(design, 1, True, NoOutputs())
     z = np.zeros(4)
     for j in range(1, 200):  # before it starts, a node cannot tell the future: it keeps a few
         node.on_z(Z(3, j, 0, 0.5, z))
@@ -318,18 +321,8 @@ def test_lockstep_node_waits_for_a_block_that_was_overtaken() -> None:
     nodes = {}
     ys = np.arange(40.0).reshape(40, 1)
 
-    class Out:
-        def publish_z(self, *a):
-            pass
-
-        def publish_estimate(self, *a):
-            pass
-
-        def listen_to(self, agents):
-            pass
-
     for lockstep in (True, False):
-        node = nodes[lockstep] = AgentNode(design, 1, lockstep, Out())
+        node = nodes[lockstep] = AgentNode(design, 1, lockstep, NoOutputs())
         node.on_samples(0, ys[:10])
         node.on_samples(20, ys[20:30])  # came before the block it follows
         node.on_samples(10, ys[10:20])
