@@ -121,20 +121,18 @@ class Peer:
     async def settle(self, timeout: float) -> None:
         """Until every member the registry knows has been heard of (alive or not, within
         ``timeout``), or, without a registry, until no new token came for 0.3 s."""
-        deadline = time.monotonic() + timeout
-        quiet = 0.3
-        while time.monotonic() < deadline:
+        started = time.monotonic()
+        while (elapsed := time.monotonic() - started) < timeout:
             if self.expected and self.expected <= set(self.alive):
                 return
             self._changed.clear()
-            wait = min(quiet, deadline - time.monotonic())
             try:
-                await asyncio.wait_for(self._changed.wait(), wait)
+                await asyncio.wait_for(self._changed.wait(), min(0.3, timeout - elapsed))
             except TimeoutError:
-                if self.alive and not self.expected:
+                # quiet for 0.3 s; a member the registry knows but not heard of within 1 s is
+                # gone (its token would have come with the others')
+                if self.alive and (not self.expected or elapsed > 1.0):
                     return
-                if self.expected and self.alive and time.monotonic() > deadline - timeout + 1.0:
-                    return  # some members are gone for good: the others have been heard
         if not self.alive:
             raise HobsError(f"swarm {self.keys.swarm!r}: no process answered within {timeout:g} s")
 
