@@ -71,6 +71,9 @@ class ObserverConfig(_Model):
     q: Annotated[int, Field(ge=1)]
     omega: Positive = 2.0
     h: Positive = 0.001
+    rejoin_listen: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 0.0
+    """Simulated seconds an agent that joins a running swarm only listens before its z
+    enters its neighbours' averages (0: at once, as the paper's algorithm does)."""
 
 
 class ScheduleEntry(_Model):

@@ -77,43 +77,31 @@ def test_realtime_swarm_converges(tmp_path) -> None:
     assert len(summary["event_times"]) == 12
 
 
-def test_runtime_topology_change_is_applied_at_its_time(tmp_path, monkeypatch) -> None:
+def test_runtime_topology_change_is_applied_at_its_time(tmp_path, monkeypatch, capsys) -> None:
     """A change lands exactly from its ``at``; one that breaks strong connectivity is refused.
 
     In lockstep the run is deterministic, so with the change it must equal the simulator
     given the same graph schedule. The disturbed example keeps the error, and so its
     dependence on the graph, visible after the change.
     """
-    import argparse
-    import asyncio
-
-    from hobs.cli.topology_cmd import send
+    from hobs.cli import main
 
     with swarm_up(
         EXAMPLES / "paper_disturbance.toml", tmp_path, "--mode", "lockstep", "--duration", "60"
     ) as run:
         run.wait_ready()
-        # in this process, so that it lands while lockstep time is still early (a new
-        # process takes longer to start than this run takes to reach t = 40 s)
+        # the commands run in this process, so that they land while lockstep time is still
+        # early (a new process takes longer to start than this run takes to reach t = 40 s)
         monkeypatch.setenv("HOBS_RUNTIME_DIR", run.env["HOBS_RUNTIME_DIR"])
-        change = argparse.Namespace(
-            neighbors="1,2,3",
-            agent=1,
-            at=40.0,
-            force=False,
-            swarm=run.name,
-            connect=[],
-            timeout=5.0,
-        )
-        assert asyncio.run(send("set", change)) == 0
-        refused = run.hobs(
-            "topology", "set", "3", "--neighbors", "3", "--at", "59.5", "--swarm", run.name
-        )
-        assert refused.returncode == 2
-        assert "refused" in refused.stderr and "not be strongly connected" in refused.stderr
-        assert "information from agent 1 would never reach agent 3" in refused.stderr
-        late = run.hobs("topology", "remove", "3", "--at", "0.5", "--swarm", run.name)
-        assert late.returncode == 2 and "too late" in late.stderr
+        swarm = ["--swarm", run.name]
+        assert main(["topology", "set", "1", "--neighbors", "1,2,3", "--at", "40", *swarm]) == 0
+        capsys.readouterr()
+        assert main(["topology", "set", "3", "--neighbors", "3", "--at", "59.5", *swarm]) == 2
+        refused = capsys.readouterr().err
+        assert "refused" in refused and "not be strongly connected" in refused
+        assert "information from agent 1 would never reach agent 3" in refused
+        assert main(["topology", "remove", "3", "--at", "0.5", *swarm]) == 2
+        assert "too late" in capsys.readouterr().err
         assert run.wait(timeout=60) == 0, "".join(run.stderr)
     graph = Recording(run.out).graph
     assert [(g["at"], g["neighbors"]) for g in graph] == [

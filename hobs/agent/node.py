@@ -22,6 +22,7 @@ Modes:
 
 from __future__ import annotations
 
+import math
 from collections import Counter, defaultdict
 from typing import Protocol
 
@@ -64,6 +65,9 @@ class AgentNode:
         """The sample this agent joined at, when it joined a running swarm."""
         self.joined_event = 1
         """Its first event."""
+        self.speaks_from = 1
+        """The first event whose z this agent sends: a joiner may listen first
+        (``rejoin_listen``), so that its fresh error stays out of its neighbours' averages."""
         self.topology_alive = True
         self.next_sample = 0
         self.snapshots: dict[int, np.ndarray] = {}
@@ -107,6 +111,7 @@ class AgentNode:
         self.next_sample = k
         self.event = max(1, -(-(k + d.window_samples) // d.event_samples))
         self.joined_event = self.event
+        self.speaks_from = self.event + math.ceil(d.rejoin_listen / d.T - 1e-9)
         self.done = 0
         self.est.join(propagator(d.A, self.tau_k(1) - k * d.h))
         self.counts["joined_at_sample"] = k
@@ -273,7 +278,8 @@ class AgentNode:
     def _send_initial(self) -> None:
         z0 = self.est.initial_z()
         self.inbox[(self.event, 0)][self.id] = z0
-        self.out.publish_z(self.event, 0, self.tau_k(1), z0)
+        if self.event >= self.speaks_from:
+            self.out.publish_z(self.event, 0, self.tau_k(1), z0)
 
     def _neighbors(self, k: int) -> list[int] | None:
         """``N_i(tau_k)``, or None while it may still change (lockstep only)."""
@@ -338,7 +344,8 @@ class AgentNode:
         self.counts["iterations"] += 1
         if k < d.q:
             self.inbox[(j, k)][self.id] = z
-            self.out.publish_z(j, k, self.tau_k(k + 1), z)
+            if j >= self.speaks_from:
+                self.out.publish_z(j, k, self.tau_k(k + 1), z)
             return
         x = self.est.close_window()
         self.counts["events"] += 1

@@ -35,8 +35,10 @@ DEADLINE = 0.9
 """Realtime: an iteration waits for its inputs at most this fraction of its slot."""
 FETCH_AFTER = 0.2
 """Lockstep: how long the node may wait on a neighbour's z before asking its queryable."""
-HISTORY_EVENTS = 2
-"""Events of this agent's own z kept for neighbours that ask for one they missed."""
+HISTORY_EVENTS = 4
+"""Events of this agent's own z kept for neighbours that ask for one they missed: more
+than the plant lets the swarm run ahead of its slowest agent (``LOOKAHEAD``), so that a
+neighbour that is not waited for (one that only listens after joining) can catch up."""
 AHEAD_SAMPLES_S = 1.0
 """Samples further ahead of the plant's clock than this (simulated seconds) are rejected."""
 
@@ -165,10 +167,13 @@ class AgentShell:
     def _join(self, k: int) -> None:
         self.node.join(k)
         log.info(
-            "joined the running swarm at sample %d (t = %.6g s): first event %d",
+            "joined the running swarm at sample %d (t = %.6g s): first event %d%s",
             k,
             k * self.proc.design.h,
             self.node.event,
+            f"; listens until event {self.node.speaks_from} before it sends"
+            if self.node.speaks_from > self.node.event
+            else "",
         )
         if not self.lockstep and self.clock is not None:
             self._schedule_slot()
@@ -302,6 +307,7 @@ class AgentShell:
             "listening": sorted(node.listening),
             "network_faults": dict(self.proc.link.faults.counts) if self.proc.link.faults else {},
             "first_event": {str(s): j for s, j in node.first_event.items()},
+            "sends_from_event": node.speaks_from,
             "clock": None
             if self.clock is None
             else {"wall0": self.clock.wall0, "speed": self.clock.speed},

@@ -96,6 +96,8 @@ class Design:
     expA_tau: np.ndarray
     expA_rest: np.ndarray
     """``e^{A tau}`` and ``e^{A (T - tau)}``."""
+    rejoin_listen: float = 0.0
+    """Simulated seconds a joining agent listens before it sends (``observer.rejoin_listen``)."""
 
     @property
     def n(self) -> int:
@@ -214,6 +216,7 @@ def build(config: Config) -> Design:
         bd=bd,
         expA_tau=expm(A * obs.tau),
         expA_rest=expm(A * (obs.T - obs.tau)),
+        rejoin_listen=obs.rejoin_listen,
     )
 
 
