@@ -67,7 +67,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p = add_command(
         sub,
         "echo",
-        "Print the messages on matching keys as they arrive, decoded (or their rates, --hz).",
+        "Print the messages on matching keys as they arrive, decoded (or their rates, --hz); "
+        "stop after --count, or after --timeout seconds without one.",
         "hobs echo 'agent/1/z/**' --count 5",
     )
     p.add_argument("keyexpr", metavar="KEYEXPR", help="relative to hobs/<swarm>/, or absolute")
