@@ -8,12 +8,21 @@ checks the mathematics (shapes, observability, gains, graphs). Every failure is 
 
 from __future__ import annotations
 
+import math
 import re
 import tomllib
 from pathlib import Path
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, model_validator
+from pydantic import (
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 
 from hobs.errors import ConfigError
 
@@ -71,9 +80,21 @@ class ObserverConfig(_Model):
     q: Annotated[int, Field(ge=1)]
     omega: Positive = 2.0
     h: Positive = 0.001
-    rejoin_listen: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 0.0
+    rejoin_listen: Annotated[float, Field(ge=0, allow_inf_nan=False)] | Literal["auto"] = 0.0
     """Simulated seconds an agent that joins a running swarm only listens before its z
-    enters its neighbours' averages (0: at once, as the paper's algorithm does)."""
+    enters its neighbours' averages (0: at once, as the paper's algorithm does; ``"auto"``:
+    as long as its local observer takes to shrink its error a billionfold)."""
+
+    @field_validator("rejoin_listen", mode="before")
+    @classmethod
+    def _seconds_or_auto(cls, value: object) -> object:
+        if value == "auto":
+            return value
+        if not isinstance(value, (int, float)) or isinstance(value, bool):
+            raise ValueError(f'must be a number of seconds or "auto", not {value!r}')
+        if not math.isfinite(value) or value < 0:
+            raise ValueError(f"must be a finite number of seconds >= 0, not {value!r}")
+        return value
 
 
 class ScheduleEntry(_Model):

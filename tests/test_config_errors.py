@@ -512,3 +512,21 @@ def test_unmodified_copy_is_valid(tmp_path: Path, capsys: pytest.CaptureFixture[
     status, out, err = run_design(bad_config(tmp_path), capsys)
     assert (status, err) == (0, "")
     assert "paper: n = 4 states, m = 3 agents" in out
+
+
+@pytest.mark.parametrize(
+    ("value", "message"),
+    [
+        ('"later"', "observer.rejoin_listen: must be a number of seconds or \"auto\", not 'later'"),
+        ("-2", "observer.rejoin_listen: must be a finite number of seconds >= 0, not -2"),
+    ],
+)
+def test_rejoin_listen_is_seconds_or_auto(tmp_path, value, message) -> None:
+    from hobs import config
+
+    text = (PAPER.parent / "resilient4.toml").read_text()
+    path = tmp_path / "c.toml"
+    path.write_text(text.replace("omega = 2.0\n", f"omega = 2.0\nrejoin_listen = {value}\n"))
+    with pytest.raises(config.ConfigError) as err:
+        config.load(path)
+    assert str(err.value) == message

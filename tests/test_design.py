@@ -108,3 +108,21 @@ def test_rho_matches_brute_force_on_random_projections() -> None:
     value, method = theory.rho(Ps)
     assert method.startswith("exact")
     assert value == pytest.approx(best, rel=1e-12)
+
+
+def test_rejoin_listen_auto_waits_out_each_local_observer() -> None:
+    """``"auto"``: ln(1e9) / rate_i, the time agent i's local observer needs to shrink its
+    error a billionfold; a number is the same for everyone."""
+    import math
+
+    from hobs import config
+    from hobs.core.design import build
+    from tests.conftest import EXAMPLES
+
+    auto = build(config.load(EXAMPLES / "resilient4.toml", observer={"rejoin_listen": "auto"}))
+    assert auto.rejoin_listen == tuple(math.log(1e9) / a.rate for a in auto.agents)
+    assert all(10.0 < s < 11.0 for s in auto.rejoin_listen)  # rate 2/s: 10.4 s
+    fixed = build(config.load(EXAMPLES / "resilient4.toml", observer={"rejoin_listen": 3.0}))
+    assert fixed.rejoin_listen == (3.0,) * 4
+    with pytest.raises(config.ConfigError, match=r"observer\.rejoin_listen"):
+        config.load(EXAMPLES / "resilient4.toml", observer={"rejoin_listen": "later"})

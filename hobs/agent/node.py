@@ -111,7 +111,8 @@ class AgentNode:
         self.next_sample = k
         self.event = max(1, -(-(k + d.window_samples) // d.event_samples))
         self.joined_event = self.event
-        self.speaks_from = self.event + math.ceil(d.rejoin_listen / d.T - 1e-9)
+        listen = d.rejoin_listen[self.id - 1] if d.rejoin_listen else 0.0
+        self.speaks_from = self.event + math.ceil(listen / d.T - 1e-9)
         self.done = 0
         self.est.join(propagator(d.A, self.tau_k(1) - k * d.h))
         self.counts["joined_at_sample"] = k

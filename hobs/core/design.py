@@ -96,8 +96,9 @@ class Design:
     expA_tau: np.ndarray
     expA_rest: np.ndarray
     """``e^{A tau}`` and ``e^{A (T - tau)}``."""
-    rejoin_listen: float = 0.0
-    """Simulated seconds a joining agent listens before it sends (``observer.rejoin_listen``)."""
+    rejoin_listen: tuple[float, ...] = ()
+    """Per agent, simulated seconds it listens after joining a running swarm before it
+    sends (``observer.rejoin_listen``; empty: none)."""
 
     @property
     def n(self) -> int:
@@ -216,8 +217,21 @@ def build(config: Config) -> Design:
         bd=bd,
         expA_tau=expm(A * obs.tau),
         expA_rest=expm(A * (obs.T - obs.tau)),
-        rejoin_listen=obs.rejoin_listen,
+        rejoin_listen=rejoin_listen(obs.rejoin_listen, agents),
     )
+
+
+REJOIN_SHRINK = 1e9
+"""``rejoin_listen = "auto"``: listen until the local observer's error has shrunk this much."""
+
+
+def rejoin_listen(setting: float | str, agents: Sequence[AgentDesign]) -> tuple[float, ...]:
+    """Each agent's listening time after a rejoin: ``setting`` seconds, or for ``"auto"``
+    ``ln(REJOIN_SHRINK) / rate_i``, its local observer's time to shrink its error that much
+    (an agent that observes nothing by itself has no error of its own to wait out)."""
+    if setting != "auto":
+        return tuple(float(setting) for _ in agents)
+    return tuple(math.log(REJOIN_SHRINK) / a.rate if a.n_i else 0.0 for a in agents)
 
 
 def matrix(value: Sequence[Sequence[float]], field: str) -> np.ndarray:
