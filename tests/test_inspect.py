@@ -232,3 +232,34 @@ def test_watch_in_a_terminal_shows_every_agent_and_a_killed_one_dead(live) -> No
         wait_until(lambda s: row(s, 4)[1:2] == ["alive"], 15)
     finally:
         subprocess.run(["tmux", "kill-session", "-t", session], capture_output=True)
+
+
+@pytest.mark.skipif(shutil.which("tmux") is None, reason="needs tmux")
+def test_swarm_up_in_a_terminal_shows_its_view_and_carries_out_scripted_faults(tmp_path) -> None:
+    """With a terminal, ``swarm up`` draws the live view, which listens to the same keys as
+    the launcher's fault clock: both must get every message."""
+    session = f"hobs-up-{tmp_path.name}"[:40]
+    out = tmp_path / "run"
+    command = (
+        f"env HOBS_RUNTIME_DIR={tmp_path / 'registry'} {sys.executable} -m hobs swarm up "
+        f"{CONFIG} --duration 8 --kill 2@3 --swarm up{int(time.time())} --out {out}; sleep 60"
+    )
+    subprocess.run(
+        ["tmux", "new-session", "-d", "-s", session, "-x", "110", "-y", "32", command], check=True
+    )
+    try:
+        deadline, seen_view = time.monotonic() + 60, False
+        while time.monotonic() < deadline and not (out / "summary.json").exists():
+            screen = subprocess.run(
+                ["tmux", "capture-pane", "-p", "-t", session], capture_output=True, text=True
+            ).stdout
+            seen_view = seen_view or "rel. error" in screen
+            time.sleep(0.3)
+        time.sleep(0.5)
+        summary = json.loads((out / "summary.json").read_text())
+    finally:
+        subprocess.run(["tmux", "kill-session", "-t", session], capture_output=True)
+    assert seen_view
+    assert [f.split(": ", 1)[1].split(" (")[0] for f in summary["faults_injected"]] == [
+        "kill agent/2"
+    ]

@@ -105,7 +105,7 @@ class Link:
         self.session: zenoh.Session | None = None
         self.inbox: Inbox | None = None
         self._declared: list[Any] = []
-        self._subscriptions: dict[str, Any] = {}
+        self._subscriptions: dict[tuple[str, Any], Any] = {}
         self.queryables: list[str] = []
         """The key expressions this link answers queries on (for ``hobs keys``)."""
         self._tasks: set[asyncio.Task] = set()
@@ -182,20 +182,22 @@ class Link:
     ) -> None:
         """Deliver samples on ``key`` to ``handler``: on the loop, or ``inline`` on Zenoh's
         callback thread (see the module docstring). ``sender`` names the link for injected
-        network faults (an agent label, 0 for the plant). Idempotent per key."""
-        if key in self._subscriptions:
+        network faults (an agent label, 0 for the plant). Idempotent per key and handler;
+        several handlers on one key each get every sample."""
+        if (key, handler) in self._subscriptions:
             return
         inbox = self.inbox
         deliver = self._locked(handler) if inline else (lambda item: inbox.push(handler, item))
         if self.faults is not None and sender is not None:
             deliver = self._through_faults(deliver, handler, sender)
         sub = self.session.declare_subscriber(key, zenoh.handlers.Callback(deliver, indirect=True))
-        self._subscriptions[key] = sub
+        self._subscriptions[(key, handler)] = sub
         self._declared.append(sub)
 
     def unsubscribe(self, key: str) -> None:
-        sub = self._subscriptions.pop(key, None)
-        if sub is not None:
+        """Every subscription on ``key``."""
+        for entry in [e for e in self._subscriptions if e[0] == key]:
+            sub = self._subscriptions.pop(entry)
             self._declared.remove(sub)
             with contextlib.suppress(Exception):
                 sub.undeclare()
