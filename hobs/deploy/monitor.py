@@ -94,7 +94,7 @@ class Monitor:
         if who is None or who[0] in ("cli", "launcher"):
             return
         name = f"{who[0]}/{who[1]}"
-        if name in self.alive and self.alive[name] != alive:
+        if name in self.alive and self.alive[name] != alive and not self.ended:
             self.events.append(f"{name} {'is back' if alive else 'left'} at t = {self.t:.4g} s")
         self.alive[name] = alive
 
