@@ -8,7 +8,9 @@ Run ``python bench/bench_resilience.py`` (``--quick`` for a shorter pass):
 2. rejoin: from a restart to the restarted agent's error below 1e-6 relative, and how far
    the others are pulled up meanwhile;
 3. the effect of 0, 5, 10 and 20% message drop on the final error and the convergence
-   rate of ``examples/paper.toml`` in realtime.
+   rate of ``examples/paper.toml`` in realtime;
+4. ``examples/paper.toml`` and ``examples/switching.toml`` in realtime with 10% drop and
+   delays within half an iteration slot (at speed 2 a slot is 5.6 ms of wall time).
 """
 
 from __future__ import annotations
@@ -147,6 +149,22 @@ def main() -> int:
             f"realtime paper.toml, speed 2, 20 s, drop {p:.0%}",
             f"final rel. error {s['final_relative_error']:.1e}, rate {s['empirical_rate']:.2f}/s, "
             f"missing z {missing / expected:.1%}",
+        )
+
+    # 4: the issue's network-fault case, on both examples: 10% drop, delay within half a slot
+    for name in ("paper", "switching"):
+        result = swarm(
+            EXAMPLES / f"{name}.toml",
+            work,
+            *("--speed", "2", "--duration", "20", "--drop", "0.1"),
+            *("--delay", "0.0015", "--jitter", "0.0012"),
+        )
+        s, agents = result["summary"], result["agents"]
+        missing = sum(a["missing"] for a in agents.values())
+        row(
+            f"realtime {name}.toml, speed 2, 20 s, drop 10%, delay 1.5 +- 1.2 ms",
+            f"final rel. error {s['final_relative_error']:.1e}, rate {s['empirical_rate']:.2f}/s, "
+            f"{missing} z missing",
         )
 
     print()
