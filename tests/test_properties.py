@@ -108,7 +108,10 @@ def test_vectorised_simulator_equals_per_agent_loop(data: dict) -> None:
     design = certified_design(data, 0)
     traj = simulate(design)
     _t, x, xhat = simulate_per_agent(design)
-    scale = np.linalg.norm(x, axis=1)[:, None, None]
+    # rounding scales with the numbers compared: early estimates can be far larger than x
+    scale = np.maximum(np.linalg.norm(x, axis=1)[:, None], np.linalg.norm(traj.event_xhat, axis=2))[
+        :, :, None
+    ]
     assert np.max(np.abs(xhat - traj.event_xhat) / scale) < 1e-12
 
 
