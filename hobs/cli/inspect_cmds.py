@@ -23,6 +23,7 @@ from rich.tree import Tree
 
 from hobs.cli.client import add_client_arguments, joined, resolve
 from hobs.cli.common import add_command, stdout
+from hobs.deploy.monitor import statuses
 from hobs.errors import HobsError
 from hobs.protocol import codec
 from hobs.protocol.keys import ROLES, Keys, member
@@ -141,15 +142,7 @@ class Peer:
         return sorted((n for n, up in self.alive.items() if up), key=_member_order)
 
     async def statuses(self, timeout: float) -> dict[str, dict[str, Any]]:
-        out: dict[str, dict[str, Any]] = {}
-        for sample in await self.link.get(self.keys.all_status, timeout=timeout):
-            try:
-                status = msgpack.unpackb(sample.payload.to_bytes(), raw=False)
-            except Exception:
-                continue
-            if isinstance(status, dict):
-                out[f"{status.get('role')}/{status.get('id')}"] = status
-        return out
+        return await statuses(self.link, self.keys, timeout)
 
 
 def _member_order(name: str) -> tuple[int, int]:

@@ -213,7 +213,7 @@ async def up(
                     f"({args.mode}{'' if args.mode == 'lockstep' else f', speed {args.speed:g}'}); "
                     f"run directory {out}"
                 )
-            faults = asyncio.ensure_future(swarm.run_faults(scripted, clock))
+            faults = asyncio.ensure_future(swarm.run_faults(scripted))
             stop_view = asyncio.Event()
             poller = asyncio.ensure_future(
                 refresh(monitor, 0.25, stop_view) if live_view else stop_view.wait()
@@ -351,11 +351,10 @@ def _show(summary: dict, out: Path, written: list[Path], timing: dict) -> None:
 
 async def run_watch(args: argparse.Namespace) -> int:
     """The view of ``swarm up``, from another terminal, until the run ends or Ctrl-C."""
-    import pickle
-
     from rich.live import Live
 
     from hobs.deploy.monitor import Monitor
+    from hobs.deploy.runtime import cached_design
     from hobs.protocol.messages import Wire
 
     swarm, endpoints, entry = resolve(args.swarm, args.connect)
@@ -363,9 +362,8 @@ async def run_watch(args: argparse.Namespace) -> int:
         design = load_design(args.config)
     elif entry and entry.get("design"):
         try:
-            with open(entry["design"], "rb") as f:
-                design = pickle.load(f)
-        except (OSError, pickle.UnpicklingError, EOFError) as exc:
+            design = cached_design(entry["design"])
+        except (OSError, HobsError) as exc:
             raise HobsError(
                 f"--config: the swarm's design is unreadable ({exc}); give CONFIG"
             ) from None
@@ -412,9 +410,9 @@ async def run_watch(args: argparse.Namespace) -> int:
                 await monitor.poll(timeout=0.3)
                 live.update(monitor.render(title))
                 gone = not any(monitor.alive.get(f"agent/{a.id}") for a in design.agents)
-                if monitor.ended or gone:
+                if monitor.ended or gone:  # over, or nobody left: stop after 2 s of that
                     quiet_since = quiet_since or time.monotonic()
-                    if time.monotonic() - quiet_since > 2.0 and (gone or monitor.ended):
+                    if time.monotonic() - quiet_since > 2.0:
                         break
                 else:
                     quiet_since = None

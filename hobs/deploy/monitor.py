@@ -26,6 +26,21 @@ from hobs.protocol.keys import Keys, member
 from hobs.protocol.link import Link
 from hobs.protocol.messages import Wire
 
+
+async def statuses(link: Link, keys: Keys, timeout: float) -> dict[str, dict[str, Any]]:
+    """Every process's status, by ``role/id`` (one query to all of them; an unreadable
+    answer is left out)."""
+    out: dict[str, dict[str, Any]] = {}
+    for sample in await link.get(keys.all_status, timeout=timeout):
+        try:
+            status = msgpack.unpackb(sample.payload.to_bytes(), raw=False)
+        except Exception:
+            continue
+        if isinstance(status, dict):
+            out[f"{status.get('role')}/{status.get('id')}"] = status
+    return out
+
+
 RATE_WINDOW = 2.0
 """Wall seconds the iteration rate is averaged over (iterations come in bursts)."""
 
@@ -101,14 +116,7 @@ class Monitor:
     async def poll(self, timeout: float = 0.5) -> None:
         """Refresh every process's status (one query to all of them)."""
         now = time.monotonic()
-        for sample in await self.link.get(self.keys.all_status, timeout=timeout):
-            try:
-                status = msgpack.unpackb(sample.payload.to_bytes(), raw=False)
-            except Exception:
-                continue
-            if not isinstance(status, dict):
-                continue
-            name = f"{status.get('role')}/{status.get('id')}"
+        for name, status in (await statuses(self.link, self.keys, timeout)).items():
             self.status[name] = status
             done = int(status.get("counts", {}).get("iterations", 0))
             seen = self.previous.setdefault(name, collections.deque())

@@ -135,8 +135,7 @@ def add_process_arguments(p: argparse.ArgumentParser) -> None:
 def load(args: argparse.Namespace) -> Design:
     """The design: from the launcher's cache when given (fast start), else built from the config."""
     if args.design:
-        with open(args.design, "rb") as f:
-            return pickle.load(f)
+        return cached_design(args.design)
     from hobs import config as config_module
     from hobs.core.design import build
 
@@ -176,9 +175,8 @@ def like_the_running_swarm(args: argparse.Namespace, swarm: str, design: Design)
     args.speed = args.speed if args.speed is not None else float(entry.get("speed") or 1.0)
     if entry.get("design"):
         try:
-            with open(entry["design"], "rb") as f:
-                running: Design = pickle.load(f)
-        except (OSError, pickle.UnpicklingError, EOFError, AttributeError):
+            running = cached_design(entry["design"])
+        except (OSError, HobsError):
             return design
         if running.duration != design.duration:
             log.info(
@@ -276,3 +274,12 @@ def cache_design(design: Design, path: Path) -> Path:
     with open(path, "wb") as f:
         pickle.dump(design, f)
     return path
+
+
+def cached_design(path: str | Path) -> Design:
+    """A design ``cache_design`` wrote. Raises ``OSError`` or ``HobsError``."""
+    try:
+        with open(path, "rb") as f:
+            return pickle.load(f)
+    except (pickle.UnpicklingError, EOFError, AttributeError, ImportError) as exc:
+        raise HobsError(f"{path}: not a readable design ({type(exc).__name__})") from None

@@ -89,7 +89,8 @@ class Swarm:
     pending_restart: bool = False
     """A scripted restart of the plant is due: the run is not over while it is down."""
     clock: Any = None
-    """The ``FaultClock`` the scripted faults run on."""
+    """The ``FaultClock``: simulated time for scripted faults and for what is recorded of
+    every fault."""
 
     @property
     def endpoints(self) -> list[str]:
@@ -304,10 +305,11 @@ class Swarm:
         )
         self.link.put(self.keys.fault, payload)
 
-    async def run_faults(self, faults: list[Fault], clock: FaultClock) -> None:
-        """Each fault when simulated time reaches its ``at``. In lockstep, time stands still
-        while the plant is down, so a restart of the plant happens as soon as it is down."""
-        self.clock = clock
+    async def run_faults(self, faults: list[Fault]) -> None:
+        """Each fault when simulated time (``self.clock``) reaches its ``at``. In lockstep,
+        time stands still while the plant is down, so a restart of the plant happens as soon
+        as it is down."""
+        clock = self.clock
         for fault in sorted(faults, key=lambda f: f.at):
             self.pending_restart = fault.action == "restart" and fault.target == "plant/0"
             while clock.t < fault.at:

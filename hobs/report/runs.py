@@ -131,15 +131,13 @@ def from_recording(design: Design, rec: Recording) -> Trajectory:
 
 def load_run_design(run: Path) -> Design:
     """The design a run used: the launcher's cache, else the config it recorded."""
-    import pickle
-
     from hobs import config as config_module
     from hobs.core.design import build
+    from hobs.deploy.runtime import cached_design
 
     cached = run / "design.pkl"
     if cached.exists():
-        with open(cached, "rb") as f:
-            return pickle.load(f)
+        return cached_design(cached)
     return build(config_module.load(run / "config.toml"))
 
 
