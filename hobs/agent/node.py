@@ -89,12 +89,14 @@ class AgentNode:
 
     # -- inputs --------------------------------------------------------------------------
     def start(self, members: list[int] | None = None) -> None:
-        """The plant is streaming from sample 0 with ``members`` alive: send ``z_i(0)``."""
+        """The plant is streaming from sample 0 with ``members`` alive: send ``z_i(0)``
+        (``None``, when the first sample came before the first clock: any agent may take
+        part, and who is alive is left to liveliness)."""
         if not self.started:
             self.started = True
             for s in members if members is not None else range(1, self.design.m + 1):
                 self.first_event.setdefault(s, 1)
-                if s != self.id:
+                if s != self.id and members is not None:
                     self.alive.add(s)  # the plant saw it alive; its token may reach us later
             self._keep_plausible()
             self._send_initial()

@@ -100,8 +100,11 @@ class AgentShell:
         if self.node.started and msg.k0 > self._plausible_sample():
             self.proc.reject(str(sample.key_expr), Rejected("future", f"samples from {msg.k0}"))
             return
-        if not self.node.started and self.node.next_sample == 0 and msg.k0 > 0:
-            self._join(msg.k0)  # our first sample is not the stream's first: join it
+        if not self.node.started and self.node.next_sample == 0:
+            if msg.k0 > 0:
+                self._join(msg.k0)  # our first sample is not the stream's first: join it
+            else:  # the stream's first sample, before (or without) its first clock
+                self.node.start(self.clock.members if self.clock is not None else None)
         self.node.on_samples(msg.k0, msg.y)
 
     def _plausible_sample(self) -> int:

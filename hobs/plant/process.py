@@ -41,6 +41,10 @@ CLOCK_EVERY = 0.05
 """Simulated seconds between clock messages."""
 START_DELAY = 0.2
 HOLD_TIMEOUT = 10.0
+"""Lockstep: wall seconds the stream waits at most for a member the launcher restarts."""
+ROUTE_WAIT = 5.0
+"""Seconds the plant waits, before the first sample, for every agent's samples to have a
+route to it (its token may arrive before its subscription)."""
 RESUME_WAIT = 0.5
 """Seconds a starting plant looks for running agents before it starts the run afresh."""
 FLUSH_WALL = 0.02
@@ -101,9 +105,10 @@ class PlantShell:
         self.changed = asyncio.Event()
         self.done_events: dict[int, int] = {}
         self.members: list[int] = []
-        self.holding: dict[str, float] = {}
         """Agents alive when the stream started; the throttle waits for them from the start,
-        and for an agent that joins later from its first estimate on."""
+        and for an agent that joins later from the moment it is alive."""
+        self.holding: dict[str, float] = {}
+        """Members being restarted, and until when (monotonic) the stream waits for them."""
         self.wall0 = 0.0
         self.last_clock = -1
         proc.status_extra = lambda: {
@@ -207,6 +212,9 @@ class PlantShell:
             self.members = sorted(
                 int(a.split("/")[1]) for a in self.alive if a.startswith("agent/")
             )
+            unrouted = await link.routed([keys.y(a) for a in self.members], ROUTE_WAIT)
+            if unrouted:
+                log.warning("no route yet to %s: streaming anyway", ", ".join(unrouted))
         d = self.design
         if proc.mode == "lockstep":
             self._clock(self.plant.k)

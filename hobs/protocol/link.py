@@ -233,6 +233,32 @@ class Link:
             express=express,
         )
 
+    async def routed(self, keys: list[str], timeout: float) -> list[str]:
+        """Wait until a subscriber somewhere matches each of ``keys`` (at most ``timeout``
+        seconds); returns the keys still without one. A peer's liveliness token can reach us
+        before its subscriptions do, and what is published before they do is lost."""
+        pending: dict[str, Any] = {}
+        changed = asyncio.Event()
+        try:
+            for key in keys:
+                pub = self.session.declare_publisher(key)
+                listener = pub.declare_matching_listener(self._callback(lambda _: changed.set()))
+                pending[key] = (pub, listener)
+            deadline = self.loop.time() + timeout
+            while waiting := [k for k, (p, _) in pending.items() if not p.matching_status.matching]:
+                changed.clear()
+                left = deadline - self.loop.time()
+                if left <= 0:
+                    return waiting
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(changed.wait(), left)
+            return []
+        finally:
+            for pub, listener in pending.values():
+                with contextlib.suppress(Exception):
+                    listener.undeclare()
+                    pub.undeclare()
+
     async def get(
         self, key: str, payload: bytes | None = None, timeout: float = 1.0
     ) -> list[zenoh.Sample]:
