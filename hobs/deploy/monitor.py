@@ -109,7 +109,9 @@ class Monitor:
         if who is None or who[0] in ("cli", "launcher"):
             return
         name = f"{who[0]}/{who[1]}"
-        if name in self.alive and self.alive[name] != alive and not self.ended:
+        last = self.estimates.get(who[1], (0, None))[0] if who[0] == "agent" else 0
+        done = self.ended or last >= self.design.events  # leaving after its work is no event
+        if name in self.alive and self.alive[name] != alive and not done:
             self.events.append(f"{name} {'is back' if alive else 'left'} at t = {self.t:.4g} s")
         self.alive[name] = alive
 
