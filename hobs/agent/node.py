@@ -87,6 +87,19 @@ class AgentNode:
         self.opened = (0, 0)
         """Realtime: the latest ``(event, iteration)`` whose slot has opened."""
 
+    def afresh(self) -> AgentNode:
+        """A node that has not started, for an agent the swarm counted dead (it was frozen
+        past the lease): it joins the running swarm again like a restarted agent, keeping
+        only what is still true (the graph, who is alive, whom it listens to, its counts)."""
+        node = AgentNode(self.design, self.id, self.lockstep, self.out)
+        node.timeline = self.timeline
+        node.alive = set(self.alive)
+        node.topology_alive = self.topology_alive
+        node.listening = set(self.listening)
+        node.counts = Counter(self.counts)
+        node.counts["rejoins"] += 1
+        return node
+
     # -- inputs --------------------------------------------------------------------------
     def start(self, members: list[int] | None = None) -> None:
         """The plant is streaming from sample 0 with ``members`` alive: send ``z_i(0)``

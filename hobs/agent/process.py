@@ -41,6 +41,9 @@ than the plant lets the swarm run ahead of its slowest agent (``LOOKAHEAD``), so
 neighbour that is not waited for (one that only listens after joining) can catch up."""
 AHEAD_SAMPLES_S = 1.0
 """Samples further ahead of the plant's clock than this (simulated seconds) are rejected."""
+CUT_OFF_WITHIN = 3.0
+"""Wall seconds around a pause of this process within which losing other members' tokens
+means the swarm cut this agent off (it was frozen past the lease): it then rejoins."""
 
 
 class AgentShell:
@@ -64,10 +67,19 @@ class AgentShell:
         self._last_iteration = 0.0
         self.alive_members: dict[str, bool] = {}
         self.last_z: tuple[int, int, np.ndarray] | None = None
+        self.paused_at: float | None = None
+        self.lost_at: float | None = None
+        self.awaiting_plant = False
+        """After a rejoin: samples count only once the plant is seen again (what came before
+        was sent before this agent was cut off)."""
         proc.status_extra = self.status
+        proc.on_resumed = self.on_resumed
 
     # -- Outputs of the node -------------------------------------------------------------
     def publish_z(self, j: int, k: int, t: float, z: np.ndarray) -> None:
+        if not np.isfinite(z).all():
+            self.proc.fail(f"agent {self.id}: z of event {j}, iteration {k} is not finite")
+            return
         payload = self.wire.z(self.id, j, k, t, z)
         self.history[(j, k)] = payload
         self.last_z = (j, k, z.copy())
@@ -80,6 +92,9 @@ class AgentShell:
         self._last_iteration = now
 
     def publish_estimate(self, j: int, t: float, x: np.ndarray) -> None:
+        if not np.isfinite(x).all():
+            self.proc.fail(f"agent {self.id}: its estimate of event {j} is not finite")
+            return
         self.proc.link.put(
             self.keys.estimate(self.id), self.wire.estimate(self.id, j, t, x), block=True
         )
@@ -96,6 +111,9 @@ class AgentShell:
             msg = self.wire.read_samples(self.id, sample.payload.to_bytes())
         except Rejected as exc:
             self.proc.reject(str(sample.key_expr), exc)
+            return
+        if self.awaiting_plant:
+            self.node.counts["samples_before_rejoin"] += msg.y.shape[0]
             return
         if self.node.started and msg.k0 > self._plausible_sample():
             self.proc.reject(str(sample.key_expr), Rejected("future", f"samples from {msg.k0}"))
@@ -196,12 +214,54 @@ class AgentShell:
                 self.node.done,
             )
         self.alive_members[name] = alive
+        if not alive and role in ("agent", "plant", "topology", "recorder"):
+            self.lost_at = time.monotonic()
+            self._rejoin_if_cut_off()
+        if alive and name == "plant/0" and self.awaiting_plant:
+            self.awaiting_plant = False
         if role == "agent":
             self.node.on_alive(ident, alive)
         elif role == "topology":
             self.node.on_topology_alive(alive)
             if alive and not self.graph_ready.is_set():
                 self.proc.link.spawn(self._query_graph())
+
+    # -- cut off and back ---------------------------------------------------------------
+    def on_resumed(self, paused: float) -> None:
+        """The process did not run for ``paused`` seconds (see ``runtime.heartbeat``)."""
+        with self.proc.link.lock:
+            self.paused_at = time.monotonic()
+            self._rejoin_if_cut_off()
+
+    def _rejoin_if_cut_off(self) -> None:
+        """A pause and the loss of other members' tokens together mean that the others
+        counted this agent dead (their lease on it expired) and dropped it; it cannot
+        receive what was sent meanwhile, so it joins again as a newcomer."""
+        if self.paused_at is None or self.lost_at is None or self.node.finished:
+            return
+        if abs(self.lost_at - self.paused_at) > CUT_OFF_WITHIN:
+            return
+        self.paused_at = None
+        self.rejoin()
+
+    def rejoin(self) -> None:
+        old = self.node
+        if self.slot_timer is not None:
+            self.slot_timer.cancel()
+            self.slot_timer = None
+        self.node = old.afresh()
+        self.history.clear()
+        self.last_z = None
+        self.awaiting_plant = not self.alive_members.get("plant/0", False)
+        # the others see this agent leave and come back, and wait for it from its first z
+        self.proc.link.token(self.keys.alive("agent", self.id))
+        self.proc.link.spawn(self._query_graph())
+        log.warning(
+            "cut off from the swarm at event %d, iteration %d (the others counted this agent "
+            "dead): rejoining as a newcomer",
+            old.event,
+            old.done,
+        )
 
     def on_network(self, sample: zenoh.Sample) -> None:
         """The launcher starts or heals a partition (``{"groups": [[...], ...]}`` or ``None``)."""

@@ -41,6 +41,13 @@ from hobs.protocol.messages import Wire
 
 log = logging.getLogger("hobs")
 
+HEARTBEAT = 0.1
+"""Seconds between the ticks by which a process notices that it did not run for a while."""
+FREEZE_NOTICE = 0.5
+"""A pause of this many seconds is reported: half the lease, after which the others may
+already have counted this process dead."""
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)
+
 
 @dataclass
 class Process:
@@ -61,10 +68,24 @@ class Process:
     status_extra: Callable[[], dict[str, Any]] | None = None
     network: dict[str, Any] = field(default_factory=dict)
     """Injected network faults (the config's ``[network]`` table, or the launcher's)."""
+    on_resumed: Callable[[float], None] | None = None
+    """Called with the seconds this process did not run, after a pause of at least
+    ``FREEZE_NOTICE`` (SIGSTOP, or a starved machine): the others may have counted it dead."""
+    pauses: list[float] = field(default_factory=list)
+    failure: str | None = None
+    """Why this process gave up (``fail``): it then stops and exits with status 1."""
 
     @property
     def name(self) -> str:
         return f"{self.role}/{self.ident}"
+
+    def fail(self, why: str) -> None:
+        """Stop this process as failed: what it would send next cannot be trusted, and the
+        others stop waiting for a member that has gone."""
+        if self.failure is None:
+            self.failure = why
+            log.error("%s: stopping", why)
+        self.link.loop.call_soon_threadsafe(self.stop.set)  # may be on Zenoh's thread
 
     def reject(self, key: str, error: Rejected) -> None:
         """Count a rejected message by reason; log each reason the first time only."""
@@ -90,6 +111,8 @@ class Process:
             "mode": self.mode,
             "rejected": dict(self.rejected),
             "queryables": list(self.link.queryables),
+            "pauses": len(self.pauses),
+            "paused_s": sum(self.pauses),
             "inbox": {
                 "wakeups": self.link.inbox.wakeups,
                 "delivered": self.link.inbox.delivered,
@@ -228,13 +251,17 @@ def serve(
     if args.speed <= 0:
         raise HobsError("--speed: must be positive")
 
+    links: list[Link] = []
+    procs: list[Process] = []
+
     async def main() -> None:
         loop = asyncio.get_running_loop()
         stop = asyncio.Event()
-        for sig in (signal.SIGTERM, signal.SIGINT):
+        for sig in STOP_SIGNALS:
             loop.add_signal_handler(sig, stop.set)
         wire = Wire(swarm, design.n, [a.s_i for a in design.agents], design.q, design.events)
         async with Link(session.config(listen, connect)) as link:
+            links.append(link)
             proc = Process(
                 role,
                 ident,
@@ -248,12 +275,14 @@ def serve(
                 stop,
                 network=network,
             )
+            procs.append(proc)
             status_key = proc.keys.status(role, ident)
             link.queryable(
                 status_key,
                 lambda q: q.reply(status_key, msgpack.packb(proc.status(), use_bin_type=True)),
             )
             log.info("listening on %s, connecting to %s", ", ".join(listen), ", ".join(connect))
+            heartbeat(proc, loop)
             task = asyncio.create_task(body(proc))
             stopper = asyncio.create_task(stop.wait())
             await asyncio.wait({task, stopper}, return_when=asyncio.FIRST_COMPLETED)
@@ -267,7 +296,37 @@ def serve(
             log.info("stopping")
 
     asyncio.run(main())
-    return 0
+    code = 1 if procs and procs[0].failure else 0
+    if links and not links[0].closed_cleanly:
+        # Zenoh's close still waits on a frozen peer in a thread; everything of ours is done
+        logging.shutdown()
+        os._exit(code)
+    return code
+
+
+def heartbeat(proc: Process, loop: asyncio.AbstractEventLoop) -> None:
+    """Tick every ``HEARTBEAT`` s; a late tick means this process did not run meanwhile."""
+    last = time.monotonic()
+
+    def tick() -> None:
+        nonlocal last
+        now = time.monotonic()
+        paused = now - last - HEARTBEAT
+        last = now
+        if paused >= FREEZE_NOTICE:
+            proc.pauses.append(paused)
+            log.warning(
+                "this process did not run for %.2f s (stopped, or the machine is starved); "
+                "the others count a member dead after %.1f s",
+                paused,
+                session.LEASE_MS / 1000,
+            )
+            if proc.on_resumed is not None:
+                proc.on_resumed(paused)
+        if not proc.link.closed:
+            loop.call_later(HEARTBEAT, tick)
+
+    loop.call_later(HEARTBEAT, tick)
 
 
 def cache_design(design: Design, path: Path) -> Path:

@@ -37,6 +37,11 @@ log = logging.getLogger(__name__)
 
 MAX_PENDING = 1_000_000
 """Items the inbox holds before it drops (a flood must not exhaust memory); counted."""
+CLOSE_TIMEOUT = 1.0
+"""Seconds ``Link.close`` waits for Zenoh to close the session. Closing blocks on a peer
+that is frozen (SIGSTOP) until its lease expires, and a process that is stopping must not
+wait for that: past the timeout the close goes on in a background thread and the process
+may exit (``Link.closed_cleanly`` is False)."""
 
 
 class Inbox:
@@ -106,9 +111,15 @@ class Link:
         self.inbox: Inbox | None = None
         self._declared: list[Any] = []
         self._subscriptions: dict[tuple[str, Any], Any] = {}
+        self._tokens: dict[str, Any] = {}
         self.queryables: list[str] = []
         """The key expressions this link answers queries on (for ``hobs keys``)."""
         self._tasks: set[asyncio.Task] = set()
+        self.closed = False
+        self.closed_cleanly = True
+        """False when Zenoh's close did not return within ``CLOSE_TIMEOUT``."""
+        self.dropped_after_close = 0
+        """Puts asked for after the link closed (a timer that fired during shutdown)."""
 
     async def __aenter__(self) -> Link:
         loop = asyncio.get_running_loop()
@@ -127,20 +138,38 @@ class Link:
         task.add_done_callback(self._tasks.discard)
         return task
 
-    def close(self) -> None:
+    def close(self, timeout: float = CLOSE_TIMEOUT) -> None:
+        """Undeclare everything and close the session, waiting at most ``timeout`` seconds."""
+        if self.closed:
+            return
+        self.closed = True
         for task in list(self._tasks):
             task.cancel()
         if self.inbox is not None:
             self.inbox.close()
-        for obj in reversed(self._declared):
-            with contextlib.suppress(Exception):
-                obj.undeclare()
+        declared, session = list(reversed(self._declared)), self.session
         self._declared.clear()
         self._subscriptions.clear()
-        if self.session is not None:
-            with contextlib.suppress(Exception):
-                self.session.close()
-            self.session = None
+        self._tokens.clear()
+        self.session = None
+
+        def close_all() -> None:
+            for obj in declared:
+                with contextlib.suppress(Exception):
+                    obj.undeclare()
+            if session is not None:
+                with contextlib.suppress(Exception):
+                    session.close()
+
+        closer = threading.Thread(target=close_all, name="zenoh-close", daemon=True)
+        closer.start()
+        closer.join(timeout)
+        if closer.is_alive():
+            self.closed_cleanly = False
+            log.warning(
+                "the Zenoh session did not close within %.1f s (a peer is frozen?): not waiting",
+                timeout,
+            )
 
     def _callback(self, handler: Callable[[Any], None]) -> zenoh.handlers.Callback:
         inbox = self.inbox
@@ -214,7 +243,16 @@ class Link:
         self._declared.append(sub)
 
     def token(self, key: str) -> None:
-        self._declared.append(self.session.liveliness().declare_token(key))
+        """Declare the liveliness token ``key`` (again, if it was: the others then see it go
+        and come back, as for a process that restarted)."""
+        old = self._tokens.pop(key, None)
+        if old is not None:
+            self._declared.remove(old)
+            with contextlib.suppress(Exception):
+                old.undeclare()
+        token = self.session.liveliness().declare_token(key)
+        self._tokens[key] = token
+        self._declared.append(token)
 
     def queryable(self, key: str, handler: Callable[[zenoh.Query], None]) -> None:
         """``handler(query)`` on the loop; it must reply at once (the query ends when dropped)."""
@@ -223,7 +261,11 @@ class Link:
 
     # -- traffic -------------------------------------------------------------------------
     def put(self, key: str, payload: bytes, *, block: bool = True, express: bool = False) -> None:
-        """Publish reliably; ``block`` waits out congestion instead of dropping."""
+        """Publish reliably; ``block`` waits out congestion instead of dropping. After the
+        link has closed (a timer firing during shutdown) nothing is sent; it is counted."""
+        if self.session is None:
+            self.dropped_after_close += 1
+            return
         self.session.put(
             key,
             payload,
