@@ -18,3 +18,12 @@ class ConfigError(HobsError, ValueError):
         super().__init__(f"{field}: {reason}")
         self.field = field
         self.reason = reason
+
+
+class RecordingError(HobsError):
+    """A recording that cannot be read back: ``path`` names the file, ``reason`` says why."""
+
+    def __init__(self, path: object, reason: str) -> None:
+        super().__init__(f"{path}: not a readable recording ({reason})")
+        self.path = path
+        self.reason = reason
