@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import logging
+import math
 from pathlib import Path
 
 from hobs.cli.common import add_command
@@ -20,6 +22,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     runtime.add_process_arguments(p)
     p.add_argument(
         "--expect-recorder", action="store_true", help="also wait for the recorder before streaming"
+    )
+    p.add_argument(
+        "--hold-at",
+        type=_times,
+        default=[],
+        metavar="T,T,...",
+        help="lockstep: stop the stream at these simulated times until the launcher "
+        "releases it (its scripted faults)",
     )
     p.set_defaults(func=run_plant)
 
@@ -47,7 +57,19 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def run_plant(args: argparse.Namespace) -> int:
     from hobs.plant.process import main
 
-    return runtime.serve("plant", 0, args, lambda proc: main(proc, args.expect_recorder))
+    return runtime.serve(
+        "plant", 0, args, lambda proc: main(proc, args.expect_recorder, args.hold_at)
+    )
+
+
+def _times(text: str) -> list[float]:
+    try:
+        times = [float(t) for t in text.split(",") if t.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a list of times") from None
+    if not all(math.isfinite(t) and t >= 0 for t in times):
+        raise argparse.ArgumentTypeError(f"{text!r}: times must be finite and >= 0")
+    return times
 
 
 def run_agent(args: argparse.Namespace) -> int:
@@ -60,7 +82,12 @@ def run_agent(args: argparse.Namespace) -> int:
 
 
 def run_record(args: argparse.Namespace) -> int:
-    from hobs.recorder.process import main
+    """Exit status 74 (``EXIT_CANNOT_WRITE``) when the recording cannot be written."""
+    from hobs.recorder.process import EXIT_CANNOT_WRITE, CannotWrite, main
 
     text = Path(args.config).read_text()
-    return runtime.serve("recorder", 0, args, lambda proc: main(proc, Path(args.out), text))
+    try:
+        return runtime.serve("recorder", 0, args, lambda proc: main(proc, Path(args.out), text))
+    except CannotWrite as exc:
+        logging.getLogger("hobs").error("%s", exc)
+        return EXIT_CANNOT_WRITE

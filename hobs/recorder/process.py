@@ -3,6 +3,12 @@
 Incoming rows are queued and written in one transaction at most ``FLUSH_EVERY`` seconds
 after the first of a batch arrives (or once ``FLUSH_ROWS`` are queued), so a recorder
 killed at any moment leaves everything up to its last batch in ``RUN/recording.db``.
+
+A batch the disk refuses (full, I/O error) stays in memory and is retried with a backoff
+(``RETRY_FIRST`` doubling up to ``RETRY_MAX`` seconds); the status says so. When writes
+have failed for ``GIVE_UP_AFTER`` seconds, or more than ``MAX_UNWRITTEN`` rows wait, the
+recorder ends with ``CannotWrite`` (exit status ``EXIT_CANNOT_WRITE``), and so does a stop
+whose last write fails, or a start on a disk where the database cannot be created.
 """
 
 from __future__ import annotations
@@ -11,31 +17,57 @@ import asyncio
 import json
 import logging
 import math
+import sqlite3
 import time
 from pathlib import Path
+from typing import Any
 
 import zenoh
 
 from hobs.deploy.runtime import Process
+from hobs.errors import HobsError
 from hobs.protocol import codec
 from hobs.protocol.codec import Rejected
 from hobs.protocol.keys import member
-from hobs.recorder.store import FILENAME, Store, vector
+from hobs.recorder.store import FILENAME, Store, describe, vector
 
 log = logging.getLogger("hobs")
 
 FLUSH_EVERY = 0.1
 FLUSH_ROWS = 2000
+RETRY_FIRST = 0.25
+RETRY_MAX = 1.0
+GIVE_UP_AFTER = 5.0
+"""Seconds of failing writes after which the recorder ends (a full disk rarely frees itself)."""
+MAX_UNWRITTEN = 100_000
+"""Rows held in memory while writes fail; see ``hobs.recorder.store.MAX_ROWS``."""
+EXIT_CANNOT_WRITE = 74
+"""The recorder's exit status when it cannot write its recording (``EX_IOERR``)."""
+
+
+class CannotWrite(HobsError):
+    """The recording cannot be written; ``hobs record`` ends with ``EXIT_CANNOT_WRITE``."""
 
 
 class RecorderShell:
     def __init__(self, proc: Process, out: Path, config_text: str) -> None:
         self.proc = proc
-        out.mkdir(parents=True, exist_ok=True)
-        self.store = Store(out / FILENAME)
+        path = out / FILENAME
+        existed = path.exists()
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+            self.store = Store(path, MAX_UNWRITTEN)
+        except (sqlite3.Error, OSError) as exc:
+            verb = "open" if existed else "create"
+            raise CannotWrite(f"cannot {verb} {path}: {describe(exc)}") from None
         self.now = 0.0
         self.clock = None
         self.timer: asyncio.TimerHandle | None = None
+        self.failing_since: float | None = None
+        self.failed_attempts = 0
+        self.backoff = RETRY_FIRST
+        self.gave_up: str | None = None
+        self.given_up = asyncio.Event()
         self.last_estimate: dict[int, int] = {}
         for key, value in {
             "config": config_text,
@@ -46,25 +78,103 @@ class RecorderShell:
             "started": repr(time.time()),
         }.items():
             self.store.add("meta", (key, value))
-        proc.status_extra = lambda: {
+        proc.status_extra = self.status
+
+    def status(self) -> dict[str, Any]:
+        """The recorder's part of its status (``status/recorder/0``)."""
+        store = self.store
+        return {
             "t": self.now,
-            "written": self.store.written,
-            "pending": len(self.store),
-            "path": str(self.store.path),
+            "written": store.written,
+            "pending": len(store),
+            "path": str(store.path),
             "estimates": {str(a): j for a, j in self.last_estimate.items()},
+            "degraded": store.degraded,
+            "write_errors": store.write_errors,
+            "last_write_error": store.last_error,
+            "unwritten": len(store) if store.degraded else 0,
+            "lost": store.lost,
+            "after_close": store.after_close,
         }
 
+    def _add(self, table: str, row: tuple) -> None:
+        if not self.store.add(table, row) and not self.store.closed:
+            self._give_up()
+
     def _queued(self) -> None:
+        if self.store.closed or self.gave_up is not None or self.failing_since is not None:
+            return  # while writes fail, the retry timer writes
         if len(self.store) >= FLUSH_ROWS:
             self.flush()
         elif self.timer is None:
             self.timer = asyncio.get_running_loop().call_later(FLUSH_EVERY, self.flush)
 
     def flush(self) -> None:
+        """Write what is queued; if the disk refuses, keep it and retry after a backoff."""
         if self.timer is not None:
             self.timer.cancel()
             self.timer = None
-        self.store.flush()
+        if self.store.closed or self.gave_up is not None:
+            return
+        try:
+            count = self.store.flush()
+        except (sqlite3.Error, OSError):
+            self._failed()
+            return
+        if self.failing_since is not None:
+            log.info(
+                "writing %s again after %d failed attempts in %.1f s (%s): %d rows written",
+                self.store.path,
+                self.failed_attempts,
+                time.monotonic() - self.failing_since,
+                self.store.last_error,
+                count,
+            )
+            self.failing_since = None
+            self.failed_attempts = 0
+            self.backoff = RETRY_FIRST
+
+    def _failed(self) -> None:
+        now = time.monotonic()
+        self.failed_attempts += 1
+        if self.failing_since is None:
+            self.failing_since = now
+            log.warning(
+                "cannot write %s: %s; holding %d rows in memory and retrying",
+                self.store.path,
+                self.store.last_error,
+                len(self.store),
+            )
+        elif now - self.failing_since >= GIVE_UP_AFTER:
+            self._give_up()
+            return
+        self.timer = asyncio.get_running_loop().call_later(self.backoff, self.flush)
+        self.backoff = min(2 * self.backoff, RETRY_MAX)
+
+    def _give_up(self) -> None:
+        """Writes failed for too long, or too many rows wait: end the recorder."""
+        if self.gave_up is None:
+            self.gave_up = self.store.last_error or f"more than {self.store.max_rows} rows waiting"
+            self.given_up.set()
+
+    def close(self) -> None:
+        """The last write, then close; ``CannotWrite`` if any row was not written."""
+        if self.timer is not None:
+            self.timer.cancel()
+            self.timer = None
+        reason = self.gave_up
+        try:
+            self.store.close()
+        except (sqlite3.Error, OSError):
+            reason = self.store.last_error
+        if reason is None and not self.store.lost:
+            log.info("recorded %d rows to %s", self.store.written, self.store.path)
+            return
+        unwritten = len(self.store) + self.store.lost
+        raise CannotWrite(
+            f"cannot write {self.store.path}: {reason or self.store.last_error}; "
+            f"{unwritten} rows not written"
+        )
 
     def on_truth(self, sample: zenoh.Sample) -> None:
         try:
@@ -73,7 +183,7 @@ class RecorderShell:
             self.proc.reject(str(sample.key_expr), exc)
             return
         self.now = max(self.now, truth.t)
-        self.store.add("truth", (truth.k, truth.t, vector(truth.x)))
+        self._add("truth", (truth.k, truth.t, vector(truth.x)))
         self._queued()
 
     def on_estimate(self, sample: zenoh.Sample) -> None:
@@ -90,7 +200,7 @@ class RecorderShell:
             self.proc.reject(str(sample.key_expr), exc)
             return
         self.last_estimate[est.agent] = est.j
-        self.store.add("estimates", (est.j, est.agent, est.t, vector(est.x), time.time()))
+        self._add("estimates", (est.j, est.agent, est.t, vector(est.x), time.time()))
         self._queued()
 
     def on_graph(self, sample: zenoh.Sample) -> None:
@@ -100,11 +210,11 @@ class RecorderShell:
             self.proc.reject(str(sample.key_expr), exc)
             return
         for v in update.versions:
-            self.store.add(
+            self._add(
                 "graph", (v.version, v.at, json.dumps(v.neighbors), json.dumps(v.absent), v.reason)
             )
             if v.reason != "config":
-                self.store.add("faults", (time.time(), v.at, "graph", v.reason))
+                self._add("faults", (time.time(), v.at, "graph", v.reason))
         self._queued()
 
     def on_clock(self, sample: zenoh.Sample) -> None:
@@ -134,16 +244,17 @@ class RecorderShell:
         wall = body.get("wall")  # when the launcher acted (same host)
         if not isinstance(wall, float) or not math.isfinite(wall):
             wall = time.time()
-        self.store.add("faults", (wall, body["t"], body["action"], detail))
+        self._add("faults", (wall, body["t"], body["action"], detail))
         self._queued()
 
     def on_alive(self, key: str, alive: bool) -> None:
         who = member(self.proc.keys.parse(key) or ())
         if who is None or who[0] in ("cli", "launcher"):
             return
-        self.store.add("membership", (time.time(), self.sim_time(), who[0], who[1], int(alive)))
+        self._add("membership", (time.time(), self.sim_time(), who[0], who[1], int(alive)))
         self._queued()
-        if who[0] == "topology" and alive:  # what it published before we could hear it
+        if who[0] == "topology" and alive and not self.store.closed:
+            # what it published before we could hear it
             self.proc.link.spawn(self._query_graph())
 
     async def _query_graph(self) -> None:
@@ -161,11 +272,16 @@ class RecorderShell:
         await self._query_graph()
         self.flush()
         link.token(keys.alive("recorder"))
+        waits = {
+            asyncio.ensure_future(self.proc.stop.wait()),
+            asyncio.ensure_future(self.given_up.wait()),
+        }
         try:
-            await self.proc.stop.wait()
+            await asyncio.wait(waits, return_when=asyncio.FIRST_COMPLETED)
         finally:
-            self.store.close()
-            log.info("recorded %d rows to %s", self.store.written, self.store.path)
+            for wait in waits:
+                wait.cancel()
+            self.close()
 
 
 async def main(proc: Process, out: Path, config_text: str) -> None:
