@@ -1,0 +1,472 @@
+"""The recording when the disk fails: nothing lost silently, a clear status, exit status 74;
+unreadable recordings reported in one line; files replaced atomically."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import errno
+import logging
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from hobs import cli
+from hobs.protocol.keys import Keys
+from hobs.protocol.messages import Wire
+from hobs.protocol.session import endpoint, free_ports
+from hobs.recorder import process as recorder
+from hobs.recorder.store import Recording, Store, recent_faults, vector
+
+ROOT = Path(__file__).resolve().parent.parent
+SWARM = "demo"
+N = 4
+REASON = "database or disk is full"
+
+
+class Disk:
+    """A tiny tmpfs that can be filled to the last byte and freed again."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.filler = path / "filler"
+
+    def fill(self) -> None:
+        fd = os.open(self.filler, os.O_WRONLY | os.O_CREAT | os.O_APPEND)
+        try:
+            for chunk in (b"\0" * 65536, b"\0" * 4096, b"\0"):
+                with contextlib.suppress(OSError):
+                    while os.write(fd, chunk):
+                        pass
+        finally:
+            os.close(fd)
+        assert os.statvfs(self.path).f_bavail == 0
+
+    def free(self) -> None:
+        self.filler.unlink()
+
+
+@pytest.fixture
+def disk(tmp_path: Path):
+    """A 1 MiB tmpfs (root only: skipped otherwise), always unmounted afterwards."""
+    where = tmp_path / "disk"
+    where.mkdir()
+    try:
+        done = subprocess.run(
+            ["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(where)],
+            capture_output=True,
+            timeout=10,
+        )
+    except (OSError, subprocess.SubprocessError) as exc:
+        pytest.skip(f"cannot mount a tmpfs: {exc}")
+    if done.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs: {done.stderr.decode().strip()}")
+    try:
+        yield Disk(where)
+    finally:
+        if subprocess.run(["umount", str(where)], capture_output=True).returncode != 0:
+            subprocess.run(["umount", "-l", str(where)], capture_output=True)
+
+
+# -- a recorder in this process, without Zenoh -------------------------------------------
+
+
+class FakeLink:
+    def __init__(self) -> None:
+        self.tasks: list[asyncio.Task] = []
+
+    def subscribe(self, key, callback) -> None:
+        pass
+
+    def watch_liveliness(self, key, callback) -> None:
+        pass
+
+    def token(self, key) -> None:
+        pass
+
+    def spawn(self, coro) -> None:
+        self.tasks.append(asyncio.ensure_future(coro))
+
+    async def get(self, key, timeout: float = 1.0) -> list:
+        return []
+
+
+def fake_process() -> SimpleNamespace:
+    return SimpleNamespace(
+        link=FakeLink(),
+        keys=Keys(SWARM),
+        wire=Wire(SWARM, N, [1, 1, 1], q=5, events=10),
+        design=SimpleNamespace(name=SWARM, m=3, n=N),
+        swarm=SWARM,
+        mode="lockstep",
+        speed=1.0,
+        reject=lambda key, exc: pytest.fail(f"rejected {key}: {exc}"),
+        stop=asyncio.Event(),
+        status_extra=None,
+    )
+
+
+def truth(proc: SimpleNamespace, k: int) -> SimpleNamespace:
+    data = proc.wire.truth(k, k * 0.01, np.full(N, float(k)))
+    return SimpleNamespace(key_expr=proc.keys.truth, payload=SimpleNamespace(to_bytes=lambda: data))
+
+
+async def started(out: Path) -> tuple[SimpleNamespace, recorder.RecorderShell, asyncio.Task]:
+    proc = fake_process()
+    shell = recorder.RecorderShell(proc, out, "name = 'demo'\n")
+    task = asyncio.create_task(shell.run())
+    await asyncio.sleep(0.05)
+    return proc, shell, task
+
+
+def feed(shell: recorder.RecorderShell, ks: range) -> None:
+    for k in ks:
+        shell.on_truth(truth(shell.proc, k))
+
+
+def recorded_truth(db: Path) -> list[tuple[int, float, list[float]]]:
+    with contextlib.closing(sqlite3.connect(db)) as conn:
+        rows = conn.execute("SELECT k, t, x FROM truth ORDER BY rowid").fetchall()
+    return [(k, t, np.frombuffer(x, "<f8").tolist()) for k, t, x in rows]
+
+
+def test_a_full_disk_keeps_the_batch_and_the_retry_writes_it_in_order(disk) -> None:
+    store = Store(disk.path / "recording.db")
+    for k in range(10):
+        store.add("truth", (k, k * 0.01, vector(np.zeros(N))))
+    store.flush()
+    disk.fill()
+    for k in range(10, 3000):
+        store.add("truth", (k, k * 0.01, vector(np.full(N, float(k)))))
+    store.add("truth", (5, 0.05, vector(np.full(N, 1.0))))  # replaced twice: the last one stays
+    store.add("membership", (1.0, 0.0, "agent", 1, 1))
+    for attempt in (1, 2):
+        with pytest.raises(sqlite3.OperationalError, match=REASON):
+            store.flush()
+        assert (store.write_errors, store.last_error, len(store)) == (attempt, REASON, 2992)
+    store.add("truth", (5, 0.05, vector(np.full(N, 2.0))))
+    store.add("membership", (2.0, 0.0, "agent", 1, 0))
+    assert store.degraded and store.lost == 0
+    disk.free()
+    assert store.flush() == 2994
+    assert not store.degraded and len(store) == 0 and store.written == 10 + 2994
+    store.close()
+    rows = {k: (t, x) for k, t, x in recorded_truth(disk.path / "recording.db")}
+    assert sorted(rows) == list(range(3000))
+    assert rows[5] == (0.05, [2.0] * N) and rows[2999] == (2999 * 0.01, [2999.0] * N)
+    with contextlib.closing(sqlite3.connect(disk.path / "recording.db")) as conn:
+        assert conn.execute("SELECT wall, alive FROM membership ORDER BY rowid").fetchall() == [
+            (1.0, 1),
+            (2.0, 0),
+        ]
+
+
+def test_the_recorder_holds_rows_while_the_disk_is_full_says_so_and_catches_up(
+    disk, caplog
+) -> None:
+    caplog.set_level(logging.INFO, logger="hobs")
+    db = disk.path / "run" / "recording.db"
+
+    async def scenario() -> None:
+        proc, shell, task = await started(disk.path / "run")
+        feed(shell, range(20))
+        await asyncio.sleep(0.3)
+        status = proc.status_extra()
+        assert status["written"] == 6 + 20 and not status["degraded"]
+        assert (status["write_errors"], status["last_write_error"], status["unwritten"]) == (
+            0,
+            None,
+            0,
+        )
+        disk.fill()
+        feed(shell, range(20, 2520))
+        await asyncio.sleep(1.2)  # at least two retries
+        status = proc.status_extra()
+        assert status["degraded"] and status["write_errors"] >= 2
+        assert status["last_write_error"] == REASON
+        assert status["unwritten"] == status["pending"] == 2500 and status["lost"] == 0
+        assert status["written"] == 26 and status["path"] == str(db)
+        disk.free()
+        await asyncio.sleep(2.0)
+        status = proc.status_extra()
+        assert not status["degraded"] and status["unwritten"] == 0 and status["lost"] == 0
+        assert status["written"] == 26 + 2500
+        proc.stop.set()
+        await task
+        assert proc.status_extra()["after_close"] == 0
+
+    asyncio.run(scenario())
+    assert [k for k, _, _ in recorded_truth(db)] == list(range(2520))
+    assert all(x == [float(k)] * N for k, _, x in recorded_truth(db))
+    failed = [r.getMessage() for r in caplog.records if "cannot write" in r.getMessage()]
+    assert failed == [f"cannot write {db}: {REASON}; holding 2000 rows in memory and retrying"]
+    recovered = [r.getMessage() for r in caplog.records if " again after " in r.getMessage()]
+    assert len(recovered) == 1
+    assert recovered[0].startswith(f"writing {db} again after ") and f"({REASON})" in recovered[0]
+    assert recovered[0].endswith(": 2500 rows written")
+
+
+def test_writes_failing_for_too_long_end_the_recorder_with_exit_status_74(
+    disk, monkeypatch
+) -> None:
+    monkeypatch.setattr(recorder, "GIVE_UP_AFTER", 0.6)
+    db = disk.path / "run" / "recording.db"
+
+    async def scenario() -> None:
+        proc, shell, task = await started(disk.path / "run")
+        disk.fill()
+        feed(shell, range(2500))
+        with pytest.raises(recorder.CannotWrite) as failure:
+            await asyncio.wait_for(task, timeout=5)
+        assert str(failure.value) == f"cannot write {db}: {REASON}; 2500 rows not written"
+        assert proc.status_extra()["unwritten"] == 2500
+
+    asyncio.run(scenario())
+    assert recorder.EXIT_CANNOT_WRITE == 74
+
+
+def test_more_rows_than_the_bound_end_the_recorder_and_count_the_lost(disk, monkeypatch) -> None:
+    monkeypatch.setattr(recorder, "MAX_UNWRITTEN", 2200)
+    db = disk.path / "run" / "recording.db"
+
+    async def scenario() -> None:
+        proc, shell, task = await started(disk.path / "run")
+        disk.fill()
+        feed(shell, range(2300))
+        status = proc.status_extra()
+        assert (status["unwritten"], status["lost"]) == (2200, 100)
+        with pytest.raises(recorder.CannotWrite) as failure:
+            await asyncio.wait_for(task, timeout=5)
+        assert str(failure.value) == f"cannot write {db}: {REASON}; 2300 rows not written"
+
+    asyncio.run(scenario())
+
+
+def test_on_stop_the_last_flush_writes_what_was_held(disk) -> None:
+    db = disk.path / "run" / "recording.db"
+
+    async def scenario() -> None:
+        proc, shell, task = await started(disk.path / "run")
+        disk.fill()
+        feed(shell, range(2500))
+        await asyncio.sleep(0.1)
+        assert proc.status_extra()["degraded"]
+        disk.free()
+        proc.stop.set()
+        await task
+
+    asyncio.run(scenario())
+    assert len(recorded_truth(db)) == 2500
+
+
+def test_on_stop_with_the_disk_still_full_the_unwritten_rows_are_counted(disk) -> None:
+    db = disk.path / "run" / "recording.db"
+
+    async def scenario() -> None:
+        proc, shell, task = await started(disk.path / "run")
+        disk.fill()
+        feed(shell, range(2500))
+        await asyncio.sleep(0.1)
+        proc.stop.set()
+        with pytest.raises(recorder.CannotWrite) as failure:
+            await task
+        assert str(failure.value) == f"cannot write {db}: {REASON}; 2500 rows not written"
+
+    asyncio.run(scenario())
+
+
+def test_messages_after_close_are_ignored_and_counted(tmp_path) -> None:
+    errors: list[dict] = []
+
+    async def scenario() -> None:
+        asyncio.get_running_loop().set_exception_handler(lambda loop, ctx: errors.append(ctx))
+        proc, shell, task = await started(tmp_path / "run")
+        feed(shell, range(3))
+        proc.stop.set()
+        await task
+        feed(shell, range(3, 5))
+        shell.on_alive(proc.keys.alive("agent", 1), True)
+        await asyncio.sleep(0.3)
+        assert proc.status_extra()["after_close"] == 3
+
+    asyncio.run(scenario())
+    assert errors == []
+    assert len(recorded_truth(tmp_path / "run" / "recording.db")) == 3
+
+
+def hobs_record(out: Path, registry: Path, port: int) -> subprocess.Popen:
+    """``hobs record`` alone, listening on ``port`` and connected to itself."""
+    return subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "hobs",
+            "record",
+            str(ROOT / "examples" / "paper.toml"),
+            "--out",
+            str(out),
+            "--swarm",
+            SWARM,
+            "--listen",
+            endpoint(port),
+            "--connect",
+            endpoint(port),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "HOBS_RUNTIME_DIR": str(registry)},
+    )
+
+
+def ended(proc: subprocess.Popen, timeout: float = 60) -> tuple[int, list[str]]:
+    """Its exit status and its ERROR lines, after checking it printed no traceback."""
+    try:
+        _, stderr = proc.communicate(timeout=timeout)
+    finally:
+        if proc.poll() is None:
+            os.kill(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=10)
+    assert "Traceback" not in stderr, stderr
+    proc.stderr_text = stderr
+    return proc.returncode, [
+        line.split(" ERROR ", 1)[1] for line in stderr.splitlines() if " ERROR " in line
+    ]
+
+
+def test_a_recorder_started_on_a_full_disk_exits_74_with_one_line(disk, tmp_path) -> None:
+    disk.fill()
+    out = disk.path / "run"
+    code, errors = ended(hobs_record(out, tmp_path / "registry", free_ports(1)[0]))
+    assert code == recorder.EXIT_CANNOT_WRITE == 74
+    assert errors == [f"cannot create {out / 'recording.db'}: {REASON}"]
+
+
+def test_a_recorder_stopped_while_the_disk_is_full_exits_74_naming_the_rows(disk, tmp_path) -> None:
+    from hobs.protocol.link import Link
+    from hobs.protocol.session import config
+
+    db = disk.path / "run" / "recording.db"
+    port, mine = free_ports(2)
+    proc = hobs_record(db.parent, tmp_path / "registry", port)
+    wire, keys = Wire(SWARM, N, [1, 1, 1], q=45, events=30), Keys(SWARM)
+
+    async def publish() -> None:
+        async with Link(config([endpoint(mine)], [endpoint(port)])) as link:
+            deadline = asyncio.get_running_loop().time() + 30
+            while not recorded(db, "truth"):  # until a route to the recorder is up
+                assert asyncio.get_running_loop().time() < deadline, "the recorder hears nothing"
+                link.put(keys.truth, wire.truth(0, 0.0, np.ones(N)))
+                await asyncio.sleep(0.2)
+            await asyncio.sleep(0.5)  # the last probes are written too
+            disk.fill()
+            for k in range(1, 2501):
+                link.put(keys.truth, wire.truth(k, k * 0.01, np.ones(N)))
+            await asyncio.sleep(1.0)
+
+    try:
+        asyncio.run(publish())
+        proc.send_signal(signal.SIGTERM)
+    finally:
+        code, errors = ended(proc, timeout=30)
+    assert code == 74, proc.stderr_text
+    assert errors == [f"cannot write {db}: {REASON}; 2500 rows not written"]
+
+
+def recorded(db: Path, table: str) -> bool:
+    uri = f"file:{db}?mode=ro"
+    with (
+        contextlib.suppress(sqlite3.Error),
+        contextlib.closing(sqlite3.connect(uri, uri=True)) as conn,
+    ):
+        return bool(conn.execute(f"SELECT count(*) FROM {table}").fetchone()[0])
+    return False
+
+
+# -- reading a recording back ------------------------------------------------------------
+
+
+def a_recording(run: Path) -> Path:
+    run.mkdir(parents=True, exist_ok=True)
+    store = Store(run / "recording.db")
+    store.add("meta", ("swarm", SWARM))
+    for k in range(3000):
+        store.add("truth", (k, k * 0.01, vector(np.full(N, float(k)))))
+    for j in range(1, 30):
+        for agent in (1, 2, 3):
+            store.add("estimates", (j, agent, float(j), vector(np.zeros(N)), 0.0))
+    store.add("faults", (1.0, 0.5, "kill", "agent/2"))
+    store.close()
+    (run / "config.toml").write_text((ROOT / "examples" / "paper.toml").read_text())
+    return run / "recording.db"
+
+
+def report(run: Path, capsys) -> tuple[int, str]:
+    capsys.readouterr()
+    code = cli.main(["report", str(run)])
+    return code, capsys.readouterr().err
+
+
+def test_a_corrupt_recording_is_one_line_and_exit_status_2(tmp_path, capsys) -> None:
+    run = tmp_path / "run"
+    db = a_recording(run)
+    db.write_bytes(np.random.default_rng(1).bytes(64 * 1024))
+    assert report(run, capsys) == (
+        2,
+        f"hobs: error: {db}: not a readable recording (file is not a database)\n",
+    )
+    assert recent_faults(run) == []
+
+
+def test_a_truncated_recording_is_one_line_and_exit_status_2(tmp_path, capsys) -> None:
+    run = tmp_path / "run"
+    db = a_recording(run)
+    assert len(Recording(run).truth_k) == 3000
+    data = db.read_bytes()
+    db.write_bytes(data[: len(data) // 2])
+    assert report(run, capsys) == (
+        2,
+        f"hobs: error: {db}: not a readable recording "
+        "(database disk image is malformed: truncated or corrupt)\n",
+    )
+    assert recent_faults(run) == []
+
+
+def test_a_database_without_the_tables_or_rows_of_a_recording_says_so(tmp_path, capsys) -> None:
+    run = tmp_path / "run"
+    db = a_recording(run)
+    with contextlib.closing(sqlite3.connect(db)) as conn, conn:
+        conn.execute("DROP TABLE graph")
+    assert report(run, capsys) == (
+        2,
+        f"hobs: error: {db}: not a readable recording (no table graph: not a hobs recording)\n",
+    )
+    db.unlink()
+    Store(db).close()
+    assert report(run, capsys) == (
+        2,
+        f"hobs: error: {db}: not a readable recording (no meta rows: the recorder never wrote a batch)\n",
+    )
+
+
+def test_write_atomic_replaces_the_file_or_leaves_it_untouched(disk) -> None:
+    from hobs.files import write_atomic
+
+    path = disk.path / "summary.json"
+    write_atomic(path, "old\n")
+    assert path.read_text() == "old\n"
+    write_atomic(path, b"new\n")
+    assert path.read_bytes() == b"new\n"
+    disk.fill()
+    with pytest.raises(OSError) as failure:
+        write_atomic(path, "x" * 100_000)
+    assert failure.value.errno == errno.ENOSPC
+    assert path.read_text() == "new\n"
+    assert sorted(p.name for p in disk.path.iterdir()) == ["filler", "summary.json"]
