@@ -99,6 +99,23 @@ def check_loss(design: Design, lost: set[int], certify: bool = True) -> Loss:
     )
 
 
+def disconnection_between(
+    design: Design, lost: set[int], start: float, end: float
+) -> tuple[float, str] | None:
+    """When, within ``[start, end]``, the graph without ``lost`` is first not strongly
+    connected, and who then cannot reach whom; None if it stays strongly connected.
+
+    ``check_loss`` asks this of the whole run; a run that lost the agents only for a while
+    needs it of that while (a changing graph can break without them later, or earlier)."""
+    survivors = [a.id for a in design.agents if a.id not in lost]
+    g = without(design, lost).graph
+    for version in g.versions(start, end)[:SCHEDULE_CHECK_LIMIT]:
+        adj = g.graph(version)
+        if not is_strongly_connected(adj):
+            return max(start, g.start(version)), describe_unreachable(adj, labels=survivors)
+    return None
+
+
 def check(design: Design, size: int = 1) -> list[Loss]:
     """Every loss of ``size`` agents (1: each agent, 2: each pair)."""
     ids = [a.id for a in design.agents]
