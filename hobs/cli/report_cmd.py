@@ -3,24 +3,30 @@
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 from hobs.cli.common import add_command, fmt, stdout
 from hobs.errors import HobsError
-from hobs.report.summary import dumps
+from hobs.report.summary import dumps, warning_lines
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = add_command(
         sub,
         "report",
-        "Summary and figures of a recorded run (RUN/recording.db).",
+        "Summary, warnings and figures of a recorded run (RUN/recording.db); it writes "
+        "into RUN only with --write or --plot.",
         "hobs report runs/paper --json",
     )
     p.add_argument("run", metavar="RUN", help="the run directory")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p.add_argument("--plot", action="store_true", help="write figure.png and agents.png into RUN")
+    p.add_argument(
+        "--write",
+        action="store_true",
+        help="rewrite RUN/summary.json from the recording, keeping what only the launcher "
+        "knew (faults_injected, wall, recorder, its warnings)",
+    )
     p.set_defaults(func=run)
 
 
@@ -28,19 +34,23 @@ def run(args: argparse.Namespace) -> int:
     path = Path(args.run)
     if not (path / "recording.db").exists():
         raise HobsError(f"{path}: no recording.db here (is it a run directory?)")
-    from hobs.report.runs import report_run
+    from hobs.report.runs import refreshed_summary, write_summary
 
-    summary, written = report_run(path, plot=args.plot)
-    (path / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
+    summary, written = refreshed_summary(path, plot=args.plot)
+    if args.write:
+        written.insert(0, write_summary(path, summary))
     if args.json:
         print(dumps(summary))
         return 0
     stdout.print(
         f"{summary['name']} ({summary.get('mode')}): {len(summary['event_times'])} events; final relative "
-        f"error {fmt(summary['final_relative_error'], 3)}; empirical rate {fmt(summary['empirical_rate'], 3)}/s"
+        f"error {fmt(summary['final_relative_error'], 3)}; empirical rate {fmt(summary['empirical_rate'], 3)}/s",
+        soft_wrap=True,
     )
+    for line in warning_lines(summary):
+        stdout.print(line, markup=False, soft_wrap=True)
     for mark in summary["marks"]:
-        stdout.print(f"  t = {mark['t']:.6g} s: {mark['what']}")
+        stdout.print(f"  t = {mark['t']:.6g} s: {mark['what']}", markup=False, soft_wrap=True)
     for p in written:
-        stdout.print(f"wrote {p}")
+        stdout.print(f"wrote {p}", markup=False, soft_wrap=True)
     return 0

@@ -3,10 +3,15 @@
 ``run_summary`` is the one builder behind ``hobs simulate --json`` and ``hobs report --json``;
 ``from_recording`` turns a swarm's recording into the simulator's ``Trajectory``, the
 estimates between events rebuilt exactly as ``x_i(t) = e^{A (t - t_j)} x_i(t_j)``.
+
+A run's ``summary.json`` holds facts only the launcher had (the faults it injected, wall
+times, the recorder's last status, its own warnings); ``refreshed_summary`` rebuilds the
+rest from the recording and keeps those.
 """
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any
 
@@ -15,8 +20,10 @@ import numpy as np
 from hobs.core import theory
 from hobs.core.design import Design
 from hobs.core.theory import Constants
+from hobs.files import write_atomic
 from hobs.recorder.store import Recording
-from hobs.report.summary import build_summary
+from hobs.report.summary import build_summary, jsonable
+from hobs.report.warnings import FROM_RECORDING, read_processes, run_warnings
 from hobs.sim.simulator import Trajectory
 
 
@@ -183,12 +190,20 @@ def report_run(
     plot: bool = False,
     extra: dict[str, Any] | None = None,
 ) -> tuple[dict[str, Any], list[Path]]:
-    """The summary of a recorded run (and its figures with ``plot``)."""
+    """The summary of a recorded run (and its figures with ``plot``).
+
+    The launcher passes what only it knows in ``extra``, kept in the summary as given:
+    ``extra["recorder"]``, the recorder's last status, whose write errors become a warning,
+    and ``extra["warnings"]``, its own, which come first in ``warnings``; the rest of
+    ``warnings`` comes from the recording and ``RUN/processes.json``."""
     rec = Recording(run)
     design = design or load_run_design(run)
     constants = constants or theory.analyze(design)
     traj = from_recording(design, rec)
     marks = marks_of(rec, design)
+    extra = dict(extra or {})
+    found = run_warnings(design, rec, read_processes(run), extra.get("recorder"))
+    launcher = [w for w in extra.pop("warnings", None) or [] if jsonable(w) not in found]
     summary = run_summary(
         design,
         constants,
@@ -198,9 +213,53 @@ def report_run(
         swarm=rec.meta.get("swarm"),
         recorded=rec.counts(),
         marks=[{"t": t, "what": w} for t, w in marks],
-        **(extra or {}),
+        warnings=launcher + found,
+        **extra,
     )
     written = []
     if plot and traj.t.size:
         written = figures(design, constants, traj, summary, run, marks=marks)
     return summary, written
+
+
+def read_summary(run: Path) -> dict[str, Any]:
+    """``RUN/summary.json`` as written, or ``{}`` if there is none or it is not JSON."""
+    try:
+        data = json.loads((run / "summary.json").read_text())
+    except (OSError, ValueError):
+        return {}
+    return data if isinstance(data, dict) else {}
+
+
+def launcher_facts(old: dict[str, Any]) -> dict[str, Any]:
+    """The ``extra`` that rebuilds ``old`` with the launcher's facts: its recorder status and
+    the warnings the recording does not settle (those it does are found again)."""
+    extra: dict[str, Any] = {}
+    if isinstance(old.get("recorder"), dict):
+        extra["recorder"] = old["recorder"]
+    kept = [
+        w
+        for w in old.get("warnings") or []
+        if isinstance(w, dict) and w.get("kind") not in FROM_RECORDING
+    ]
+    if kept:
+        extra["warnings"] = kept
+    return extra
+
+
+def refreshed_summary(
+    run: Path, plot: bool = False, old: dict[str, Any] | None = None
+) -> tuple[dict[str, Any], list[Path]]:
+    """``report_run`` on top of the old ``summary.json``: every field it recomputes replaced,
+    every other one (``faults_injected``, ``wall``, ...) kept, the launcher's warnings first."""
+    old = read_summary(run) if old is None else old
+    summary, written = report_run(run, plot=plot, extra=launcher_facts(old))
+    return {**old, **summary}, written
+
+
+def write_summary(run: Path, summary: dict[str, Any]) -> Path:
+    """Write ``RUN/summary.json`` atomically: a reader sees the old file or the new one."""
+    path = run / "summary.json"
+    text = json.dumps(jsonable(summary), indent=1, allow_nan=False) + "\n"
+    write_atomic(path, text)
+    return path

@@ -1,4 +1,8 @@
-"""The run summary: one builder for ``hobs simulate --json`` and ``hobs report --json``."""
+"""The run summary: one builder for ``hobs simulate --json`` and ``hobs report --json``.
+
+Its ``warnings`` list the conditions under which its numbers do not mean what they seem,
+each ``{"kind", "t", "message"}``; ``warning_lines`` is how every command shows them.
+"""
 
 from __future__ import annotations
 
@@ -53,7 +57,11 @@ def build_summary(
     lambda_: float | None,
     **extra: Any,
 ) -> dict[str, Any]:
-    """The summary object: errors at every event, rates, and ``extra`` fields as given."""
+    """The summary object: errors at every event, rates, and ``extra`` fields as given.
+
+    ``extra["warnings"]`` come first in ``warnings``, then this function's own (numbers
+    that are not finite)."""
+    given = extra.pop("warnings", None) or []
     per_agent = event_errors(event_x, event_xhat)
     with np.errstate(all="ignore"), warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # an event no agent reported is NaN
@@ -71,9 +79,53 @@ def build_summary(
         "final_error": float(error[-1]) if error.size else None,
         "final_relative_error": float(relative[-1]) if error.size else None,
         "lambda": lambda_,
+        "warnings": merge_warnings(given, nonfinite_warnings(event_t, error, per_agent, scale)),
     }
     summary.update(extra)
     return jsonable(summary)
+
+
+def warning(kind: str, t: float | None, message: str) -> dict[str, Any]:
+    """One entry of ``warnings``: what kind, from when (simulated seconds, or None), and one
+    sentence saying what happened and what it does to the numbers."""
+    return {"kind": kind, "t": None if t is None else float(t), "message": message}
+
+
+def merge_warnings(*lists: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The lists one after the other, each warning once (its first time)."""
+    out: list[dict[str, Any]] = []
+    for entries in lists:
+        for entry in entries:
+            entry = jsonable(dict(entry))
+            if entry not in out:
+                out.append(entry)
+    return out
+
+
+def warning_lines(summary: dict[str, Any]) -> list[str]:
+    """``warning: <message>`` for each of the summary's warnings, to print under its numbers."""
+    return [f"warning: {w.get('message') or w.get('kind')}" for w in summary.get("warnings") or []]
+
+
+def nonfinite_warnings(
+    event_t: np.ndarray, error: np.ndarray, per_agent: np.ndarray, scale: np.ndarray
+) -> list[dict[str, Any]]:
+    """A warning from the first event whose state or error overflowed (an agent missing at
+    an event is NaN in ``per_agent`` and is not one)."""
+    if not error.size:
+        return []
+    bad = ~np.isfinite(error) | ~np.isfinite(scale) | np.isinf(per_agent).any(axis=1)
+    if not bad.any():
+        return []
+    t = float(event_t[int(np.argmax(bad))])
+    return [
+        warning(
+            "nonfinite",
+            t,
+            f"the state or the estimates are not finite from t = {t:.6g} s: the errors from "
+            "then on mean nothing",
+        )
+    ]
 
 
 def jsonable(value: Any) -> Any:

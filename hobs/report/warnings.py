@@ -1,0 +1,351 @@
+"""What a recorded run's numbers do not say: the ``warnings`` of its summary.
+
+A summary of a run that lost agents for good, whose survivors could no longer estimate the
+state, whose recording stops early or whose recorder failed to write, prints numbers that
+look like any other run's. ``run_warnings`` finds those conditions in the recording (its
+``membership``, ``truth`` and ``estimates``), in the launcher's ``processes.json`` and in
+the recorder's last status, each as one warning saying when and what it means.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from hobs.core.design import Design
+from hobs.core.resilience import check_loss, disconnection_between
+from hobs.recorder.store import Recording
+from hobs.report.summary import warning
+
+FROM_RECORDING = frozenset(
+    {
+        "member_lost",
+        "not_observable",
+        "not_strongly_connected",
+        "recording_short",
+        "recording_gap",
+        "nonfinite",
+    }
+)
+"""Kinds the recording (with ``processes.json``) settles whenever a summary is rebuilt; a
+warning of another kind (the launcher's: a stalled run, a recorder that stopped) is a fact
+only its author had."""
+
+ORDER = {"member_lost": 0, "not_observable": 1, "not_strongly_connected": 2}
+"""At the same time, a loss comes before what it does to the survivors."""
+
+NOUNS = {"plant": "the plant", "topology": "the topology controller", "recorder": "the recorder"}
+CONSEQUENCES = {
+    "agent": "the errors after that are the other agents' only",
+    "plant": "the agents had no measurements after that",
+    "topology": "the graph did not change after that, and agents that left stayed in it",
+    "recorder": "nothing after that is recorded",
+}
+
+
+def read_processes(run: Path) -> dict[str, dict[str, Any]] | None:
+    """The launcher's ``RUN/processes.json`` (``{name: {pid, endpoint, exit, starts, log}}``),
+    or None when there is none or it cannot be read."""
+    try:
+        data = json.loads((run / "processes.json").read_text())
+    except (OSError, ValueError):
+        return None
+    return (
+        {k: v for k, v in data.items() if isinstance(v, dict)} if isinstance(data, dict) else None
+    )
+
+
+def run_warnings(
+    design: Design,
+    rec: Recording,
+    processes: dict[str, dict[str, Any]] | None = None,
+    recorder: dict[str, Any] | None = None,
+) -> list[dict[str, Any]]:
+    """Every warning the recording, the launcher's manifest and the recorder's last status
+    give, by simulated time (those without a time last)."""
+    facts = Facts.of(design, rec, processes or {})
+    found = lost_members(facts) + absences(facts) + recording_warnings(facts)
+    found += recorder_warnings(recorder)
+    return sorted(
+        found,
+        key=lambda w: (w["t"] is None, w["t"] or 0.0, ORDER.get(w["kind"], len(ORDER))),
+    )
+
+
+@dataclass
+class Facts:
+    """What the recording and the launcher's manifest say about who was there when."""
+
+    design: Design
+    rec: Recording
+    processes: dict[str, dict[str, Any]]
+    finished: set[int]
+    """Agents with an estimate of the run's last event: done, whenever they left after."""
+    truth_complete: bool
+    departures: dict[tuple[str, int], float]
+    """Members whose last membership change is leaving, their work not done, and when."""
+    unseen: dict[tuple[str, int], float | None]
+    """Members the launcher saw die that the recording did not see leave, and when they
+    were last heard of (an agent's last estimate, the last truth row; None: unknown)."""
+    changes: list[tuple[float, int, bool]]
+    """Agents leaving (True) and coming back (False), in order: ``(t, agent, gone)``."""
+
+    @classmethod
+    def of(cls, design: Design, rec: Recording, processes: dict[str, dict[str, Any]]) -> Facts:
+        last: dict[int, float] = {}
+        for j, agent, _, _ in rec.estimates:
+            last[agent] = max(last.get(agent, 0.0), j * design.T)
+        finished = {agent for j, agent, _, _ in rec.estimates if j >= design.events}
+        complete = bool(rec.truth_k.size) and int(rec.truth_k[-1]) >= round(
+            design.duration / design.h
+        )
+        facts = cls(design, rec, processes, finished, complete, {}, {}, [])
+        state: dict[tuple[str, int], int] = {}
+        t_last = 0.0
+        for _, t, role, ident, alive in rec.membership:
+            t = t_last = float(t) if t is not None else t_last
+            who = (str(role), int(ident))
+            if state.get(who) == alive:
+                continue
+            state[who] = alive
+            facts.departures.pop(who, None)
+            if not alive:
+                facts.departures[who] = t
+            if role == "agent":
+                facts.changes.append((t, int(ident), not alive))
+        for who, t in list(facts.departures.items()):
+            if facts.done(*who, t):
+                del facts.departures[who]
+                if who[0] == "agent":  # its last change is this departure
+                    last_change = max(i for i, c in enumerate(facts.changes) if c[1] == who[1])
+                    del facts.changes[last_change]
+        for who in filter(None, map(member_of, processes)):
+            role, ident = who
+            if state.get(who) == 0 or facts.died(role, ident) is None:  # seen leaving; no failure
+                continue
+            if (role == "agent" and ident in finished) or (role == "plant" and complete):
+                continue
+            t = last.get(ident, 0.0) if role == "agent" else None
+            if role in ("plant", "recorder") and rec.truth_t.size:
+                t = float(rec.truth_t[-1])
+            facts.unseen[who] = t
+            if role == "agent":
+                facts.changes.append((t, ident, True))
+        return facts
+
+    def done(self, role: str, ident: int, t: float) -> bool:
+        """Whether a member leaving at ``t`` had done its work: an agent with the last event
+        estimated, the plant once the truth is complete; the others at the end (the
+        recorder's clock can lag the plant's by up to an event)."""
+        if role == "agent":
+            return ident in self.finished
+        if role == "plant" and self.truth_complete:
+            return True
+        return t >= (self.design.events - 1) * self.design.T
+
+    def died(self, role: str, ident: int) -> int | None:
+        """The exit status the launcher saw, if the member's last run ended with a failure."""
+        entry = self.processes.get(f"{role}/{ident}")
+        code = entry.get("exit") if entry else None
+        return code if isinstance(code, int) and code != 0 else None
+
+
+def lost_members(facts: Facts) -> list[dict[str, Any]]:
+    """One warning per member that left (or died) and did not come back, its work not done."""
+    out = []
+    lost = {**facts.departures, **facts.unseen}
+    for (role, ident), t in sorted(lost.items(), key=lambda w: (w[0][0] != "agent", w[0])):
+        recorded = (role, ident) in facts.departures
+        code = facts.died(role, ident)
+        noun = NOUNS.get(role, f"agent {ident}" if role == "agent" else f"{role}/{ident}")
+        when = "" if t is None else f" {'at' if recorded else 'after'} t = {t:.6g} s"
+        how = "" if code is None else f" ({exit_text(code)})"
+        out.append(
+            warning(
+                "member_lost",
+                t,
+                f"{noun} was lost{when}{how} and did not come back: "
+                + CONSEQUENCES.get(role, "it took no part after that"),
+            )
+        )
+    return out
+
+
+def absences(facts: Facts) -> list[dict[str, Any]]:
+    """For each set of agents that was gone together for a while (an event period, or to the
+    end): whether the others could still estimate the state, as ``hobs check`` would say."""
+    design = facts.design
+    end = design.duration
+    segments: list[tuple[frozenset[int], float, float | None]] = []
+    absent: frozenset[int] = frozenset()
+    since = 0.0
+    for t, agent, gone in sorted(facts.changes, key=lambda c: c[0]):
+        now = absent | {agent} if gone else absent - {agent}
+        if now != absent:
+            if absent:
+                segments.append((absent, since, t))
+            absent, since = now, t
+    if absent:
+        segments.append((absent, since, None))
+    out = []
+    losses: dict[frozenset[int], Any] = {}
+    everyone = {a.id for a in design.agents}
+    for agents, start, stop in segments:
+        if (stop is not None and stop - start < design.T) or start >= end:
+            continue
+        span = f"from t = {start:.6g} s" + ("" if stop is None else f" to t = {stop:.6g} s")
+        after = f"after t = {start:.6g} s" if stop is None else "in that time"
+        if agents >= everyone:
+            out.append(
+                warning(
+                    "not_observable",
+                    start,
+                    f"{span} every agent was gone{' and did not come back' if stop is None else ''}"
+                    f": there are no estimates {after}",
+                )
+            )
+            continue
+        if agents not in losses:
+            losses[agents] = check_loss(design, set(agents), certify=False)
+        loss = losses[agents]
+        plural = len(agents) > 1
+        who = f"{'agents' if plural else 'agent'} {and_list(sorted(agents))}"
+        gone = f"{span} {who} {'were' if plural else 'was'} gone" + (
+            " and did not come back" if stop is None else ""
+        )
+        tail = f"the error {after} need not converge to 0"
+        if stop is not None:
+            tail = "the error need not converge to 0 in that time"
+        if not loss.jointly_observable:
+            out.append(
+                warning(
+                    "not_observable",
+                    start,
+                    f"{gone}: the others are not jointly observable (no agent sees "
+                    f"{'; '.join(loss.hidden)}); {tail}",
+                )
+            )
+        if not loss.strongly_connected:
+            found = disconnection_between(design, set(agents), start, end if stop is None else stop)
+            if found is not None:
+                t, why = found
+                later = f" from t = {t:.6g} s" if t > start else ""
+                out.append(
+                    warning(
+                        "not_strongly_connected",
+                        start,
+                        f"{gone}: the others' graph is not strongly connected{later} ({why}); "
+                        f"{tail}",
+                    )
+                )
+    return out
+
+
+def recording_warnings(facts: Facts) -> list[dict[str, Any]]:
+    """A recording that stops before the run did, has no estimates, or has events missing."""
+    design, rec = facts.design, facts.rec
+    if not rec.estimates or not rec.truth_k.size:
+        what = "estimates" if not rec.estimates else "true state"
+        return [
+            warning(
+                "recording_short",
+                None,
+                f"the recording has no {what}: there are no errors to summarize",
+            )
+        ]
+    out = []
+    T, E = design.T, design.event_samples
+    last_event = max(j for j, _, _, _ in rec.estimates)
+    of = f"of {design.duration:.6g} s: events after that are not in this summary"
+    if not facts.truth_complete:
+        t = min(float(rec.truth_t[-1]), last_event * T)
+        out.append(warning("recording_short", t, f"the recording stops at t = {t:.6g} s {of}"))
+    elif last_event < design.events:
+        t = last_event * T
+        out.append(
+            warning(
+                "recording_short", t, f"the recording has no estimates after t = {t:.6g} s {of}"
+            )
+        )
+    truth = set(rec.truth_k.tolist())
+    present = {j for j, _, _, _ in rec.estimates if j * E in truth}
+    missing = [j for j in range(1, last_event + 1) if j not in present and j * E <= rec.truth_k[-1]]
+    if missing:
+        count = len(missing)
+        out.append(
+            warning(
+                "recording_gap",
+                missing[0] * T,
+                f"the recording has no estimates for {ranges(missing, T)} ({count} "
+                f"event{'s' if count > 1 else ''}): {'those events are' if count > 1 else 'that event is'}"
+                " not in this summary",
+            )
+        )
+    return out
+
+
+def recorder_warnings(status: dict[str, Any] | None) -> list[dict[str, Any]]:
+    """The recorder's own account (its last status, as the launcher passes it on)."""
+    status = status if isinstance(status, dict) else {}
+
+    def count(key: str) -> int:
+        value = status.get(key)
+        return value if isinstance(value, int) and not isinstance(value, bool) else 0
+
+    errors, unwritten, lost = count("write_errors"), count("unwritten"), count("lost")
+    parts = []
+    if errors:
+        last = status.get("last_write_error")
+        parts.append(
+            f"{errors} write{'s' if errors > 1 else ''} failed"
+            + (f" (the last: {last})" if last else "")
+        )
+    if unwritten:
+        parts.append(f"{unwritten} rows were not written")
+    if lost:
+        parts.append(f"{lost} rows were lost")
+    if not parts:
+        return []
+    return [
+        warning(
+            "recorder_failed",
+            None,
+            f"the recorder could not write everything: {', '.join(parts)}; the recording is "
+            "incomplete",
+        )
+    ]
+
+
+def member_of(name: str) -> tuple[str, int] | None:
+    role, _, ident = name.partition("/")
+    return (role, int(ident)) if ident.isdigit() else None
+
+
+def exit_text(code: int) -> str:
+    if code < 0:
+        try:
+            return f"killed by {signal.Signals(-code).name}"
+        except ValueError:
+            return f"killed by signal {-code}"
+    return f"exit status {code}"
+
+
+def and_list(items: list[Any]) -> str:
+    words = [str(i) for i in items]
+    return words[0] if len(words) == 1 else ", ".join(words[:-1]) + " and " + words[-1]
+
+
+def ranges(events: list[int], T: float) -> str:
+    """``t = 7 s to 9 s, t = 14 s`` for events 7, 8, 9 and 14 (with ``T = 1``)."""
+    runs: list[list[int]] = []
+    for j in events:
+        if runs and j == runs[-1][-1] + 1:
+            runs[-1].append(j)
+        else:
+            runs.append([j])
+    return ", ".join(
+        f"t = {r[0] * T:.6g} s" + (f" to {r[-1] * T:.6g} s" if len(r) > 1 else "") for r in runs
+    )

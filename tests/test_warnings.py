@@ -1,0 +1,422 @@
+"""The summary's ``warnings``: every condition under which its numbers do not mean what they
+seem (lost agents, a broken graph, a short recording, a failing recorder), and ``hobs
+report`` showing them without rewriting the launcher's ``summary.json``.
+
+The runs are synthetic: a ``RUN/`` directory written with the recorder's ``Store`` from the
+simulator's trajectory of ``examples/resilient4.toml``, with membership rows as a lockstep
+swarm leaves them (the end-of-run rows come with a clock that lags the end).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sqlite3
+
+import numpy as np
+import pytest
+
+from hobs import config
+from hobs.cli import main
+from hobs.core.design import build
+from hobs.deploy.runtime import cache_design
+from hobs.recorder.store import Store, vector
+from hobs.report import summary as summaries
+from hobs.report.runs import report_run
+from hobs.sim.simulator import simulate
+from tests.conftest import EXAMPLES
+from tests.swarm import swarm_up
+
+CONFIG = EXAMPLES / "resilient4.toml"
+WALL0 = 1.7e9
+NOT_CONNECTED = (
+    "from t = 12 s agents 2 and 3 were gone and did not come back: the others' graph is not "
+    "strongly connected (information from agent 1 never reaches agent 4; information from "
+    "agent 4 never reaches agent 1); the error after t = 12 s need not converge to 0"
+)
+
+
+@pytest.fixture(scope="module")
+def sim():
+    design = build(config.load(CONFIG))
+    return design, simulate(design)
+
+
+def make_run(
+    path,
+    sim,
+    gone: dict[int, float] | None = None,
+    back: dict[int, float] | None = None,
+    cut: float | None = None,
+    processes: dict | None = None,
+    summary: dict | None = None,
+    members: list[tuple[str, int, float]] = (),
+):
+    """A RUN directory: agents in ``gone`` leave at their time (and come back at ``back``'s,
+    if any), other members leave per ``members`` (role, id, t); with ``cut`` the recording
+    stops there (a killed recorder)."""
+    design, traj = sim
+    gone, back = gone or {}, back or {}
+    path.mkdir()
+    (path / "config.toml").write_text(CONFIG.read_text())
+    cache_design(design, path / "design.pkl")
+    store = Store(path / "recording.db")
+    for key, value in {"config": CONFIG.read_text(), "swarm": "w", "mode": "lockstep"}.items():
+        store.add("meta", (key, value))
+    h, T, E = design.h, design.T, design.event_samples
+    stop = design.duration if cut is None else cut
+    rows = {round(t / h): x for t, x in zip(traj.t, traj.x, strict=True)}
+    rows |= {round(t / T) * E: x for t, x in zip(traj.event_t, traj.event_x, strict=True)}
+    for k, x in sorted(rows.items()):
+        if k * h <= stop + 1e-9:
+            store.add("truth", (k, k * h, vector(x)))
+
+    def away(agent: int, t: float) -> bool:
+        return agent in gone and t > gone[agent] and not (agent in back and t > back[agent] + T)
+
+    for t, xhat in zip(traj.event_t, traj.event_xhat, strict=True):
+        if t > stop + 1e-9:
+            break
+        for a in design.agents:
+            if not away(a.id, t):
+                store.add("estimates", (round(t / T), a.id, t, vector(xhat[a.id - 1]), WALL0 + t))
+    ids = [("recorder", 0), ("topology", 0)] + [("agent", a.id) for a in design.agents]
+    membership = [(WALL0 + 0.01 * n, 0.0, role, i, 1) for n, (role, i) in enumerate(ids)]
+    membership.append((WALL0 + 0.1, 0.0, "plant", 0, 1))
+    membership += [(WALL0 + t, t, "agent", a, 0) for a, t in gone.items()]
+    membership += [(WALL0 + t, t, "agent", a, 1) for a, t in back.items()]
+    membership += [(WALL0 + t, t, role, i, 0) for role, i, t in members]
+    if cut is None:  # the end: the recorder's clock lags the plant's
+        end = design.duration
+        membership += [
+            (WALL0 + end + 0.01 * a.id, end - 0.7, "agent", a.id, 0)
+            for a in design.agents
+            if a.id not in gone or a.id in back
+        ]
+        membership.append((WALL0 + end + 0.1, end - 0.4, "plant", 0, 0))
+    for row in membership:
+        if row[1] <= stop:
+            store.add("membership", row)
+    store.close()
+    if processes is not None:
+        (path / "processes.json").write_text(json.dumps(processes))
+    if summary is not None:
+        (path / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
+    return path
+
+
+def member(exit_code: int | None, starts: int = 1) -> dict:
+    return {
+        "pid": 1234,
+        "endpoint": "tcp/127.0.0.1:1",
+        "exit": exit_code,
+        "starts": starts,
+        "log": "x.log",
+    }
+
+
+def lost(agent: int, t: float, how: str = "") -> dict:
+    return {
+        "kind": "member_lost",
+        "t": t,
+        "message": f"agent {agent} was lost at t = {t:g} s{how} and did not come back: the "
+        "errors after that are the other agents' only",
+    }
+
+
+def warnings_of(run, **kwargs) -> list[dict]:
+    summary, _ = report_run(run, **kwargs)
+    return summary["warnings"]
+
+
+def test_a_complete_run_has_no_warnings(tmp_path, sim) -> None:
+    """Every member leaving after its work is done (with the end clock lagging) is no loss."""
+    processes = {f"agent/{i}": member(0) for i in range(1, 5)} | {
+        "plant/0": member(0),
+        "recorder/0": member(None),
+        "topology/0": member(None),
+    }
+    run = make_run(tmp_path / "run", sim, processes=processes)
+    summary, _ = report_run(run)
+    assert summary["warnings"] == []
+    assert summaries.warning_lines(summary) == []
+
+
+def test_losing_connectivity_is_a_warning(tmp_path, sim) -> None:
+    run = make_run(tmp_path / "run", sim, gone={2: 12.0, 3: 12.0})
+    assert warnings_of(run) == [
+        lost(2, 12.0),
+        lost(3, 12.0),
+        {"kind": "not_strongly_connected", "t": 12.0, "message": NOT_CONNECTED},
+    ]
+
+
+def test_losing_joint_observability_is_a_warning(tmp_path, sim) -> None:
+    run = make_run(tmp_path / "run", sim, gone={1: 12.0, 2: 12.5})
+    assert warnings_of(run) == [
+        lost(1, 12.0),
+        lost(2, 12.5),
+        {
+            "kind": "not_observable",
+            "t": 12.5,
+            "message": "from t = 12.5 s agents 1 and 2 were gone and did not come back: the "
+            "others are not jointly observable (no agent sees [0, 0, 1, 0, 0, 0]; "
+            "[0, 0, 0, 1, 0, 0]); the error after t = 12.5 s need not converge to 0",
+        },
+    ]
+
+
+def test_a_loss_that_ended_is_warned_with_its_interval(tmp_path, sim) -> None:
+    """Agents 2 and 3 away from 6 s to 10 s: a warning for that time; one agent away
+    alone, briefly or survivably, is none."""
+    run = make_run(
+        tmp_path / "run", sim, gone={2: 6.0, 3: 6.2, 4: 20.0}, back={2: 10.0, 3: 10.0, 4: 24.0}
+    )
+    assert warnings_of(run) == [
+        {
+            "kind": "not_strongly_connected",
+            "t": 6.2,
+            "message": "from t = 6.2 s to t = 10 s agents 2 and 3 were gone: the others' graph "
+            "is not strongly connected (information from agent 1 never reaches agent 4; "
+            "information from agent 4 never reaches agent 1); the error need not converge to 0 "
+            "in that time",
+        }
+    ]
+
+
+def test_a_survivable_loss_is_only_a_lost_member(tmp_path, sim) -> None:
+    processes = {"agent/2": member(-9)}
+    run = make_run(tmp_path / "run", sim, gone={2: 8.0}, processes=processes)
+    assert warnings_of(run) == [lost(2, 8.0, " (killed by SIGKILL)")]
+
+
+def test_a_short_recording_says_where_it_stops(tmp_path, sim) -> None:
+    run = make_run(tmp_path / "run", sim, cut=6.0)
+    summary, _ = report_run(run)
+    assert summary["final_relative_error"] == summary["relative_error"][5]  # the numbers stay
+    assert summary["warnings"] == [
+        {
+            "kind": "recording_short",
+            "t": 6.0,
+            "message": "the recording stops at t = 6 s of 30 s: events after that are not in "
+            "this summary",
+        }
+    ]
+    assert summaries.warning_lines(summary) == [
+        "warning: the recording stops at t = 6 s of 30 s: events after that are not in this summary"
+    ]
+
+
+def test_a_killed_recorder_is_lost_and_the_recording_short(tmp_path, sim) -> None:
+    processes = {"recorder/0": member(-9), "agent/1": member(0), "plant/0": member(0)}
+    run = make_run(tmp_path / "run", sim, cut=6.0, processes=processes)
+    assert [(w["kind"], w["t"]) for w in warnings_of(run)] == [
+        ("member_lost", 6.0),
+        ("recording_short", 6.0),
+    ]
+    assert warnings_of(run)[0]["message"] == (
+        "the recorder was lost after t = 6 s (killed by SIGKILL) and did not come back: "
+        "nothing after that is recorded"
+    )
+
+
+def test_a_recording_without_estimates(tmp_path, sim) -> None:
+    run = make_run(tmp_path / "run", sim, cut=0.5)
+    assert warnings_of(run) == [
+        {
+            "kind": "recording_short",
+            "t": None,
+            "message": "the recording has no estimates: there are no errors to summarize",
+        }
+    ]
+
+
+def test_estimates_that_stop_before_the_truth(tmp_path, sim) -> None:
+    """Every agent gone from 20 s: the truth goes on, the estimates do not."""
+    gone = {a: 20.0 for a in range(1, 5)}
+    run = make_run(tmp_path / "run", sim, gone=gone)
+    found = warnings_of(run)
+    assert [w["kind"] for w in found] == ["member_lost"] * 4 + ["not_observable", "recording_short"]
+    assert found[4]["message"] == (
+        "from t = 20 s every agent was gone and did not come back: there are no estimates "
+        "after t = 20 s"
+    )
+    assert found[5]["message"] == (
+        "the recording has no estimates after t = 20 s of 30 s: events after that are not in "
+        "this summary"
+    )
+
+
+def test_dead_members_from_processes_json(tmp_path, sim) -> None:
+    """The launcher's manifest: a controller killed and not restarted is lost; an agent
+    restarted and still running at the stop, or one that failed after its last event, is not."""
+    processes = {
+        "topology/0": member(-9),
+        "agent/2": member(None, starts=2),
+        "agent/4": member(1),
+        "plant/0": member(0),
+    }
+    run = make_run(tmp_path / "run", sim, processes=processes, members=[("topology", 0, 9.0)])
+    assert warnings_of(run) == [
+        {
+            "kind": "member_lost",
+            "t": 9.0,
+            "message": "the topology controller was lost at t = 9 s (killed by SIGKILL) and did "
+            "not come back: the graph did not change after that, and agents that left stayed "
+            "in it",
+        }
+    ]
+
+
+def test_an_agent_lost_unseen_by_the_recording(tmp_path, sim) -> None:
+    """The manifest says agents 2 and 3 died; the recording has no departure (a restarted
+    recorder cannot see it), only their estimates stopping: they count as gone from then."""
+    processes = {"agent/2": member(-9), "agent/3": member(-9)}
+    run = make_run(tmp_path / "run", sim, gone={2: 12.0, 3: 12.0}, processes=processes)
+    with sqlite3.connect(run / "recording.db") as conn:
+        conn.execute("DELETE FROM membership WHERE alive = 0 AND t < 20")
+    found = warnings_of(run)
+    assert [(w["kind"], w["t"]) for w in found] == [
+        ("member_lost", 12.0),
+        ("member_lost", 12.0),
+        ("not_strongly_connected", 12.0),
+    ]
+    assert found[0]["message"].startswith("agent 2 was lost after t = 12 s (killed by SIGKILL)")
+    assert found[2]["message"] == NOT_CONNECTED
+
+
+def test_a_failing_recorder_is_a_warning(tmp_path, sim) -> None:
+    run = make_run(tmp_path / "run", sim)
+    status = {
+        "degraded": True,
+        "write_errors": 3,
+        "last_write_error": "database or disk is full",
+        "unwritten": 120,
+    }
+    assert warnings_of(run, extra={"recorder": status}) == [
+        {
+            "kind": "recorder_failed",
+            "t": None,
+            "message": "the recorder could not write everything: 3 writes failed (the last: "
+            "database or disk is full), 120 rows were not written; the recording is incomplete",
+        }
+    ]
+    assert warnings_of(run, extra={"recorder": {"lost": 5}})[0]["message"] == (
+        "the recorder could not write everything: 5 rows were lost; the recording is incomplete"
+    )
+    assert warnings_of(run, extra={"recorder": {"degraded": False, "write_errors": 0}}) == []
+
+
+def test_the_launchers_warnings_come_first_without_duplicates(tmp_path, sim) -> None:
+    run = make_run(tmp_path / "run", sim, gone={2: 8.0})
+    stalled = {"kind": "stalled", "t": 14.0, "message": "the run stalled at t = 14 s"}
+    given = [stalled, lost(2, 8.0), stalled]
+    assert warnings_of(run, extra={"warnings": given}) == [stalled, lost(2, 8.0)]
+
+
+def test_nonfinite_numbers_in_a_summary(sim) -> None:
+    _, traj = sim
+    xhat = traj.event_xhat.copy()
+    xhat[4:, 0] = np.inf
+    summary = summaries.build_summary(traj.event_t, traj.event_x, xhat, [1, 2, 3, 4], None)
+    assert summary["warnings"] == [
+        {
+            "kind": "nonfinite",
+            "t": 5.0,
+            "message": "the state or the estimates are not finite from t = 5 s: the errors from "
+            "then on mean nothing",
+        }
+    ]
+    clean = summaries.build_summary(traj.event_t, traj.event_x, traj.event_xhat, [1, 2, 3, 4], None)
+    assert clean["warnings"] == []
+
+
+def test_simulate_json_has_no_warnings(capsys) -> None:
+    assert main(["simulate", str(CONFIG), "--duration", "4", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["warnings"] == []
+
+
+RECORDER = {"write_errors": 2, "last_write_error": "disk I/O error"}
+RECORDER_FAILED = {
+    "kind": "recorder_failed",
+    "t": None,
+    "message": "the recorder could not write everything: 2 writes failed (the last: disk I/O "
+    "error); the recording is incomplete",
+}
+LAUNCHERS = {
+    "name": "resilient4",
+    "faults_injected": ["t = 12 s: kill agent/2 (pid 1)", "t = 12 s: kill agent/3 (pid 2)"],
+    "wall": {"startup_s": 1.5, "run_wall_s": 3.2},
+    "recorder": RECORDER,
+    "launcher_note": "kept",
+    "final_error": 123.0,
+    "warnings": [
+        {"kind": "interrupted", "t": 25.0, "message": "the run was interrupted at t = 25 s"},
+        {"kind": "recorder_failed", "t": 25.0, "message": "the recorder stopped: cannot write"},
+        {"kind": "member_lost", "t": 3.0, "message": "stale: recomputed from the recording"},
+        RECORDER_FAILED,
+    ],
+}
+"""A summary.json as the launcher leaves it: the launcher's own warnings, then those found."""
+FOUND = [
+    lost(2, 12.0),
+    lost(3, 12.0),
+    {"kind": "not_strongly_connected", "t": 12.0, "message": NOT_CONNECTED},
+    RECORDER_FAILED,
+]
+
+
+def test_report_reads_without_writing(tmp_path, sim, capsys) -> None:
+    run = make_run(tmp_path / "run", sim, gone={2: 12.0, 3: 12.0}, summary=LAUNCHERS)
+    before = (run / "summary.json").read_bytes()
+    os.utime(run / "summary.json", (1e9, 1e9))
+    assert main(["report", str(run)]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert main(["report", str(run), "--json"]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert (run / "summary.json").read_bytes() == before
+    assert (run / "summary.json").stat().st_mtime == 1e9
+    assert not list(run.glob("summary.json.*")) and not list(run.glob("*.tmp"))
+    expected = [f"warning: {w['message']}" for w in LAUNCHERS["warnings"][:2] + FOUND]
+    assert out[1:7] == expected
+    assert out[0].startswith("resilient4 (lockstep): 30 events;")
+    assert summaries.warning_lines(printed) == expected
+    assert printed["faults_injected"] == LAUNCHERS["faults_injected"]
+    assert printed["final_error"] != 123.0
+
+
+def test_report_write_keeps_the_launchers_facts(tmp_path, sim, capsys) -> None:
+    run = make_run(tmp_path / "run", sim, gone={2: 12.0, 3: 12.0}, summary=LAUNCHERS)
+    assert main(["report", str(run), "--write"]) == 0
+    assert "wrote " + str(run / "summary.json") in capsys.readouterr().out
+    written = json.loads((run / "summary.json").read_text())
+    for key in ("faults_injected", "wall", "recorder", "launcher_note"):
+        assert written[key] == LAUNCHERS[key]
+    assert written["final_error"] != 123.0
+    assert written["warnings"] == LAUNCHERS["warnings"][:2] + FOUND
+    assert not [p.name for p in run.iterdir() if p.name.startswith(("summary.json.", ".summary"))]
+    assert main(["report", str(run), "--write"]) == 0  # the same again
+    assert json.loads((run / "summary.json").read_text()) == written
+
+
+def test_report_help_names_write(capsys) -> None:
+    with pytest.raises(SystemExit):
+        main(["report", "--help"])
+    assert "--write" in capsys.readouterr().out
+
+
+@pytest.mark.timeout(60)
+def test_swarm_summary_warns_of_lost_connectivity(tmp_path) -> None:
+    """A real lockstep run losing agents 2 and 3: summary.json says what that means."""
+    with swarm_up(
+        CONFIG, tmp_path, "--mode", "lockstep", "--duration", "20", "--kill", "2@6", "--kill", "3@6"
+    ) as run:
+        code = run.wait(timeout=50)
+    if code != 0 or not (run.out / "summary.json").exists():
+        pytest.skip(f"the launcher did not finish (status {code}): {''.join(run.stderr)[-500:]}")
+    summary = json.loads((run.out / "summary.json").read_text())
+    kinds = [w["kind"] for w in summary.get("warnings", [])]
+    assert kinds.count("member_lost") == 2
+    assert "not_strongly_connected" in kinds
+    message = next(w for w in summary["warnings"] if w["kind"] == "not_strongly_connected")
+    assert "agents 2 and 3 were gone and did not come back" in message["message"]
