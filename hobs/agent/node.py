@@ -86,6 +86,11 @@ class AgentNode:
         self.neighbors_used: list[int] = []
         self.opened = (0, 0)
         """Realtime: the latest ``(event, iteration)`` whose slot has opened."""
+        self.roll_call = False
+        """Lockstep, after joining: iterations wait until the process has asked every
+        neighbour for the ``z(0)`` it sent before this agent was there (``roll_call_done``):
+        a neighbour is waited for from its first ``z`` this agent has, so without the roll
+        call whom the first iterations wait for would depend on timing."""
 
     def afresh(self) -> AgentNode:
         """A node that has not started, for an agent the swarm counted dead (it was frozen
@@ -135,6 +140,7 @@ class AgentNode:
         if self.event > d.events:
             self.finished = True
             return
+        self.roll_call = self.lockstep
         self._send_initial()
         self._progress()
 
@@ -326,8 +332,12 @@ class AgentNode:
         waiting = [s for s in neighbors if s not in box and self._awaited(s)]
         return None if waiting else use
 
+    def roll_call_done(self) -> None:
+        self.roll_call = False
+        self._progress()
+
     def _progress(self) -> None:
-        if not self.started:
+        if not self.started or self.roll_call:
             return
         while not self.finished:
             if not self.lockstep and (self.event, self.done + 1) > self.opened:
@@ -336,6 +346,24 @@ class AgentNode:
             if senders is None:
                 return
             self._iterate(senders)
+
+    def quiescent_at(self) -> int | None:
+        """Lockstep: the next sample, once this agent can do nothing more without it: the
+        next event's window has not opened yet, and the ``z(0)`` of every neighbour it will
+        wait for is in. None while it still has work, or waits for a ``z`` or the graph.
+        The launcher carries out a scripted fault only when every agent is quiescent at the
+        fault's sample, so that the fault finds the same state in every run."""
+        if not self.started or self.finished:
+            return self.next_sample
+        if self.pending or self.done != 0 or self.event in self.snapshots:
+            return None
+        neighbors = self._neighbors(1)
+        if neighbors is None:
+            return None
+        box = self.inbox.get((self.event, 0), {})
+        if any(s not in box and s != self.id and self._awaited(s) for s in neighbors):
+            return None
+        return self.next_sample
 
     def waiting_for(self) -> list[int]:
         """Lockstep: the neighbours whose ``z`` the next iteration still lacks."""

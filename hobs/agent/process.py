@@ -41,6 +41,8 @@ than the plant lets the swarm run ahead of its slowest agent (``LOOKAHEAD``), so
 neighbour that is not waited for (one that only listens after joining) can catch up."""
 AHEAD_SAMPLES_S = 1.0
 """Samples further ahead of the plant's clock than this (simulated seconds) are rejected."""
+AWAIT_PLANT = 3.0
+"""Seconds a rejoining agent ignores samples at most while it waits to see the plant again."""
 CUT_OFF_WITHIN = 3.0
 """Wall seconds around a pause of this process within which losing other members' tokens
 means the swarm cut this agent off (it was frozen past the lease): it then rejoins."""
@@ -198,6 +200,17 @@ class AgentShell:
         )
         if not self.lockstep and self.clock is not None:
             self._schedule_slot()
+        if self.node.roll_call:
+            self.proc.link.spawn(self._roll_call(self.node.event))
+
+    async def _roll_call(self, j: int) -> None:
+        """Lockstep, on joining: the ``z(0)`` of event ``j`` every neighbour sent before this
+        agent was there (so that it waits for each of them from this event on)."""
+        replies = await self.proc.link.get(f"{self.keys.prefix}/agent/*/z/{j}/0", timeout=0.5)
+        with self.proc.link.lock:
+            for sample in replies:
+                self.on_z(sample)
+            self.node.roll_call_done()
 
     def on_alive(self, key: str, alive: bool) -> None:
         who = member(self.keys.parse(key) or ())
@@ -206,18 +219,20 @@ class AgentShell:
         role, ident = who
         name = f"{role}/{ident}"
         if self.node.started and self.alive_members.get(name) != alive and role != "cli":
+            d, node = self.proc.design, self.node
+            ending = node.finished or (node.event >= d.events and node.done >= d.q - 1)
             log.info(
                 "%s %s (event %d, iteration %d)",
                 name,
-                "is alive" if alive else "left",
-                self.node.event,
-                self.node.done,
+                "is alive" if alive else "is done" if ending else "left",
+                node.event,
+                node.done,
             )
         self.alive_members[name] = alive
         if not alive and role in ("agent", "plant", "topology", "recorder"):
             self.lost_at = time.monotonic()
             self._rejoin_if_cut_off()
-        if alive and name == "plant/0" and self.awaiting_plant:
+        if name == "plant/0" and alive:
             self.awaiting_plant = False
         if role == "agent":
             self.node.on_alive(ident, alive)
@@ -244,6 +259,10 @@ class AgentShell:
         self.paused_at = None
         self.rejoin()
 
+    def _stop_awaiting_plant(self) -> None:
+        with self.proc.link.lock:
+            self.awaiting_plant = False
+
     def rejoin(self) -> None:
         old = self.node
         if self.slot_timer is not None:
@@ -252,7 +271,10 @@ class AgentShell:
         self.node = old.afresh()
         self.history.clear()
         self.last_z = None
-        self.awaiting_plant = not self.alive_members.get("plant/0", False)
+        # what the plant sent before we were cut off may still be on its way: join at the
+        # samples that come after the plant is seen again (or, if it never went, a while on)
+        self.awaiting_plant = True
+        self.loop.call_later(AWAIT_PLANT, self._stop_awaiting_plant)
         # the others see this agent leave and come back, and wait for it from its first z
         self.proc.link.token(self.keys.alive("agent", self.id))
         self.proc.link.spawn(self._query_graph())
@@ -355,7 +377,11 @@ class AgentShell:
         return {
             "event": node.event,
             "iteration": node.done,
+            "started": node.started,
             "finished": node.finished,
+            "quiescent_at": node.quiescent_at() if self.lockstep else None,
+            "awaiting_plant": self.awaiting_plant,
+            "partition": self.proc.link.faults.groups_list() if self.proc.link.faults else None,
             "sample": node.next_sample,
             "neighbors": node.neighbors_used,
             "graph_version": None if version is None else version.version,

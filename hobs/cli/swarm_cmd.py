@@ -151,29 +151,57 @@ async def up(
     scripted: list,
     network: dict[str, Any],
 ) -> int:
-    from rich.live import Live
-
-    from hobs.deploy.monitor import Monitor, refresh
     from hobs.deploy.swarm import FaultClock, Swarm
-    from hobs.protocol.messages import Wire
-    from hobs.report.runs import report_run
 
     loop = asyncio.get_running_loop()
     interrupted = asyncio.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
         loop.add_signal_handler(sig, interrupted.set)
     swarm = Swarm(Path(args.config), design, name, args.mode, args.speed, out, network)
-    swarm.prepare()
-    started = time.monotonic()
-    await swarm.start()
-    wire = Wire(name, design.n, [a.s_i for a in design.agents], design.q, design.events)
-    clock = FaultClock(args.mode, args.speed)
-    swarm.clock = clock
-    code = 0
-    timing: dict[str, float] = {}
+    swarm.scripted = list(scripted)
     try:
-        async with joined(name, swarm.endpoints, listen=[swarm.launcher_endpoint]) as (link, keys):
-            swarm.link = link
+        swarm.prepare()
+    except OSError as exc:
+        raise HobsError(f"--out: cannot write the run directory {out}: {exc.strerror}") from None
+    swarm.clock = FaultClock(args.mode, args.speed)
+    started = time.monotonic()
+    outcome: dict[str, Any] = {"code": 0, "ended": None, "timing": {}, "recorder": None}
+    try:
+        await swarm.start()
+        await _run(args, swarm, name, out, scripted, interrupted, started, outcome)
+    finally:
+        await swarm.stop()  # also when joining failed; a no-op after the stop in _run
+        try:
+            swarm.write_manifest()
+        except OSError as exc:
+            swarm.warn("not_written", f"could not write {out / 'processes.json'}: {exc.strerror}")
+    if outcome["code"] == 130:
+        stderr.print("interrupted: every process stopped")
+    return _finish(swarm, design, constants, out, outcome)
+
+
+async def _run(
+    args: argparse.Namespace,
+    swarm: Swarm,
+    name: str,
+    out: Path,
+    scripted: list,
+    interrupted: asyncio.Event,
+    started: float,
+    outcome: dict[str, Any],
+) -> None:
+    """Join the swarm, wait for every member, run until the end, an interrupt or a failure,
+    then stop the members before leaving the session (closing it can block on a frozen one)."""
+    from rich.live import Live
+
+    from hobs.deploy.monitor import Monitor, refresh
+    from hobs.protocol.messages import Wire
+
+    design, clock = swarm.design, swarm.clock
+    wire = Wire(name, design.n, [a.s_i for a in design.agents], design.q, design.events)
+    async with joined(name, swarm.endpoints, listen=[swarm.launcher_endpoint]) as (link, keys):
+        swarm.link = link
+        try:
             live_view = stdout.is_terminal and not args.quiet
             monitor = Monitor(link, keys, design, wire)
             if live_view:
@@ -198,13 +226,15 @@ async def up(
                 )
                 if up() or (not swarm.running() and not swarm.failed_early()):
                     break
-            if interrupted.is_set() or swarm.failed_early() or (not up() and swarm.running()):
-                ready.cancel()
-                if interrupted.is_set():
-                    return 130
-                _report_startup_failure(swarm, seen)
-                return 1
             ready.cancel()
+            if interrupted.is_set():
+                outcome["code"] = 130
+                return
+            if swarm.failed_early() or (not up() and swarm.running()):
+                _report_startup_failure(swarm, seen)
+                outcome["code"] = 1
+                outcome["startup_failed"] = True
+                return
             monitor.settled = True
             up_after = time.monotonic() - started
             if not args.quiet:
@@ -235,24 +265,83 @@ async def up(
                 await poller
                 await faults
             if interrupted.is_set():
-                code = 130
-            timing = {"startup_s": up_after, "run_wall_s": time.monotonic() - started - up_after}
+                outcome["code"] = 130
+                finished.cancel()
+            else:
+                outcome["ended"] = finished.result()
+            outcome["timing"] = {
+                "startup_s": up_after,
+                "run_wall_s": time.monotonic() - started - up_after,
+            }
+            outcome["recorder"] = await _recorder_status(link, keys)
+        finally:
             swarm.link = None
-    finally:
-        await swarm.stop()
-        swarm.write_manifest()
-    if code == 130:
-        stderr.print("interrupted: every process stopped")
-    summary, written = report_run(
-        out,
-        design,
-        constants,
-        plot=True,
-        extra={"wall": timing, "faults_injected": swarm.faults_done},
-    )
-    (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
-    _show(summary, out, written, timing)
+            await swarm.stop()
+
+
+async def _recorder_status(link: Any, keys: Any) -> dict[str, Any] | None:
+    """The recorder's last word on what it wrote (None if it does not answer)."""
+    from hobs.deploy.monitor import statuses
+
+    with contextlib.suppress(Exception):
+        return (await statuses(link, keys, 0.5, key=keys.status("recorder"))).get("recorder/0")
+    return None
+
+
+def _finish(swarm: Swarm, design, constants, out: Path, outcome: dict[str, Any]) -> int:
+    """The summary of the run, with what makes its numbers mean less than they seem."""
+    from hobs.files import write_atomic
+    from hobs.report.runs import report_run
+
+    code, ended = outcome["code"], outcome["ended"]
+    if outcome.get("startup_failed"):
+        return code
+    if ended == "cannot_write":
+        recorder = swarm.members["recorder/0"]
+        why = _last_line_with(recorder.log, "cannot write") or "the recording cannot be written"
+        t = swarm.clock.t if swarm.clock is not None else 0.0
+        swarm.warn(
+            "recorder_failed",
+            f"the recorder stopped: {why}; the run was stopped at t = {t:.6g} s",
+            t,
+        )
+        stderr.print(f"hobs: error: {why}; the run was stopped at t = {t:.6g} s")
+        code = 1
+    elif ended == "stalled":
+        code = 1
+    extra = {
+        "wall": outcome["timing"],
+        "faults_injected": swarm.faults_done,
+        "warnings": swarm.warnings,
+    }
+    if outcome["recorder"] is not None:
+        extra["recorder"] = outcome["recorder"]
+    try:
+        summary, written = report_run(out, design, constants, plot=True, extra=extra)
+    except (HobsError, OSError) as exc:
+        stderr.print(f"hobs: error: no summary of the run: {exc}")
+        return code or 1
+    try:
+        write_atomic(out / "summary.json", json.dumps(summary, indent=1) + "\n")
+    except OSError as exc:
+        stderr.print(f"hobs: error: could not write {out / 'summary.json'}: {exc.strerror}")
+        code = code or 1
+    else:
+        written = [out / "summary.json", *written]
+    _show(summary, out, written, outcome["timing"])
     return code
+
+
+def _last_line_with(path: Path, text: str) -> str | None:
+    """The end of the last line of the log at ``path`` that contains ``text``, from it on."""
+    try:
+        lines = path.read_text(errors="replace").splitlines()
+    except OSError:
+        return None
+    for line in reversed(lines):
+        if text in line:
+            return line[line.index(text) :]
+    return None
 
 
 def _on_clock(wire, clock, monitor, sample) -> None:
@@ -260,7 +349,7 @@ def _on_clock(wire, clock, monitor, sample) -> None:
 
     with contextlib.suppress(Rejected):
         c = wire.read_clock(sample.payload.to_bytes())
-        clock.on_clock(c.t, c.wall0)
+        clock.on_clock(c.t, c.wall0, c.k)
 
 
 def _launcher_status(swarm: Swarm, link: Any, started: float, query) -> None:
@@ -280,6 +369,7 @@ def _launcher_status(swarm: Swarm, link: Any, started: float, query) -> None:
         "t": swarm.clock.t if swarm.clock is not None else 0.0,
         "members": {m.name: {"pid": m.pid, "running": m.running} for m in swarm.members.values()},
         "faults_done": list(swarm.faults_done),
+        "released": list(swarm.released),
         "queryables": list(link.queryables),
     }
     query.reply(swarm.keys.status("launcher"), msgpack.packb(status, use_bin_type=True))
@@ -337,6 +427,8 @@ def _report_startup_failure(swarm: Swarm, seen: set[str]) -> None:
 
 
 def _show(summary: dict, out: Path, written: list[Path], timing: dict) -> None:
+    from hobs.report.summary import warning_lines
+
     stdout.print(
         f"{summary['name']}: {len(summary['event_times'])} events recorded; final relative error "
         f"{fmt(summary['final_relative_error'], 3)}, empirical rate {fmt(summary['empirical_rate'], 3)}/s "
@@ -345,7 +437,9 @@ def _show(summary: dict, out: Path, written: list[Path], timing: dict) -> None:
     )
     for fault in summary.get("faults_injected", []):
         stdout.print(f"  {fault}")
-    for path in [out / "recording.db", out / "summary.json", *written, out / "logs"]:
+    for line in warning_lines(summary):
+        stdout.print(line, markup=False, soft_wrap=True)
+    for path in [out / "recording.db", *written, out / "logs"]:
         stdout.print(f"wrote {path}")
 
 

@@ -27,11 +27,13 @@ from hobs.protocol.link import Link
 from hobs.protocol.messages import Wire
 
 
-async def statuses(link: Link, keys: Keys, timeout: float) -> dict[str, dict[str, Any]]:
-    """Every process's status, by ``role/id`` (one query to all of them; an unreadable
-    answer is left out)."""
+async def statuses(
+    link: Link, keys: Keys, timeout: float, key: str | None = None
+) -> dict[str, dict[str, Any]]:
+    """Every process's status (or those matching ``key``), by ``role/id``: one query to
+    all of them; an unreadable answer is left out."""
     out: dict[str, dict[str, Any]] = {}
-    for sample in await link.get(keys.all_status, timeout=timeout):
+    for sample in await link.get(key or keys.all_status, timeout=timeout):
         try:
             status = msgpack.unpackb(sample.payload.to_bytes(), raw=False)
         except Exception:
@@ -181,9 +183,17 @@ class Monitor:
             )
         return table
 
+    def _state_of(self, name: str, up: bool) -> str:
+        if not up:
+            return "DOWN"
+        status = self.status.get(name, {})
+        if status.get("degraded"):
+            return f"DEGRADED ({status.get('unwritten', '?')} rows not written)"
+        return "up"
+
     def _caption(self) -> str:
         others = ", ".join(
-            f"{name} {'up' if up else 'DOWN'}"
+            f"{name} {self._state_of(name, up)}"
             for name, up in sorted(self.alive.items())
             if not name.startswith("agent")
         )

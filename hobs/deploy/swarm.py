@@ -22,6 +22,7 @@ import os
 import signal
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -31,7 +32,9 @@ import msgpack
 from hobs.core.design import Design
 from hobs.deploy import registry
 from hobs.deploy.faults import Fault
+from hobs.deploy.guardian import Guardian
 from hobs.deploy.runtime import cache_design
+from hobs.files import write_atomic
 from hobs.protocol import codec, session
 from hobs.protocol.keys import Keys
 
@@ -40,7 +43,18 @@ log = logging.getLogger("hobs")
 STOP_GRACE = 1.5
 """Seconds between SIGTERM and SIGKILL when stopping (the whole stop stays within 2 s)."""
 END_GRACE = 5.0
-"""Seconds agents may go on after the plant's stream has ended."""
+"""Seconds agents may go on after the plant's stream has ended, and the plant after every
+agent has (a plant that has not ended by then is frozen or hung)."""
+STALL = 5.0
+"""Lockstep: wall seconds without progress of the plant's clock (and no fault being carried
+out) after which the run is over: something is frozen that the lease did not catch."""
+CHECK_EVERY = 0.5
+"""Wall seconds between looks at the end conditions that are about time (deadlines, stalls)."""
+SETTLE_QUERY = 0.3
+SETTLE_POLL = 0.01
+SETTLE_TIMEOUT = 5.0
+"""Lockstep: wall seconds the launcher waits at most for the swarm to come to rest before a
+scripted fault, or to see its effect after it (then it goes on, and logs a warning)."""
 COMMANDS = {"recorder": "record", "topology": "topology", "agent": "agent", "plant": "plant"}
 
 
@@ -91,6 +105,14 @@ class Swarm:
     clock: Any = None
     """The ``FaultClock``: simulated time for scripted faults and for what is recorded of
     every fault."""
+    guardian: Guardian | None = None
+    acting: int = 0
+    """Faults being carried out right now (the clock may stand still meanwhile)."""
+    warnings: list[dict[str, Any]] = field(default_factory=list)
+    """What the launcher saw that makes the run's numbers mean less than they seem."""
+    scripted: list[Fault] = field(default_factory=list)
+    released: list[int] = field(default_factory=list)
+    """Lockstep: the scripted holds released so far (in the launcher's status)."""
 
     @property
     def endpoints(self) -> list[str]:
@@ -155,14 +177,23 @@ class Swarm:
             argv += ["--id", str(member.ident), "--network", json.dumps(self.network)]
         elif member.role == "recorder":
             argv += ["--out", str(out)]
-        elif member.role == "plant" and member.starts == 0:
-            argv += ["--expect-recorder"]
+        elif member.role == "plant":
+            if member.starts == 0:
+                argv += ["--expect-recorder"]
+            holds = self.holds(None if member.starts == 0 else self.clock.t)
+            if holds:
+                argv += ["--hold-at", ",".join(repr(t) for t in holds)]
         return argv
 
     async def start(self) -> None:
+        self.guardian = Guardian()
         for member in self.members.values():
             await self.spawn(member)
         self.register()
+
+    def warn(self, kind: str, message: str, t: float | None = None) -> None:
+        self.warnings.append({"kind": kind, "t": t, "message": message})
+        log.warning("%s", message)
 
     async def spawn(self, member: Member) -> None:
         if member.starts:
@@ -179,12 +210,16 @@ class Swarm:
         member.starts += 1
         member.exit_code = None
         member.stopped = False
+        if self.guardian is not None:
+            self.guardian.add(member.process.pid)
         reaper = asyncio.ensure_future(self._reap(member, member.process))
         self.reapers.add(reaper)
         reaper.add_done_callback(self.reapers.discard)
 
     async def _reap(self, member: Member, process: asyncio.subprocess.Process) -> None:
         code = await process.wait()
+        if self.guardian is not None:
+            self.guardian.remove(process.pid)
         if member.process is process:
             member.exit_code = code
         self.exited.set()
@@ -218,24 +253,78 @@ class Swarm:
             m for m in self.members.values() if m.starts == 1 and m.exit_code not in (None, 0, -9)
         ]
 
-    async def wait_finished(self) -> None:
-        """Until the plant and every agent have exited (the run is over). Once the plant has
-        streamed everything, agents still running get ``END_GRACE`` seconds: one restarted too
-        late to join has nothing left to do."""
+    async def wait_finished(self) -> str | None:
+        """Until the run is over; returns why it ended before its end (None: it did not).
+
+        Once the plant has streamed everything, agents still running get ``END_GRACE``
+        seconds (one restarted too late to join has nothing left to do); once every agent is
+        done, so does the plant. In realtime the run is over ``END_GRACE`` after its end by
+        the wall clock whatever is frozen; in lockstep, after ``STALL`` seconds without
+        progress. A recorder that cannot write ends the run (it exits with
+        ``EXIT_CANNOT_WRITE``)."""
+        from hobs.recorder.process import EXIT_CANNOT_WRITE
+
+        over_since: float | None = None
         while self.running("plant") or self.running("agent") or self.pending_restart:
+            recorder = self.members["recorder/0"]
+            if recorder.exit_code == EXIT_CANNOT_WRITE and not recorder.running:
+                return "cannot_write"
             plant = self.members["plant/0"]
-            done = not plant.running and plant.exit_code == 0 and not self.pending_restart
+            streamed = not plant.running and plant.exit_code == 0
+            agents_done = not self.running("agent")
+            now = time.monotonic()
+            if (streamed or agents_done) and not self.pending_restart:
+                over_since = over_since or now
+                if now - over_since >= END_GRACE:
+                    for member in self.running("agent") + self.running("plant"):
+                        self.warn(
+                            "member_hung",
+                            f"{member.name} was still running {END_GRACE:g} s after the "
+                            f"{'stream' if streamed else 'last agent'} ended (frozen or "
+                            "hung): stopped",
+                            self.clock.t if self.clock else None,
+                        )
+                    return None
+            else:
+                over_since = None
+            late = self.overdue()
+            if late:
+                return late
             self.exited.clear()
-            try:
-                await asyncio.wait_for(self.exited.wait(), END_GRACE if done else None)
-            except TimeoutError:
-                for member in self.running("agent"):
-                    log.warning(
-                        "%s still running %.0f s after the end of the stream: stopping it",
-                        member.name,
-                        END_GRACE,
-                    )
-                return
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self.exited.wait(), CHECK_EVERY)
+        return None
+
+    def overdue(self) -> str | None:
+        """Whether the run is past its end by the clock: ``"deadline"`` in realtime,
+        ``"stalled"`` in lockstep."""
+        clock = self.clock
+        if clock is None or self.acting or self.pending_restart:
+            return None
+        duration = self.design.duration
+        if self.mode == "realtime" and clock.wall0 is not None:
+            end = clock.wall0 + duration / self.speed + END_GRACE
+            if time.time() > end:
+                names = ", ".join(m.name for m in self.running()) or "nobody"
+                self.warn(
+                    "deadline",
+                    f"the run was not over {END_GRACE:g} s after its end by the wall clock "
+                    f"(still running: {names}): stopped",
+                    duration,
+                )
+                return "deadline"
+        if self.mode == "lockstep" and clock.moved_at is not None:
+            if time.monotonic() - clock.moved_at > STALL:
+                stopped = [m.name for m in self.members.values() if m.running and m.stopped]
+                self.warn(
+                    "stalled",
+                    f"the run stalled at t = {clock.t:.6g} s: no progress for {STALL:g} s"
+                    + (f" ({', '.join(stopped)} stopped)" if stopped else "")
+                    + "; stopped",
+                    clock.t,
+                )
+                return "stalled"
+        return None
 
     def signal(self, member: Member, sig: int) -> None:
         if member.running:
@@ -245,6 +334,15 @@ class Swarm:
     # -- faults --------------------------------------------------------------------------
     async def act(self, fault: Fault) -> str:
         """Carry out one fault now; returns what was done (or why nothing was)."""
+        self.acting += 1
+        try:
+            return await self._act(fault)
+        finally:
+            self.acting -= 1
+            if self.clock is not None:
+                self.clock.moved_at = time.monotonic()  # a fault that took long is no stall
+
+    async def _act(self, fault: Fault) -> str:
         acted = time.time()
         if self.clock is not None:
             self.sim_time = max(self.sim_time, self.clock.t)
@@ -305,28 +403,162 @@ class Swarm:
         )
         self.link.put(self.keys.fault, payload)
 
+    def sample_of(self, t: float) -> int:
+        return round(t / self.design.h)
+
+    def holds(self, after: float | None = None) -> list[float]:
+        """Lockstep: the times the plant stops at for scripted faults (those after
+        ``after`` for a plant that starts again)."""
+        if self.mode != "lockstep":
+            return []
+        times = {f.at for f in self.scripted if f.at <= self.design.duration}
+        return sorted(t for t in times if after is None or t > after)
+
+    def plant_streaming(self) -> bool:
+        plant = self.members["plant/0"]
+        return plant.running and not plant.stopped
+
     async def run_faults(self, faults: list[Fault]) -> None:
-        """Each fault when simulated time (``self.clock``) reaches its ``at``. In lockstep,
-        time stands still while the plant is down, so a restart of the plant happens as soon
-        as it is down."""
+        """Each fault when simulated time (``self.clock``) reaches its ``at``.
+
+        In lockstep the plant stands still at each fault's sample (``--hold-at``); the
+        launcher waits until every agent is quiescent there, carries out the faults of that
+        instant, waits until their effects are seen by everyone who must see them, and
+        releases the stream: the faults find, and leave, the same state in every run. Time
+        stands still while the plant is down or stopped, so a fault that restarts or
+        continues it happens at once."""
         clock = self.clock
-        for fault in sorted(faults, key=lambda f: f.at):
-            self.pending_restart = fault.action == "restart" and fault.target == "plant/0"
-            while clock.t < fault.at:
-                if self.pending_restart and self.mode == "lockstep" and not self.running("plant"):
+        pending = sorted(faults, key=lambda f: f.at)
+        while pending:
+            k = self.sample_of(pending[0].at)
+            batch = [f for f in pending if self.sample_of(f.at) == k]
+            pending = pending[len(batch) :]
+            on_plant = any(f.target == "plant/0" and f.action in ("restart", "cont") for f in batch)
+            self.pending_restart = any(
+                f.target == "plant/0" and f.action == "restart" for f in batch
+            )
+            while not self._reached(batch[0].at, k):
+                if on_plant and self.mode == "lockstep" and not self.plant_streaming():
                     break
-                await clock.until(fault.at)
-            self.sim_time = max(self.sim_time, clock.t)
-            await self.act(fault)
+                await clock.until(batch[0].at)
+            held = self.mode == "lockstep" and self.plant_streaming() and clock.k == k
+            if held:
+                await self.quiesce(k)
+            for fault in batch:
+                self.sim_time = fault.at if held else max(self.sim_time, clock.t)
+                seen_dead = await self.seen_dead(fault.target) if held else False
+                await self.act(fault)
+                if held:
+                    await self.settle(fault, seen_dead)
+            if self.mode == "lockstep":
+                self.release(k)  # also a hold not reached yet, for a fault done early
             self.pending_restart = False
             self.exited.set()
 
+    def _reached(self, at: float, k: int) -> bool:
+        clock = self.clock
+        return clock.k >= k if self.mode == "lockstep" else clock.t >= at
+
+    def release(self, k: int) -> None:
+        self.released.append(k)
+        if self.link is not None:
+            self.link.put(self.keys.hold, msgpack.packb({"release": k}, use_bin_type=True))
+
+    async def _statuses(self) -> dict[str, dict[str, Any]]:
+        from hobs.deploy.monitor import statuses
+
+        if self.link is None:
+            return {}
+        return await statuses(self.link, self.keys, SETTLE_QUERY)
+
+    def _live_agents(self, but: str | None = None) -> list[Member]:
+        return [m for m in self.running("agent") if not m.stopped and m.name != but]
+
+    async def _until(self, what: str, ok: Callable[[dict[str, dict[str, Any]]], bool]) -> None:
+        """Ask every status until ``ok`` holds of them (at most ``SETTLE_TIMEOUT`` s)."""
+        deadline = time.monotonic() + SETTLE_TIMEOUT
+        while True:
+            if ok(await self._statuses()):
+                return
+            if time.monotonic() > deadline:
+                log.warning("%s: not seen within %g s; going on", what, SETTLE_TIMEOUT)
+                return
+            await asyncio.sleep(SETTLE_POLL)
+
+    async def quiesce(self, k: int) -> None:
+        """Until every live agent can do nothing more without sample ``k``, and the topology
+        controller has seen the clock there."""
+        t = k * self.design.h
+
+        def ok(status: dict[str, dict[str, Any]]) -> bool:
+            for m in self._live_agents():
+                s = status.get(m.name)
+                if s is None or not (
+                    s.get("finished") or not s.get("started", True) or s.get("quiescent_at") == k
+                ):
+                    return False
+            topo = self.members["topology/0"]
+            if topo.running and not topo.stopped:
+                s = status.get("topology/0")
+                if s is None or s.get("t", -1.0) < t - self.design.h / 2:
+                    return False
+            return True
+
+        await self._until(f"the swarm at rest at t = {t:.6g} s", ok)
+
+    async def seen_dead(self, name: str) -> bool:
+        """Whether every live agent but ``name`` sees ``name`` dead."""
+        status = await self._statuses()
+        others = self._live_agents(but=name)
+        return bool(others) and all(
+            status.get(m.name, {}).get("alive", {}).get(name) is False for m in others
+        )
+
+    async def settle(self, fault: Fault, was_dead: bool) -> None:
+        """Until what ``fault`` changed is seen by everyone whose next step depends on it."""
+        name, action = fault.target, fault.action
+        role = name.split("/")[0]
+
+        def seen(alive: bool) -> Callable[[dict[str, dict[str, Any]]], bool]:
+            def ok(status: dict[str, dict[str, Any]]) -> bool:
+                for m in self._live_agents(but=name):
+                    if status.get(m.name, {}).get("alive", {}).get(name) is not alive:
+                        return False
+                if role == "agent" and self.members["topology/0"].running:
+                    agent = int(name.split("/")[1])
+                    if (agent in status.get("topology/0", {}).get("alive", [])) is not alive:
+                        return False
+                if alive and role == "agent":  # and it waits for its first samples
+                    s = status.get(name)
+                    return s is not None and not s.get("started", True)
+                return True
+
+            return ok
+
+        if role in ("agent", "topology") and action == "kill":
+            await self._until(f"{name} dead", seen(False))
+        elif role in ("agent", "topology") and (
+            action == "restart" or (action == "cont" and was_dead)
+        ):
+            await self._until(f"{name} back", seen(True))
+        elif action in ("partition", "heal"):
+            groups = None if fault.groups is None else [sorted(g) for g in fault.groups]
+
+            def parted(status: dict[str, dict[str, Any]]) -> bool:
+                return all(
+                    status.get(m.name, {}).get("partition", "?") == groups
+                    for m in self._live_agents()
+                )
+
+            await self._until(fault.describe(), parted)
+
     # -- stopping ------------------------------------------------------------------------
     async def stop(self, grace: float = STOP_GRACE) -> None:
-        """SIGTERM everyone, then SIGKILL whoever is still there after ``grace`` seconds."""
+        """SIGCONT and SIGTERM everyone (a member may have been stopped from outside too),
+        then SIGKILL whoever is still there after ``grace`` seconds."""
         for member in self.running():
-            if member.stopped:
-                self.signal(member, signal.SIGCONT)
+            self.signal(member, signal.SIGCONT)
+            member.stopped = False
             self.signal(member, signal.SIGTERM)
         deadline = time.monotonic() + grace
         while self.running() and time.monotonic() < deadline:
@@ -339,6 +571,8 @@ class Swarm:
             if member.process is not None:
                 with contextlib.suppress(ProcessLookupError):
                     await member.process.wait()
+        if self.guardian is not None:
+            self.guardian.close()
         registry.unregister(self.swarm, os.getpid())
 
     def tail(self, member: Member, lines: int = 5) -> str:
@@ -349,7 +583,9 @@ class Swarm:
         return "\n".join(text[-lines:])
 
     def write_manifest(self) -> None:
-        (self.out / "processes.json").write_text(
+        """``RUN/processes.json``, atomically (raises ``OSError``)."""
+        write_atomic(
+            self.out / "processes.json",
             json.dumps(
                 {
                     name: {
@@ -362,7 +598,7 @@ class Swarm:
                     for name, m in self.members.items()
                 },
                 indent=1,
-            )
+            ),
         )
 
 
@@ -373,11 +609,18 @@ class FaultClock:
     def __init__(self, mode: str, speed: float) -> None:
         self.mode, self.speed = mode, speed
         self.t = 0.0
+        self.k = 0
+        """The plant's sample index (lockstep faults are placed by sample)."""
         self.wall0: float | None = None
+        self.moved_at: float | None = None
+        """When (monotonic) simulated time last moved."""
         self._changed = asyncio.Event()
 
-    def on_clock(self, t: float, wall0: float) -> None:
+    def on_clock(self, t: float, wall0: float, k: int = 0) -> None:
+        if t > self.t or self.moved_at is None:
+            self.moved_at = time.monotonic()
         self.t = max(self.t, t)
+        self.k = max(self.k, k)
         if self.mode == "realtime" and wall0:
             self.wall0 = wall0
         self._changed.set()

@@ -10,7 +10,14 @@ iteration window opens (the agents need it for ``w_i(t_j - tau)``), which keeps 
 message rate low without delaying what the estimators wait for.
 
 The true state goes to the recorder (``plant/truth``) at the instants the simulator
-records and at every event; ``plant/clock`` tells the others how far the stream is.
+records and at every event; ``plant/clock`` tells the others how far the stream is, at
+every multiple of ``CLOCK_EVERY`` (blocks never straddle one, so the clocks, and what the
+topology controller derives from them, are the same in every run).
+
+Lockstep faults happen at their simulated time exactly: the launcher gives the plant the
+times of its scripted faults (``--hold-at``), and the plant stops the stream there (after
+sample ``k = t / h - 1``, with a clock at ``t``) until the launcher, having waited for the
+swarm to settle, carried out the faults and seen their effects, releases it.
 """
 
 from __future__ import annotations
@@ -42,6 +49,9 @@ CLOCK_EVERY = 0.05
 START_DELAY = 0.2
 HOLD_TIMEOUT = 10.0
 """Lockstep: wall seconds the stream waits at most for a member the launcher restarts."""
+RELEASE_ASK = 0.5
+"""Lockstep: wall seconds a scripted hold waits for its release before asking the
+launcher's status (the release may have been sent while this plant was cut off)."""
 ROUTE_WAIT = 5.0
 """Seconds the plant waits, before the first sample, for every agent's samples to have a
 route to it (its token may arrive before its subscription)."""
@@ -90,7 +100,9 @@ class Plant:
 
 
 class PlantShell:
-    def __init__(self, proc: Process, expect_recorder: bool) -> None:
+    def __init__(
+        self, proc: Process, expect_recorder: bool, hold_at: list[float] | None = None
+    ) -> None:
         self.proc = proc
         d = proc.design
         self.design = d
@@ -111,12 +123,23 @@ class PlantShell:
         """Members being restarted, and until when (monotonic) the stream waits for them."""
         self.wall0 = 0.0
         self.last_clock = -1
+        self.holds = sorted({round(t / d.h) for t in hold_at or []})
+        """Lockstep: the samples before which the stream stops for a scripted fault."""
+        if self.holds:
+            self.expected.add("launcher/0")
+        self.released: set[int] = set()
         proc.status_extra = lambda: {
             "sample": self.plant.k,
             "t": self.plant.k * d.h,
             "total": self.total,
             "waiting_for": sorted(self.expected - self.alive) if self.plant.k == 0 else [],
+            "held_at": self.held_at(),
         }
+
+    def held_at(self) -> int | None:
+        """The scripted hold the stream stands at now, if any."""
+        k = self.plant.k
+        return k if k in self.holds and k not in self.released else None
 
     def on_alive(self, key: str, alive: bool) -> None:
         who = member(self.proc.keys.parse(key) or ())
@@ -147,9 +170,14 @@ class PlantShell:
 
     def on_hold(self, sample: zenoh.Sample) -> None:
         """Lockstep: the launcher restarts a member; hold the stream until it is alive (at most
-        ``HOLD_TIMEOUT`` s), so that it can join where the agents are."""
+        ``HOLD_TIMEOUT`` s), so that it can join where the agents are. Or it releases a
+        scripted hold (``{"release": k}``)."""
         with contextlib.suppress(Exception):
             body = msgpack.unpackb(sample.payload.to_bytes(), raw=False)
+            if "release" in body:
+                self.released.add(int(body["release"]))
+                self.changed.set()
+                return
             name = str(body["hold_for"])
             if member(tuple(["alive", *name.split("/")])):
                 self.holding[name] = time.monotonic() + HOLD_TIMEOUT
@@ -164,12 +192,16 @@ class PlantShell:
                 del self.holding[name]
         if self.holding:
             return self.plant.k
+        limit = self.total
+        hold = next((k for k in self.holds if k >= self.plant.k and k not in self.released), None)
+        if hold is not None:
+            limit = hold
         live = [int(a.split("/")[1]) for a in self.alive if a.startswith("agent/")]
         pacing = [a for a in live if a in self.members or a in self.done_events]
         if not pacing:
-            return self.total
+            return limit
         slowest = min(self.done_events.get(a, 0) for a in pacing)
-        return min(self.total, (slowest + LOOKAHEAD) * self.design.event_samples)
+        return min(limit, (slowest + LOOKAHEAD) * self.design.event_samples)
 
     def publish(self, count: int) -> None:
         d, proc = self.design, self.proc
@@ -185,7 +217,8 @@ class PlantShell:
             if k % self.stride == 0 or (k % E == 0 and k > 0):
                 link.put(keys.truth, wire.truth(k, k * d.h, xs[r]), block=True)
         end = self.plant.k
-        if end >= self.total or end // self.clock_every > self.last_clock // self.clock_every:
+        crossed = end // self.clock_every > self.last_clock // self.clock_every
+        if end >= self.total or crossed or end in self.holds:
             self._clock(end)
         if end >= self.total:
             # the state at the last instant, which no sample carries
@@ -221,10 +254,10 @@ class PlantShell:
             while self.plant.k < self.total:
                 room = self.allowed() - self.plant.k
                 if room <= 0:
-                    self.changed.clear()
-                    await self.changed.wait()
+                    await self._wait_for_room()
                     continue
-                self.publish(min(BLOCK, room))
+                to_clock = self.clock_every - self.plant.k % self.clock_every
+                self.publish(min(BLOCK, room, to_clock))
                 await asyncio.sleep(0)
         else:
             if not resumed:
@@ -244,6 +277,37 @@ class PlantShell:
                 wake = self.wall0 + min(critical * step, k * step + FLUSH_WALL)
                 await asyncio.sleep(max(0.0, wake - time.time()))
         log.info("plant streamed %d samples (%.6g s)", self.plant.k, self.plant.k * d.h)
+
+    async def _wait_for_room(self) -> None:
+        """Lockstep: until the stream may go on. At a scripted hold, once it is released,
+        until every live agent's samples have a route (one restarted at the hold must get
+        its first block at the hold's sample)."""
+        hold = self.held_at()
+        self.changed.clear()
+        if hold is None:
+            await self.changed.wait()
+            return
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(self.changed.wait(), RELEASE_ASK)
+        if hold not in self.released:
+            self._clock(hold)  # again, for a launcher that joined after it went out
+            await self._ask_release(hold)
+        if hold in self.released:
+            live = sorted(int(a.split("/")[1]) for a in self.alive if a.startswith("agent/"))
+            link, keys = self.proc.link, self.proc.keys
+            unrouted = await link.routed([keys.y(a) for a in live], ROUTE_WAIT)
+            if unrouted:
+                log.warning("no route yet to %s: streaming anyway", ", ".join(unrouted))
+
+    async def _ask_release(self, hold: int) -> None:
+        """The launcher's status lists the holds it released (a release sent while this
+        plant was cut off is not received)."""
+        proc = self.proc
+        for sample in await proc.link.get(proc.keys.status("launcher"), timeout=0.5):
+            with contextlib.suppress(Exception):
+                status = msgpack.unpackb(sample.payload.to_bytes(), raw=False)
+                if hold in status.get("released", []):
+                    self.released.add(hold)
 
     async def _resume(self) -> bool:
         """A plant started while the agents are already running (it died and came back) picks
@@ -303,5 +367,7 @@ class PlantShell:
         )
 
 
-async def main(proc: Process, expect_recorder: bool = False) -> None:
-    await PlantShell(proc, expect_recorder).run()
+async def main(
+    proc: Process, expect_recorder: bool = False, hold_at: list[float] | None = None
+) -> None:
+    await PlantShell(proc, expect_recorder, hold_at).run()

@@ -65,6 +65,10 @@ class NetFaults:
     def partition(self, groups: list[list[int]] | None) -> None:
         self.groups = None if groups is None else [set(g) for g in groups]
 
+    def groups_list(self) -> list[list[int]] | None:
+        """The partition in force (sorted groups), None when there is none."""
+        return None if self.groups is None else [sorted(g) for g in self.groups]
+
     def separated(self, sender: int) -> bool:
         if self.groups is None or sender == 0:
             return False

@@ -44,6 +44,7 @@ class TopologyShell:
             "absent": latest.absent if latest else [],
             "changes": self.accepted,
             "refused": self.refused,
+            "alive": sorted(self.alive),
         }
 
     def publish(self, now: float) -> None:

@@ -1,0 +1,196 @@
+"""Reliability: nothing hangs, nothing is orphaned, whatever is frozen, killed or stopped.
+
+Each test reproduces a case that once hung or left processes behind (issue: reliability),
+bounded in time, with every process it started ended by pid even when it fails.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import time
+
+import numpy as np
+import pytest
+
+from tests.conftest import EXAMPLES
+from tests.swarm import alive, swarm_up
+from tests.test_resilience import relative
+
+pytestmark = pytest.mark.timeout(120)
+
+
+def wait_gone(pids: dict[str, int], within: float) -> list[str]:
+    """The members still alive after ``within`` seconds (looking every 20 ms)."""
+    deadline = time.monotonic() + within
+    while time.monotonic() < deadline:
+        left = [name for name, pid in pids.items() if alive(pid)]
+        if not left:
+            return []
+        time.sleep(0.02)
+    return [name for name, pid in pids.items() if alive(pid)]
+
+
+def wait_stopped(pid: int, within: float = 20.0) -> None:
+    """Until process ``pid`` is stopped (state T), as a scripted ``--stop`` leaves it."""
+    deadline = time.monotonic() + within
+    while time.monotonic() < deadline:
+        with open(f"/proc/{pid}/stat") as f:
+            if f.read().rsplit(")", 1)[1].split()[0] == "T":
+                return
+        time.sleep(0.05)
+    raise AssertionError(f"process {pid} was not stopped within {within} s")
+
+
+def test_lockstep_agent_frozen_past_the_lease_rejoins_instead_of_deadlocking(tmp_path) -> None:
+    """Frozen for longer than the lease, agent 2 is counted dead and the others go on; the
+    samples it still needed are gone. Once continued it sees that it was cut off and joins
+    again like a restarted agent: the run ends, and everyone converges."""
+    with swarm_up(
+        EXAMPLES / "resilient4.toml",
+        tmp_path,
+        "--mode",
+        "lockstep",
+        "--duration",
+        "36",
+        "--stop",
+        "2@8",
+        "--cont",
+        "2@14",
+    ) as run:
+        assert run.wait(timeout=90) == 0, "".join(run.stderr)
+    log = run.log("agent/2")
+    assert "cut off from the swarm" in log and "joined the running swarm" in log
+    t, rel = relative(run.out)
+    assert np.all(rel[-1] < 1e-6), rel[-1]
+    assert np.all(rel[(t > 9) & (t < 14)][:, [0, 2, 3]] < 1e-6)  # the others went on
+
+
+@pytest.mark.parametrize("who", ["2", "plant"])
+def test_no_member_outlives_a_launcher_killed_while_one_is_stopped(tmp_path, who) -> None:
+    """kill -9 of the launcher while a member is stopped: the parent-death signal cannot
+    reach a stopped process, the launcher's guardian continues and ends it."""
+    with swarm_up(
+        EXAMPLES / "paper.toml", tmp_path, "--duration", "60", "--stop", f"{who}@1"
+    ) as run:
+        run.wait_ready()
+        pids = run.entry()["pids"]
+        name = "plant/0" if who == "plant" else f"agent/{who}"
+        wait_stopped(pids[name])
+        run.process.send_signal(signal.SIGKILL)
+        run.wait(timeout=10)
+        left = wait_gone(pids, within=3.0)
+    assert left == [], left
+
+
+def test_ctrl_c_stops_everything_within_two_seconds_with_a_member_frozen_from_outside(
+    tmp_path,
+) -> None:
+    """A member frozen with kill -STOP (the launcher does not know it): Ctrl-C still stops
+    every process within 2 s, and no timer fires on a closed session meanwhile."""
+    with swarm_up(EXAMPLES / "paper.toml", tmp_path, "--duration", "60") as run:
+        run.wait_ready()
+        pids = run.entry()["pids"]
+        os.kill(pids["agent/2"], signal.SIGSTOP)
+        time.sleep(1.5)  # past the lease: the others have counted it dead
+        run.process.send_signal(signal.SIGINT)
+        left = wait_gone(pids, within=2.0)
+        code = run.wait(timeout=20)
+    assert left == [], left
+    assert code == 130
+    logs = "".join(p.read_text() for p in (run.out / "logs").iterdir())
+    assert "Traceback" not in logs and "AttributeError" not in logs
+
+
+def test_a_frozen_plant_ends_a_realtime_run_at_its_end(tmp_path) -> None:
+    """``--stop plant@2`` and never continued: the agents finish by the wall clock, the
+    launcher stops the plant ``END_GRACE`` later and says so in the summary."""
+    from hobs.deploy.swarm import END_GRACE
+
+    started = time.monotonic()
+    with swarm_up(
+        EXAMPLES / "paper.toml", tmp_path, "--duration", "6", "--speed", "2", "--stop", "plant@2"
+    ) as run:
+        code = run.wait(timeout=40)
+    took = time.monotonic() - started
+    assert code == 0, "".join(run.stderr)
+    assert took < 6 / 2 + END_GRACE + 10  # the run, the grace, start-up and the report
+    warnings = json.loads((run.out / "summary.json").read_text())["warnings"]
+    assert any(w["kind"] == "member_hung" and "plant/0" in w["message"] for w in warnings)
+    assert "plant/0 was still running" in run.stdout
+
+
+def test_a_frozen_plant_ends_a_lockstep_run_as_stalled(tmp_path) -> None:
+    """In lockstep nothing moves while the plant is frozen: after ``STALL`` seconds without
+    progress the run is over, with exit status 1 and the reason in the summary."""
+    with swarm_up(
+        EXAMPLES / "paper.toml",
+        tmp_path,
+        "--mode",
+        "lockstep",
+        "--duration",
+        "60",
+        "--stop",
+        "plant@5",
+    ) as run:
+        code = run.wait(timeout=60)
+    assert code == 1, "".join(run.stderr)
+    warnings = json.loads((run.out / "summary.json").read_text())["warnings"]
+    stalled = [w for w in warnings if w["kind"] == "stalled"]
+    assert stalled and stalled[0]["message"].startswith("the run stalled at t = 5 s")
+    assert "plant/0 stopped" in stalled[0]["message"]
+
+
+@pytest.mark.parametrize(
+    "faults",
+    [("--kill", "2@5", "--restart", "2@12"), ("--stop", "2@8", "--cont", "2@14")],
+    ids=["kill-restart", "stop-cont"],
+)
+def test_lockstep_faults_act_at_their_time_and_identical_runs_give_identical_numbers(
+    tmp_path, faults
+) -> None:
+    """Lockstep is the deterministic mode: the stream stops at each fault's sample, the swarm
+    comes to rest, the fault is carried out and seen, and only then does time go on."""
+    from hobs.recorder.store import Recording
+
+    errors, times = [], []
+    for attempt in (1, 2):
+        where = tmp_path / f"run{attempt}"
+        where.mkdir()
+        with swarm_up(
+            EXAMPLES / "resilient4.toml", where, "--mode", "lockstep", "--duration", "24", *faults
+        ) as run:
+            assert run.wait(timeout=90) == 0, "".join(run.stderr)
+        summary = json.loads((run.out / "summary.json").read_text())
+        errors.append(summary["per_agent_error"])
+        times.append([t for _, t, kind, _ in Recording(run.out).faults if kind != "graph"])
+    expected = [float(f.split("@")[1]) for f in faults[1::2]]
+    assert times[0] == times[1] == expected
+    for agent in errors[0]:
+        first = np.array(errors[0][agent], dtype=float)
+        second = np.array(errors[1][agent], dtype=float)
+        assert np.array_equal(first, second, equal_nan=True), agent
+
+
+def test_sighup_of_the_launcher_stops_the_run_and_leaves_its_summary(tmp_path) -> None:
+    """A closed terminal (SIGHUP) is a stop like Ctrl-C: every process ends, and what was
+    recorded is summarised; a normal ending does not call the agents "left" in their logs."""
+    with swarm_up(EXAMPLES / "paper.toml", tmp_path, "--duration", "60", "--speed", "4") as run:
+        run.wait_ready()
+        pids = run.entry()["pids"]
+        time.sleep(1.0)
+        run.process.send_signal(signal.SIGHUP)
+        code = run.wait(timeout=30)
+    assert code == 130
+    assert wait_gone(pids, within=2.0) == []
+    summary = json.loads((run.out / "summary.json").read_text())
+    assert summary["name"] == "paper" and summary["event_times"]
+
+
+def test_a_normal_ending_is_no_departure(tmp_path) -> None:
+    with swarm_up(EXAMPLES / "paper.toml", tmp_path, "--duration", "4", "--speed", "4") as run:
+        assert run.wait(timeout=60) == 0, "".join(run.stderr)
+    for agent in (1, 2, 3):
+        assert " left (" not in run.log(f"agent/{agent}")
+    assert json.loads((run.out / "summary.json").read_text())["warnings"] == []
