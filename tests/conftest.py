@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
+import subprocess
 from pathlib import Path
 
 import pytest
@@ -26,3 +28,56 @@ def example(name: str, **overrides: object) -> Design:
 @pytest.fixture(scope="session")
 def paper() -> Design:
     return example("paper")
+
+
+class Disk:
+    """A tiny tmpfs that can be filled to the last byte and freed again."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.filler = path / "filler"
+
+    def fill(self) -> None:
+        fd = os.open(self.filler, os.O_WRONLY | os.O_CREAT | os.O_APPEND)
+        try:
+            for chunk in (b"\0" * 65536, b"\0" * 4096, b"\0"):
+                with contextlib.suppress(OSError):
+                    while os.write(fd, chunk):
+                        pass
+        finally:
+            os.close(fd)
+        assert os.statvfs(self.path).f_bavail == 0
+
+    def free(self) -> None:
+        self.filler.unlink()
+
+
+@pytest.fixture
+def disk(tmp_path: Path):
+    """A 1 MiB tmpfs (root only: skipped otherwise), always unmounted afterwards."""
+    yield from tmpfs(tmp_path / "disk", "1m")
+
+
+@pytest.fixture
+def big_disk(tmp_path: Path):
+    """A 64 MiB tmpfs, room for a swarm's run directory until it is filled."""
+    yield from tmpfs(tmp_path / "big-disk", "64m")
+
+
+def tmpfs(where: Path, size: str):
+    where.mkdir()
+    try:
+        done = subprocess.run(
+            ["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(where)],
+            capture_output=True,
+            timeout=10,
+        )
+    except (OSError, subprocess.SubprocessError) as exc:
+        pytest.skip(f"cannot mount a tmpfs: {exc}")
+    if done.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs: {done.stderr.decode().strip()}")
+    try:
+        yield Disk(where)
+    finally:
+        if subprocess.run(["umount", str(where)], capture_output=True).returncode != 0:
+            subprocess.run(["umount", "-l", str(where)], capture_output=True)

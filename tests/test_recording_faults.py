@@ -31,50 +31,6 @@ N = 4
 REASON = "database or disk is full"
 
 
-class Disk:
-    """A tiny tmpfs that can be filled to the last byte and freed again."""
-
-    def __init__(self, path: Path) -> None:
-        self.path = path
-        self.filler = path / "filler"
-
-    def fill(self) -> None:
-        fd = os.open(self.filler, os.O_WRONLY | os.O_CREAT | os.O_APPEND)
-        try:
-            for chunk in (b"\0" * 65536, b"\0" * 4096, b"\0"):
-                with contextlib.suppress(OSError):
-                    while os.write(fd, chunk):
-                        pass
-        finally:
-            os.close(fd)
-        assert os.statvfs(self.path).f_bavail == 0
-
-    def free(self) -> None:
-        self.filler.unlink()
-
-
-@pytest.fixture
-def disk(tmp_path: Path):
-    """A 1 MiB tmpfs (root only: skipped otherwise), always unmounted afterwards."""
-    where = tmp_path / "disk"
-    where.mkdir()
-    try:
-        done = subprocess.run(
-            ["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(where)],
-            capture_output=True,
-            timeout=10,
-        )
-    except (OSError, subprocess.SubprocessError) as exc:
-        pytest.skip(f"cannot mount a tmpfs: {exc}")
-    if done.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs: {done.stderr.decode().strip()}")
-    try:
-        yield Disk(where)
-    finally:
-        if subprocess.run(["umount", str(where)], capture_output=True).returncode != 0:
-            subprocess.run(["umount", "-l", str(where)], capture_output=True)
-
-
 # -- a recorder in this process, without Zenoh -------------------------------------------
 
 

@@ -194,3 +194,46 @@ def test_a_normal_ending_is_no_departure(tmp_path) -> None:
     for agent in (1, 2, 3):
         assert " left (" not in run.log(f"agent/{agent}")
     assert json.loads((run.out / "summary.json").read_text())["warnings"] == []
+
+
+def test_a_disk_already_full_is_one_line_and_starts_nothing(disk, tmp_path, capsys) -> None:
+    from hobs.cli import main
+
+    disk.fill()
+    os.environ["HOBS_RUNTIME_DIR"] = str(tmp_path / "registry")
+    try:
+        code = main(["swarm", "up", str(EXAMPLES / "paper.toml"), "--out", str(disk.path / "run")])
+    finally:
+        del os.environ["HOBS_RUNTIME_DIR"]
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2
+    assert err[-1] == (
+        f"hobs: error: --out: cannot write the run directory {disk.path / 'run'}: "
+        "No space left on device"
+    )
+    assert not list((tmp_path / "registry").glob("*.json"))  # no swarm was started
+
+
+def test_a_disk_that_fills_during_the_run_ends_it_cleanly_with_the_reason(big_disk) -> None:
+    """The recorder keeps what it cannot write and retries; when the disk stays full it
+    gives up (status 74) and the launcher stops the run with its reason: exit status 1,
+    no traceback, every process gone; what was recorded before stays readable."""
+    from hobs.recorder.store import Recording
+
+    with swarm_up(
+        EXAMPLES / "paper.toml", big_disk.path, "--duration", "60", "--speed", "4"
+    ) as run:
+        run.wait_ready()
+        pids = run.entry()["pids"]
+        time.sleep(1.5)
+        big_disk.fill()
+        code = run.wait(timeout=60)
+        left = wait_gone(pids, within=3.0)
+    assert code == 1, "".join(run.stderr)
+    stderr = "".join(run.stderr)
+    assert "Traceback" not in stderr
+    assert f"hobs: error: cannot write {run.out / 'recording.db'}" in stderr
+    assert "the run was stopped at t = " in stderr
+    assert left == []
+    big_disk.free()
+    assert len(Recording(run.out).estimates) >= 3

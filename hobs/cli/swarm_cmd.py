@@ -298,14 +298,16 @@ def _finish(swarm: Swarm, design, constants, out: Path, outcome: dict[str, Any])
         return code
     if ended == "cannot_write":
         recorder = swarm.members["recorder/0"]
-        why = _last_line_with(recorder.log, "cannot write") or "the recording cannot be written"
+        why = _last_line_with(recorder.log, "cannot write") or (
+            f"cannot write {out / 'recording.db'} (the recorder exited with status 74)"
+        )
         t = swarm.clock.t if swarm.clock is not None else 0.0
         swarm.warn(
             "recorder_failed",
             f"the recorder stopped: {why}; the run was stopped at t = {t:.6g} s",
             t,
         )
-        stderr.print(f"hobs: error: {why}; the run was stopped at t = {t:.6g} s")
+        print(f"hobs: error: {why}; the run was stopped at t = {t:.6g} s", file=sys.stderr)
         code = 1
     elif ended == "stalled":
         code = 1
@@ -317,14 +319,25 @@ def _finish(swarm: Swarm, design, constants, out: Path, outcome: dict[str, Any])
     if outcome["recorder"] is not None:
         extra["recorder"] = outcome["recorder"]
     try:
-        summary, written = report_run(out, design, constants, plot=True, extra=extra)
+        try:
+            summary, written = report_run(out, design, constants, plot=True, extra=extra)
+        except OSError as exc:  # the figures, on a full disk: the numbers still count
+            summary, written = report_run(out, design, constants, extra=extra)
+            print(
+                f"hobs: error: the figures were not written: {exc.strerror or exc}", file=sys.stderr
+            )
+            code = code or 1
     except (HobsError, OSError) as exc:
-        stderr.print(f"hobs: error: no summary of the run: {exc}")
+        print(f"hobs: error: no summary of the run: {exc}", file=sys.stderr)
+        for warning in swarm.warnings:
+            print(f"warning: {warning['message']}", file=sys.stderr)
         return code or 1
     try:
         write_atomic(out / "summary.json", json.dumps(summary, indent=1) + "\n")
     except OSError as exc:
-        stderr.print(f"hobs: error: could not write {out / 'summary.json'}: {exc.strerror}")
+        print(
+            f"hobs: error: could not write {out / 'summary.json'}: {exc.strerror}", file=sys.stderr
+        )
         code = code or 1
     else:
         written = [out / "summary.json", *written]

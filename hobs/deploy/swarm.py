@@ -192,8 +192,9 @@ class Swarm:
         self.register()
 
     def warn(self, kind: str, message: str, t: float | None = None) -> None:
+        """Note for the summary (printed with it at the end of the run)."""
         self.warnings.append({"kind": kind, "t": t, "message": message})
-        log.warning("%s", message)
+        log.debug("%s", message)
 
     async def spawn(self, member: Member) -> None:
         if member.starts:
