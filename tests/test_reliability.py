@@ -142,30 +142,40 @@ def test_a_frozen_plant_ends_a_lockstep_run_as_stalled(tmp_path) -> None:
     assert "plant/0 stopped" in stalled[0]["message"]
 
 
+PARTITION = "[[faults]]\nat = 8.0\npartition = [[1, 2], [3, 4]]\nuntil = 11.0\n"
+
+
 @pytest.mark.parametrize(
-    "faults",
-    [("--kill", "2@5", "--restart", "2@12"), ("--stop", "2@8", "--cont", "2@14")],
-    ids=["kill-restart", "stop-cont"],
+    ("faults", "expected"),
+    [
+        (("--kill", "2@5", "--restart", "2@12"), [5.0, 12.0]),
+        (("--stop", "2@8", "--cont", "2@14"), [8.0, 14.0]),
+        ((), [8.0, 11.0]),  # the config's partition
+    ],
+    ids=["kill-restart", "stop-cont", "partition"],
 )
 def test_lockstep_faults_act_at_their_time_and_identical_runs_give_identical_numbers(
-    tmp_path, faults
+    tmp_path, faults, expected
 ) -> None:
     """Lockstep is the deterministic mode: the stream stops at each fault's sample, the swarm
-    comes to rest, the fault is carried out and seen, and only then does time go on."""
+    comes to rest, the fault is carried out and seen, and only then does time go on. Agents
+    a partition separates are not waited for (their arcs are absent while it lasts)."""
     from hobs.recorder.store import Recording
 
+    config = EXAMPLES / "resilient4.toml"
+    if not faults:
+        config = tmp_path / "partition.toml"
+        config.write_text((EXAMPLES / "resilient4.toml").read_text() + "\n" + PARTITION)
     errors, times = [], []
     for attempt in (1, 2):
         where = tmp_path / f"run{attempt}"
         where.mkdir()
-        with swarm_up(
-            EXAMPLES / "resilient4.toml", where, "--mode", "lockstep", "--duration", "24", *faults
-        ) as run:
+        with swarm_up(config, where, "--mode", "lockstep", "--duration", "24", *faults) as run:
             assert run.wait(timeout=90) == 0, "".join(run.stderr)
         summary = json.loads((run.out / "summary.json").read_text())
         errors.append(summary["per_agent_error"])
         times.append([t for _, t, kind, _ in Recording(run.out).faults if kind != "graph"])
-    expected = [float(f.split("@")[1]) for f in faults[1::2]]
+        assert summary["final_relative_error"] < 1e-6
     assert times[0] == times[1] == expected
     for agent in errors[0]:
         first = np.array(errors[0][agent], dtype=float)

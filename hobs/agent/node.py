@@ -86,6 +86,8 @@ class AgentNode:
         self.neighbors_used: list[int] = []
         self.opened = (0, 0)
         """Realtime: the latest ``(event, iteration)`` whose slot has opened."""
+        self.separated: set[int] = set()
+        """Agents an injected partition puts out of reach."""
         self.roll_call = False
         """Lockstep, after joining: iterations wait until the process has asked every
         neighbour for the ``z(0)`` it sent before this agent was there (``roll_call_done``):
@@ -101,6 +103,7 @@ class AgentNode:
         node.alive = set(self.alive)
         node.topology_alive = self.topology_alive
         node.listening = set(self.listening)
+        node.separated = set(self.separated)
         node.counts = Counter(self.counts)
         node.counts["rejoins"] += 1
         return node
@@ -251,7 +254,21 @@ class AgentNode:
 
     def _awaited(self, s: int) -> bool:
         """Whether a neighbour's ``z`` is expected in the current event."""
-        return s == self.id or (s in self.alive and self.first_event.get(s, 1 << 30) <= self.event)
+        return s == self.id or (
+            s in self.alive
+            and s not in self.separated
+            and self.first_event.get(s, 1 << 30) <= self.event
+        )
+
+    def partition(self, groups: list[list[int]] | None) -> None:
+        """An injected network partition (None: healed): agents in other groups are not
+        heard, so their arcs are absent; in lockstep they are not waited for."""
+        if groups is None:
+            self.separated = set()
+        else:
+            mine = next((set(g) for g in groups if self.id in g), {self.id})
+            self.separated = set(range(1, self.design.m + 1)) - mine
+        self._progress()
 
     def on_topology_alive(self, alive: bool) -> None:
         self.topology_alive = alive
@@ -315,7 +332,7 @@ class AgentNode:
         """Realtime: the neighbours of iteration ``k`` whose ``z(k-1)`` is in."""
         neighbors = self._neighbors(k) or [self.id]
         box = self.inbox.get((self.event, k - 1), {})
-        have = [s for s in neighbors if s in box]
+        have = [s for s in neighbors if s in box and s not in self.separated]
         expected = [s for s in neighbors if s != self.id and self._awaited(s)]
         self.counts["missing"] += sum(1 for s in expected if s not in box)
         return have
@@ -328,7 +345,7 @@ class AgentNode:
         if neighbors is None:
             return None
         box = self.inbox.get((self.event, k - 1), {})
-        use = [s for s in neighbors if s in box]
+        use = [s for s in neighbors if s in box and s not in self.separated]
         waiting = [s for s in neighbors if s not in box and self._awaited(s)]
         return None if waiting else use
 

@@ -301,6 +301,7 @@ class AgentShell:
             )
             return
         self.proc.link.faults.partition(groups)
+        self.node.partition(groups)
         log.warning("network partition %s", groups if groups is not None else "healed")
 
     def on_z_query(self, query: zenoh.Query) -> None:

@@ -111,6 +111,7 @@ class Swarm:
     warnings: list[dict[str, Any]] = field(default_factory=list)
     """What the launcher saw that makes the run's numbers mean less than they seem."""
     scripted: list[Fault] = field(default_factory=list)
+    _iterations: dict[str, int] = field(default_factory=dict)
     released: list[int] = field(default_factory=list)
     """Lockstep: the scripted holds released so far (in the launcher's status)."""
 
@@ -288,7 +289,7 @@ class Swarm:
                     return None
             else:
                 over_since = None
-            late = self.overdue()
+            late = await self.overdue()
             if late:
                 return late
             self.exited.clear()
@@ -296,9 +297,9 @@ class Swarm:
                 await asyncio.wait_for(self.exited.wait(), CHECK_EVERY)
         return None
 
-    def overdue(self) -> str | None:
+    async def overdue(self) -> str | None:
         """Whether the run is past its end by the clock: ``"deadline"`` in realtime,
-        ``"stalled"`` in lockstep."""
+        ``"stalled"`` in lockstep (neither the clock nor any agent's iterations moved)."""
         clock = self.clock
         if clock is None or self.acting or self.pending_restart:
             return None
@@ -315,7 +316,7 @@ class Swarm:
                 )
                 return "deadline"
         if self.mode == "lockstep" and clock.moved_at is not None:
-            if time.monotonic() - clock.moved_at > STALL:
+            if time.monotonic() - clock.moved_at > STALL and not await self._iterating():
                 stopped = [m.name for m in self.members.values() if m.running and m.stopped]
                 self.warn(
                     "stalled",
@@ -403,6 +404,18 @@ class Swarm:
             wall=wall,
         )
         self.link.put(self.keys.fault, payload)
+
+    async def _iterating(self) -> bool:
+        """Whether some agent iterated since the last look (a slow lockstep run is no stall)."""
+        status = await self._statuses()
+        done = {n: s.get("counts", {}).get("iterations", 0) for n, s in status.items()}
+        moved = any(done.get(n, 0) != c for n, c in self._iterations.items()) or (
+            not self._iterations and any(done.values())
+        )
+        self._iterations = {n: c for n, c in done.items() if n.startswith("agent/")}
+        if moved:
+            self.clock.moved_at = time.monotonic()
+        return moved
 
     def sample_of(self, t: float) -> int:
         return round(t / self.design.h)
