@@ -1,0 +1,149 @@
+"""The agent's rules that make lockstep faults reproducible, on the in-memory fake transport:
+quiescence, partitions, a fresh start after being cut off, the roll call of a joiner."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from hobs.agent.node import AgentNode
+from hobs.plant.process import Plant
+from hobs.protocol.messages import Z
+from hobs.topology.controller import Controller
+from tests.conftest import example
+from tests.test_protocol import FakeTransport, NoOutputs
+
+
+class Swarm:
+    """Nodes of every agent on a fake transport, fed samples block by block up to a sample."""
+
+    def __init__(self, name: str = "paper", duration: float = 8.0, separated=()) -> None:
+        self.design = d = example(name, run={"duration": duration})
+        self.transport = FakeTransport()
+        self.separated = {frozenset(p) for p in separated}
+        self.controller = Controller(d)
+        self.plant = Plant(d)
+        self.splits = np.cumsum([a.s_i for a in d.agents])[:-1]
+        for a in d.agents:
+            self.transport.nodes[a.id] = AgentNode(d, a.id, True, self.transport.for_agent(a.id))
+        update = self.controller.advance(0.0)
+        for node in self.nodes:
+            node.alive = set(self.transport.nodes) - {node.id}
+            node.on_graph(update)
+            node.start()
+
+    @property
+    def nodes(self) -> list[AgentNode]:
+        return list(self.transport.nodes.values())
+
+    def pump(self) -> None:
+        queue = self.transport.queue
+        while queue:
+            msg = queue.pop(0)
+            for i, node in self.transport.nodes.items():
+                if i != msg.agent and frozenset((i, msg.agent)) not in self.separated:
+                    node.on_z(msg)
+
+    def stream_to(self, k: int) -> None:
+        self.pump()
+        while self.plant.k < k:
+            k0 = self.plant.k
+            _, ys = self.plant.advance(min(50, k - k0))
+            for a, y in zip(self.design.agents, np.split(ys, self.splits, axis=1), strict=True):
+                self.transport.nodes[a.id].on_samples(k0, y)
+            update = self.controller.advance(self.plant.k * self.design.h)
+            for node in self.nodes:
+                if update is not None:
+                    node.on_graph(update)
+            self.pump()
+
+
+def test_at_a_hold_every_agent_comes_to_rest_at_its_sample_once_the_z_are_in() -> None:
+    swarm = Swarm()
+    swarm.stream_to(5000)
+    assert [n.quiescent_at() for n in swarm.nodes] == [5000, 5000, 5000]
+    assert {n.event for n in swarm.nodes} == {6}  # event 5 is done: its window was complete
+    # the same instant with agent 2's z(0) of event 6 still on its way to agent 1: not at rest
+    node = swarm.transport.nodes[1]
+    z0 = node.inbox[(6, 0)].pop(2)
+    assert node.quiescent_at() is None
+    node.on_z(Z(2, 6, 0, 5.5, z0))
+    assert node.quiescent_at() == 5000
+    # in the middle of a window an agent that still waits for z is not at rest either
+    swarm.transport.queue.clear()
+    assert Swarm().transport.nodes[1].quiescent_at() is None  # it has not all z(0) of event 1
+
+
+def test_a_partition_is_not_waited_for_in_lockstep() -> None:
+    """Agents 1 and 3 are never neighbours in paper.toml; separating 2 from 3 leaves agent 3
+    alone. Without the partition known to the nodes they wait for each other for ever."""
+    stuck = Swarm(separated=[(2, 3)])
+    stuck.stream_to(3000)
+    assert not all(n.finished for n in stuck.nodes)
+    assert stuck.transport.nodes[2].waiting_for() == [3]
+
+    swarm = Swarm(separated=[(2, 3)])
+    for node in swarm.nodes:
+        node.partition([[1, 2], [3]])
+    swarm.stream_to(8000)
+    assert all(n.finished for n in swarm.nodes)
+    assert swarm.transport.nodes[2].neighbors_used == [1, 2]
+    healed = swarm.transport.nodes[3]
+    healed.partition(None)
+    assert healed.separated == set()
+
+
+def test_a_node_cut_off_starts_afresh_and_its_joined_iterations_wait_for_the_roll_call() -> None:
+    swarm = Swarm()
+    swarm.stream_to(5000)
+    old = swarm.transport.nodes[2]
+    fresh = old.afresh()
+    assert not fresh.started and fresh.timeline is old.timeline
+    assert fresh.alive == old.alive and fresh.counts["rejoins"] == 1
+    fresh.join(5000)
+    assert fresh.event == 6 and fresh.roll_call
+    box = fresh.inbox[(6, 0)]
+    for s in (1, 3):  # what a roll call brings: its neighbours' z(0), sent before it was there
+        z0 = swarm.transport.nodes[s].inbox[(6, 0)][s]
+        fresh.on_z(Z(s, 6, 0, 5.5, z0))
+    assert set(box) == {1, 2, 3} and fresh.first_event == {1: 6, 3: 6}
+    fresh.on_samples(5000, np.zeros((500, 1)))
+    assert fresh.done == 0  # its window is there, but the roll call is not over
+    fresh.roll_call_done()
+    assert fresh.done >= 1
+
+
+def test_a_node_with_no_outputs_is_not_at_rest_before_it_starts_only_after() -> None:
+    design = example("paper", run={"duration": 3.0})
+    node = AgentNode(design, 1, True, NoOutputs())
+    assert node.quiescent_at() == 0  # not started: it waits for its first samples
+
+
+def test_an_agent_whose_numbers_overflow_stops_instead_of_sending_them() -> None:
+    """A non-finite z would be rejected by every neighbour, which would then wait for it:
+    the agent stops (status 1) and its neighbours see it leave."""
+    from types import SimpleNamespace
+
+    from hobs.agent.process import AgentShell
+    from hobs.protocol.keys import Keys
+    from hobs.protocol.messages import Wire
+
+    design = example("paper", run={"duration": 3.0})
+    failures, sent = [], []
+    proc = SimpleNamespace(
+        design=design,
+        keys=Keys("demo"),
+        wire=Wire("demo", design.n, [a.s_i for a in design.agents], design.q, design.events),
+        mode="lockstep",
+        link=SimpleNamespace(put=lambda *a, **k: sent.append(a)),
+        fail=failures.append,
+    )
+    shell = AgentShell(proc, 1)
+    shell.publish_z(1, 3, 0.5, np.array([1.0, np.inf, 0.0, 0.0]))
+    shell.publish_estimate(1, 1.0, np.array([np.nan, 0.0, 0.0, 0.0]))
+    assert failures == [
+        "agent 1: z of event 1, iteration 3 is not finite",
+        "agent 1: its estimate of event 1 is not finite",
+    ]
+    assert sent == []
+    shell.publish_z(1, 4, 0.5, np.zeros(4))
+    assert len(sent) == 1
