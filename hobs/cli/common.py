@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 from rich.console import Console
+
+from hobs.errors import ConfigError
 
 if TYPE_CHECKING:
     from hobs.core.design import Design
@@ -31,6 +34,36 @@ def add_command(
         epilog=f"example:\n  {example}",
         formatter_class=Formatter,
     )
+
+
+def check_positive(flag: str, value: float | None, unit: str = "") -> None:
+    """A flag that must be a finite number above 0 (``nan``, ``inf`` and ``0`` are refused)."""
+    if value is not None and not 0 < value < math.inf:
+        raise ConfigError(flag, f"must be a finite number{unit} > 0, not {value:g}")
+
+
+def check_network_flag(flag: str, value: float | None) -> None:
+    """``--drop``, ``--duplicate``, ``--reorder`` are probabilities; ``--delay``, ``--jitter`` seconds."""
+    if value is None:
+        return
+    if flag in ("drop", "duplicate", "reorder"):
+        if not 0 <= value <= 1:
+            raise ConfigError(f"--{flag}", f"must be a probability in [0, 1], not {value:g}")
+    elif not 0 <= value < math.inf:
+        raise ConfigError(f"--{flag}", f"must be a finite number of seconds >= 0, not {value:g}")
+
+
+def swarm_name(given: str | None, default: str) -> str:
+    """``--swarm NAME`` checked, or the config's name when it is not given (an empty name is
+    refused, not replaced)."""
+    from hobs.protocol.keys import check_swarm
+
+    if given is None:
+        return default
+    try:
+        return check_swarm(given)
+    except ValueError as exc:
+        raise ConfigError("--swarm", str(exc)) from None
 
 
 def load_design(path: str, duration: float | None = None) -> Design:

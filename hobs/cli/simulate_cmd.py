@@ -8,7 +8,15 @@ import time
 from pathlib import Path
 from typing import Any
 
-from hobs.cli.common import add_command, analyze_and_warn, fmt, load_design, output_dir, stdout
+from hobs.cli.common import (
+    add_command,
+    analyze_and_warn,
+    check_positive,
+    fmt,
+    load_design,
+    output_dir,
+    stdout,
+)
 from hobs.core.design import Design
 from hobs.report.summary import dumps
 
@@ -39,8 +47,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.duration is not None and args.duration <= 0:
-        raise_bad("--duration", "must be positive")
+    check_positive("--duration", args.duration, " of seconds")
     design = load_design(args.config, args.duration)
     if not 1 <= args.agent <= design.m:
         raise_bad("--agent", f"{args.agent} is not an agent (agents are 1..{design.m})")

@@ -111,18 +111,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def run_up(args: argparse.Namespace) -> int:
     from hobs import config as config_module
+    from hobs.cli.common import check_network_flag, check_positive
     from hobs.deploy import faults as fault_module
 
-    if args.speed <= 0:
-        raise HobsError("--speed: must be positive")
-    if args.duration is not None and args.duration <= 0:
-        raise HobsError("--duration: must be positive")
+    check_positive("--speed", args.speed)
+    check_positive("--duration", args.duration, " of seconds")
     for flag in NETWORK_FLAGS:
-        value = getattr(args, flag)
-        if value is not None and (
-            value < 0 or (flag in ("drop", "duplicate", "reorder") and value > 1)
-        ):
-            raise HobsError(f"--{flag}: {value:g} is out of range")
+        check_network_flag(flag, getattr(args, flag))
     design = load_design(args.config, args.duration)
     cfg = config_module.load(args.config)
     scripted = fault_module.from_config(cfg)
@@ -130,7 +125,7 @@ def run_up(args: argparse.Namespace) -> int:
         scripted += [fault_module.from_cli(flag, text, design.m) for text in getattr(args, flag)]
     network = cfg.network.model_dump(by_alias=True)
     network.update({f: getattr(args, f) for f in NETWORK_FLAGS if getattr(args, f) is not None})
-    name = args.swarm or design.name
+    name = design.name if args.swarm is None else args.swarm
     try:
         check_swarm(name)
     except ValueError as exc:

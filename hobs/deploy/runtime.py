@@ -244,12 +244,13 @@ def serve(
     )  # kill -USR1 PID dumps every stack to the log
     die_with_parent(args.parent)
     design = load(args)
-    swarm = args.swarm or design.name
+    from hobs.cli.common import check_positive, swarm_name
+
+    swarm = swarm_name(args.swarm, design.name)
     listen, connect = endpoints(args, swarm)
     design = like_the_running_swarm(args, swarm, design)
     network = network_settings(args) if role == "agent" else {}
-    if args.speed <= 0:
-        raise HobsError("--speed: must be positive")
+    check_positive("--speed", args.speed)
 
     links: list[Link] = []
     procs: list[Process] = []
