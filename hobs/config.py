@@ -228,7 +228,10 @@ def load(path: str | Path, **overrides: object) -> Config:
     """
     path = Path(path)
     try:
-        data = tomllib.loads(path.read_text())
+        text = path.read_text()
+        if len(text) > PRESCAN_CHARS:
+            _refuse_a_large_plant(text)
+        data = tomllib.loads(text)
     except FileNotFoundError:
         raise ConfigError(str(path), "no such file") from None
     except IsADirectoryError:
@@ -244,6 +247,28 @@ def load(path: str | Path, **overrides: object) -> Config:
         else:
             data[table] = fields
     return parse(data)
+
+
+PRESCAN_CHARS = 1 << 20
+"""A config this long is first looked at for the size of ``system.A``: reading it costs
+tomllib about 2 s per million numbers, so a plant too large to design is refused before."""
+
+
+def _refuse_a_large_plant(text: str) -> None:
+    """Raise if the first row of ``system.A`` has more entries than ``MAX_STATES``.
+
+    A look at the text, not a parse: when it finds nothing, the full checks decide.
+    """
+    from hobs.core.design import MAX_STATES, too_many_states
+
+    start = re.search(r"(?m)^[ \t]*(?:system\.)?A[ \t]*=[ \t]*\[\s*\[", text)
+    if start is None:
+        return
+    end = text.find("]", start.end())
+    row = re.sub(r"#[^\n]*", "", text[start.end() : end if end >= 0 else len(text)])
+    n = sum(1 for entry in row.split(",") if entry.strip())
+    if n > MAX_STATES:
+        raise ConfigError("system.A", too_many_states(n))
 
 
 def parse(data: dict) -> Config:

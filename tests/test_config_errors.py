@@ -403,6 +403,51 @@ CASES: dict[str, tuple[list[Mutation], str, tuple[str, ...]]] = {
         "system.noise.std",
         ("greater than or equal to 0",),
     ),
+    # numbers float64 cannot carry through the run (squared norms must stay finite)
+    "x0-overflows": (
+        [set_("system.x0", [1e308, 0, 0, 0])],
+        "system.x0",
+        ("|x(t)| exceeds 1e+150 by t = 0 s", "whose squares overflow float64"),
+    ),
+    "x0-grows-past-the-limit": (
+        # x3, x4 grow at 0.1/s: 1e149 reaches 1e150 after about ln(10)/0.1 = 23 s
+        [set_("system.x0", [0, 0, 1e149, 0])],
+        "system.x0",
+        ("|x(t)| exceeds 1e+150 by t = 2",),
+    ),
+    "disturbance-drives-past-the-limit": (
+        [
+            set_("system.b", [1, 1, 1, 1]),
+            set_("system.disturbance", {"kind": "step", "amplitude": 1e300}),
+        ],
+        "system.disturbance.amplitude",
+        ("|x(t)| exceeds 1e+150 by t = 0",),
+    ),
+    "xhat0-overflows": (
+        [set_("agents[2].xhat0", [1e300, 0, 0, 0])],
+        "agents[2].xhat0",
+        ("|x_2(t)| exceeds 1e+150 by t = 0 s",),
+    ),
+    "xhat0-grows-past-the-limit-before-the-first-event": (
+        [set_("agents[3].xhat0", [0, 0, 0, 9.9e149])],
+        "agents[3].xhat0",
+        ("|x_3(t)| exceeds 1e+150 by t = 0.",),
+    ),
+    "w0-overflows": (
+        [set_("agents[1].w0", [1e300, 4])],
+        "agents[1].w0",
+        ("|w_1(t)| exceeds 1e+150 by t = 0 s",),
+    ),
+    "noise-overflows": (
+        [set_("system.noise", {"std": 1e300})],
+        "system.noise.std",
+        ("1e+300 exceeds 1e+150", "whose squares overflow float64"),
+    ),
+    "q-too-many-iterations": (
+        [set_("observer.q", 1_000_000_000)],
+        "observer.q",
+        ("1000000000 iterations per event are more than the 10000 hobs supports",),
+    ),
 }
 
 

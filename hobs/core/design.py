@@ -34,6 +34,19 @@ if TYPE_CHECKING:
 
 KERNEL_TOLERANCE = 1e-9
 MAX_SAMPLES = 1e9
+MAX_STATES = 300
+"""Largest ``n``: the design's work grows as ``m n^3`` (Riccati gains, Sylvester samplings,
+the certificate); with four agents each seeing all of a dense ``A`` it took 8 s at
+``n = 200``, 25 s at 300 and 85 s at 500 on two cores."""
+MAX_ITERATIONS = 10_000
+"""Most parameter-estimator iterations per event: each is a round of ``z`` messages between
+neighbours, about 0.2 ms in a lockstep swarm, so ``q = 10000`` already takes 2 s per event."""
+MAX_MAGNITUDE = 1e150
+"""Largest norm of a state, estimate or local observer state: its square must fit float64
+(the errors and rates are norms)."""
+TOO_LARGE = "hobs supports no larger numbers, whose squares overflow float64"
+PLACE_MAX_STATES = 12
+"""Largest ``n_i`` whose default gain is found by pole placement (else by a Riccati design)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -141,6 +154,8 @@ def build(config: Config) -> Design:
     n = A.shape[0]
     if A.shape[1] != n:
         raise ConfigError("system.A", f"must be square; it is {A.shape[0]} x {A.shape[1]}")
+    if n > MAX_STATES:
+        raise ConfigError("system.A", too_many_states(n))
     x0 = vector(config.system.x0, "system.x0", n, "n, the size of system.A")
     b = vector(config.system.b, "system.b", n, "n, the size of system.A")
     dist = config.system.disturbance
@@ -168,6 +183,13 @@ def build(config: Config) -> Design:
     obs = config.observer
     if obs.tau >= obs.T:
         raise ConfigError("observer.tau", f"must be smaller than T = {obs.T:g}; it is {obs.tau:g}")
+    if obs.q > MAX_ITERATIONS:
+        raise ConfigError(
+            "observer.q",
+            f"{obs.q} iterations per event are more than the {MAX_ITERATIONS} hobs supports "
+            "(each is a round of z messages between neighbours, about 0.2 ms in a swarm: "
+            f"q = {MAX_ITERATIONS} already takes 2 s per event)",
+        )
     if config.run.duration / obs.h > MAX_SAMPLES:
         raise ConfigError(
             "observer.h",
@@ -182,6 +204,7 @@ def build(config: Config) -> Design:
                 f"= {value:g} is not a whole multiple of observer.h = {obs.h:g} ({ratio:.6g} samples)",
             )
 
+    check_magnitudes(config, A, x0, b, obs.T, config.run.duration)
     schedule = build_graph(config.graph, m, obs)
 
     bases = [linalg.observable_basis(C, A) for C in Cs]
@@ -219,6 +242,97 @@ def build(config: Config) -> Design:
         expA_rest=expm(A * (obs.T - obs.tau)),
         rejoin_listen=rejoin_listen(obs.rejoin_listen, agents),
     )
+
+
+def too_many_states(n: int) -> str:
+    """Why a plant of ``n > MAX_STATES`` states is refused."""
+    return (
+        f"n = {n} states is more than the {MAX_STATES} hobs supports "
+        f"(the design's work grows as n^3: about 25 s at n = {MAX_STATES})"
+    )
+
+
+def check_magnitudes(
+    config: Config, A: np.ndarray, x0: np.ndarray, b: np.ndarray, T: float, duration: float
+) -> None:
+    """Refuse a state, estimate or local observer state whose norm exceeds ``MAX_MAGNITUDE``
+    during the run: ``x`` over ``run.duration`` (with the disturbance at its amplitude), each
+    estimate ``x_i = e^{A t} xhat0_i`` until the first event, each ``w0_i`` and the noise."""
+    dist = config.system.disturbance
+    amplitude = abs(dist.amplitude) if dist is not None and dist.kind != "none" else 0.0
+    crossing = first_crossing(A, x0, b * amplitude, duration)
+    if crossing is not None:
+        t, free = crossing
+        field = "system.x0" if free else "system.disturbance.amplitude"
+        raise ConfigError(
+            field, f"|x(t)| exceeds {MAX_MAGNITUDE:.0e} by t = {t:.3g} s: {TOO_LARGE}"
+        )
+    zero = np.zeros(A.shape[0])
+    for i, agent in enumerate(config.agents, start=1):
+        if agent.xhat0 is not None and len(agent.xhat0) == A.shape[0]:
+            crossing = first_crossing(A, np.array(agent.xhat0), zero, min(T, duration))
+            if crossing is not None:
+                raise ConfigError(
+                    f"agents[{i}].xhat0",
+                    f"|x_{i}(t)| exceeds {MAX_MAGNITUDE:.0e} by t = {crossing[0]:.3g} s: {TOO_LARGE}",
+                )
+        if agent.w0 is not None and safe_norm(np.array(agent.w0)) > MAX_MAGNITUDE:
+            raise ConfigError(
+                f"agents[{i}].w0", f"|w_{i}(t)| exceeds {MAX_MAGNITUDE:.0e} by t = 0 s: {TOO_LARGE}"
+            )
+    noise = config.system.noise
+    if noise is not None and noise.std > MAX_MAGNITUDE:
+        raise ConfigError(
+            "system.noise.std", f"{noise.std:g} exceeds {MAX_MAGNITUDE:.0e}: {TOO_LARGE}"
+        )
+
+
+def first_crossing(
+    A: np.ndarray,
+    x0: np.ndarray,
+    forcing: np.ndarray,
+    duration: float,
+    limit: float = MAX_MAGNITUDE,
+) -> tuple[float, bool] | None:
+    """When a bound on ``|x(t)|``, ``xdot = A x + forcing nu`` with ``|nu| <= 1``, first exceeds
+    ``limit`` within ``[0, duration]``, and whether ``e^{A t} x0`` alone does; None if never.
+
+    With ``zeta`` the largest eigenvalue of ``(A + A')/2`` (so ``|e^{A s}| <= e^{zeta s}``),
+    ``e^{zeta D} (|x0| + D |forcing|)`` settles most configs at once. Otherwise ``e^{A t} x0``
+    is taken exactly on a grid of at least 1000 steps (fine enough that ``e^{zeta step} <=
+    e^5``, where at most 100000 steps do), and the forced part is bounded by
+    ``sum_k step e^{zeta step} |e^{A t_k} forcing|``.
+    """
+    from scipy.linalg import expm
+
+    zeta = max(float(np.max(np.linalg.eigvalsh((A + A.T) / 2))), 0.0)
+    start = safe_norm(x0) + duration * safe_norm(forcing)
+    if start == 0.0 or (zeta * duration < 700 and start * math.exp(zeta * duration) <= limit):
+        return None
+    steps = int(min(100_000, max(1000, math.ceil(zeta * duration / 5))))
+    dt = duration / steps
+    within = math.exp(min(zeta * dt, 700.0))
+    step = expm(A * dt)
+    X = np.stack([x0, forcing], axis=1)
+    forced = 0.0
+    with np.errstate(all="ignore"):
+        for k in range(steps + 1):
+            free = safe_norm(X[:, 0])
+            if free > limit:
+                return k * dt, True
+            if free + forced > limit:
+                return k * dt, False
+            forced += dt * within * safe_norm(X[:, 1])
+            X = step @ X
+    return None
+
+
+def safe_norm(v: np.ndarray) -> float:
+    """``|v|_2`` without overflow in the squares; infinite for a non-finite ``v``."""
+    top = float(np.max(np.abs(v))) if v.size else 0.0
+    if not math.isfinite(top):
+        return math.inf
+    return top * float(np.linalg.norm(v / top)) if top else 0.0
 
 
 REJOIN_SHRINK = 1e9
@@ -346,7 +460,16 @@ def design_agent(
     s_i = C.shape[0]
 
     if cfg.K is None:
-        K, source = place_observer(Abar, Cbar, omega)
+        try:
+            K, source = place_observer(Abar, Cbar, omega)
+        except np.linalg.LinAlgError:
+            raise ConfigError(
+                f"agents[{i}].K",
+                f"no local observer decaying at omega = {omega:g} could be computed: (Cbar_{i}, "
+                f"Abar_{i}) is too weakly observable for float64 ({n_i} states seen through "
+                f"{s_i} output{'s' if s_i > 1 else ''}); give agents[{i}].K, or let agent {i} "
+                "sense more outputs",
+            ) from None
     else:
         K = matrix(cfg.K, f"agents[{i}].K")
         if K.shape != (n_i, s_i):
@@ -443,26 +566,38 @@ def observer_poles(omega: float, n_i: int) -> np.ndarray:
 def place_observer(Abar: np.ndarray, Cbar: np.ndarray, omega: float) -> tuple[np.ndarray, str]:
     """A gain ``K`` making ``Abar + K Cbar`` decay at rate ``omega``.
 
-    Pole placement at ``observer_poles``; where placement is ill-conditioned, a Riccati design
-    for ``Abar + omega I``, which puts every pole left of ``-omega``.
+    Pole placement at ``observer_poles`` for up to ``PLACE_MAX_STATES`` states; beyond that,
+    or where placement is ill-conditioned, a Riccati design for ``Abar + omega I``, which
+    puts every pole left of ``-omega`` (placement spreads the poles over ``n_i omega / 2``
+    and its iteration takes seconds for a few dozen states). Raises ``LinAlgError`` when
+    no gain decaying at ``omega`` can be computed (a pair too weakly observable for float64:
+    one output seeing a dozen modes of close frequencies is enough).
     """
     from scipy.linalg import solve_continuous_are
-    from scipy.signal import place_poles  # slow to import; rarely needed
 
     n_i = Abar.shape[0]
-    poles = observer_poles(omega, n_i)
-    try:
-        K = -place_poles(Abar.T, Cbar.T, poles).gain_matrix.T
-        achieved = np.sort(np.linalg.eigvals(Abar + K @ Cbar).real)
-        if np.allclose(achieved, np.sort(poles), rtol=1e-6) and np.allclose(
-            np.linalg.eigvals(Abar + K @ Cbar).imag, 0, atol=1e-6 * omega
-        ):
-            return K, "placed"
-    except (ValueError, np.linalg.LinAlgError):
-        pass
+    if n_i <= PLACE_MAX_STATES:
+        from scipy.signal import place_poles  # slow to import; rarely needed
+
+        poles = observer_poles(omega, n_i)
+        try:
+            K = -place_poles(Abar.T, Cbar.T, poles).gain_matrix.T
+            achieved = np.linalg.eigvals(Abar + K @ Cbar)
+            if np.allclose(np.sort(achieved.real), np.sort(poles), rtol=1e-6) and np.allclose(
+                achieved.imag, 0, atol=1e-6 * omega
+            ):
+                return K, "placed"
+        except (ValueError, np.linalg.LinAlgError):
+            pass
     shifted = Abar + omega * np.eye(n_i)
-    X = solve_continuous_are(shifted.T, Cbar.T, np.eye(n_i), np.eye(Cbar.shape[0]))
-    return -X @ Cbar.T, "riccati"
+    try:
+        X = solve_continuous_are(shifted.T, Cbar.T, np.eye(n_i), np.eye(Cbar.shape[0]))
+    except ValueError as exc:
+        raise np.linalg.LinAlgError(str(exc)) from None
+    K = -X @ Cbar.T
+    if not np.isfinite(K).all() or linalg.spectral_abscissa(Abar + K @ Cbar) > -omega * (1 - 1e-6):
+        raise np.linalg.LinAlgError("the Riccati design does not decay at omega")
+    return K, "riccati"
 
 
 def sample_observer(
@@ -477,8 +612,11 @@ def sample_observer(
     the designed spectrum ``exp(h eig(Abar + K Cbar))``, with the continuous design's eigenvector
     structure. ``T`` solves the Sylvester equation ``E T - T e^{Abar h} = H Cbar`` with
     ``H = int_0^h e^{(Abar + K Cbar) s} ds K`` (so ``T -> I`` and ``Gamma -> h K`` as ``h -> 0``),
-    and ``Gamma = T^-1 H`` gives ``T^-1 E T = e^{Abar h} + Gamma Cbar``. Where the two spectra
-    meet (the Sylvester equation is singular) ``Gamma`` is placed directly on ``(e^{Abar h}, Cbar)``.
+    and ``Gamma = T^-1 H`` gives ``T^-1 E T = e^{Abar h} + Gamma Cbar``; it is accepted when
+    ``T`` is well conditioned and the similarity holds to rounding (a backward check: comparing
+    eigenvalues would fail on the sensitivity of a large non-normal ``E``, not on ``Gamma``).
+    Where the two spectra meet (the Sylvester equation is singular) ``Gamma`` is placed
+    directly on ``(e^{Abar h}, Cbar)``, for up to ``PLACE_MAX_STATES`` states.
     """
     from scipy.linalg import expm, solve_sylvester
 
@@ -490,16 +628,26 @@ def sample_observer(
     blocks = expm(aug * h)
     E, H = blocks[:n_i, :n_i], blocks[:n_i, n_i:]
     Ad = expm(Abar * h)
-    target = np.linalg.eigvals(E)
     Gamma = None
     try:
         Tm = solve_sylvester(E, -Ad, H @ Cbar)
         if np.isfinite(Tm).all() and np.linalg.cond(Tm) < 1e8:
             Gamma = np.linalg.solve(Tm, H)
+            residual = np.linalg.norm(Tm @ (Ad + Gamma @ Cbar) - E @ Tm)
+            if not residual <= 1e-10 * np.linalg.norm(E) * np.linalg.norm(Tm):
+                Gamma = None
     except (ValueError, np.linalg.LinAlgError):
         Gamma = None
-    if Gamma is None or not _same_spectrum(Ad + Gamma @ Cbar, target):
+    if Gamma is None:
+        if n_i > PLACE_MAX_STATES:
+            raise ConfigError(
+                field,
+                f"cannot sample this local observer exactly at h: its {n_i} states make the "
+                "similarity to e^{(Abar + K Cbar) h} ill-conditioned",
+            )
         from scipy.signal import place_poles
+
+        target = np.linalg.eigvals(E)
 
         try:
             Gamma = -place_poles(Ad.T, Cbar.T, target).gain_matrix.T

@@ -15,6 +15,7 @@ factor ``||Omega_j||`` of the error recursion (eq. "big1").
 
 from __future__ import annotations
 
+import hashlib
 import math
 from dataclasses import dataclass, field
 
@@ -27,8 +28,13 @@ from hobs.core.linalg import mixed_norm
 
 RHO_NODE_BUDGET = 20_000
 """Branch-and-bound nodes for ``rho`` before settling for a certified upper bound."""
-PRODUCT_FLOP_BUDGET = 4e9
-"""Work allowed for the certified products (``q m^3 n^2`` per event); larger configs skip them."""
+RHO_FLOP_BUDGET = 1e10
+"""Work allowed for ``rho`` (a node is a product and a 2-norm, about ``12 n^3``): for a large
+``n`` fewer nodes than ``RHO_NODE_BUDGET``, and the bound says so."""
+PRODUCT_FLOP_BUDGET = 2e10
+"""Work allowed for the certified products and their mixed norms; larger configs skip them."""
+TRANSIENT_FLOP_BUDGET = 2e9
+"""Work allowed per agent for ``g_1`` (``400`` powers of ``Phi_i``); a large ``n_i`` samples fewer."""
 RANDOM_EVENTS_CHECKED = 20
 
 
@@ -84,11 +90,17 @@ def rho(Ps: list[np.ndarray], budget: int = RHO_NODE_BUDGET) -> tuple[float, str
     (``P P = P``) repeats in a row are dropped and shorter products count (padding with a
     repeat changes nothing); the product length is ``max((m-1)^2, m)`` (for ``m = 2`` the
     paper's ``(m-1)^2 = 1`` cannot contain both). If the node budget runs out, the largest
-    norm among unexplored prefixes bounds ``rho`` from above.
+    norm among unexplored prefixes, or the largest norm of two different factors side by side,
+    bounds ``rho`` from above; for a large ``n`` the budget is ``RHO_FLOP_BUDGET`` worth of
+    nodes, a dozen at ``n = 400``.
     """
     m = len(Ps)
     if m == 1:
         return 0.0, "exact (m = 1: P_1 = 0)"
+    n = Ps[0].shape[0]
+    affordable = int(RHO_FLOP_BUDGET / (12 * n**3))
+    why = f", all that n = {n} affords" if affordable < budget else ""
+    budget = min(budget, affordable)
     length = max((m - 1) ** 2, m)
     distinct: list[np.ndarray] = []
     for P in Ps:
@@ -98,15 +110,17 @@ def rho(Ps: list[np.ndarray], budget: int = RHO_NODE_BUDGET) -> tuple[float, str
     idempotent = all(np.allclose(P @ P, P, atol=1e-12) for P in distinct)
     everyone = (1 << k) - 1
     best = 0.0
-    seen: dict[tuple[int, int, bytes], int] = {}
+    seen: dict[tuple[int, int, bytes], int] = {}  # the product by digest: n^2 numbers each
     stack = [(np.linalg.norm(P, 2), P, i, 1 << i, 1) for i, P in enumerate(distinct)]
     nodes = 0
     while stack:
         if nodes >= budget:
             bound = max([best] + [s[0] for s in stack])
+            if k * (k - 1) * 12 * n**3 <= RHO_FLOP_BUDGET:
+                bound = min(bound, _pair_bound(distinct))
             return min(
                 bound, 1.0
-            ), f"upper bound (branch and bound stopped after {budget} products)"
+            ), f"upper bound (branch and bound stopped after {budget} products{why})"
         norm, X, last, covered, depth = stack.pop()
         nodes += 1
         if norm <= best:
@@ -117,7 +131,7 @@ def rho(Ps: list[np.ndarray], budget: int = RHO_NODE_BUDGET) -> tuple[float, str
         missing = k - bin(covered).count("1")
         if depth + max(missing, 1) > length:
             continue
-        key = (covered, last, np.round(X, 12).tobytes())
+        key = (covered, last, hashlib.blake2b(np.round(X, 12).tobytes(), digest_size=16).digest())
         if idempotent and seen.get(key, length + 1) <= depth:
             continue
         seen[key] = depth
@@ -130,6 +144,17 @@ def rho(Ps: list[np.ndarray], budget: int = RHO_NODE_BUDGET) -> tuple[float, str
         children.sort(key=lambda c: c[0])
         stack.extend(children)
     return best, "exact (branch and bound over all products)"
+
+
+def _pair_bound(Ps: list[np.ndarray]) -> float:
+    """``max_{a != b} |P_a P_b|_2``: every product in which two different factors occur has
+    two of them side by side, and the other factors have norm at most 1."""
+    return max(
+        float(np.linalg.norm(P @ Q, 2))
+        for a, P in enumerate(Ps)
+        for b, Q in enumerate(Ps)
+        if a != b
+    )
 
 
 def gamma_of(m: int, rho_value: float) -> tuple[float, float]:
@@ -167,7 +192,12 @@ def analyze(design: Design) -> Constants:
     omega_ok = True if log_inv == math.inf else rate + z > (r / T) * log_inv
 
     cert = certify(design, z)
-    g1 = max(_transient(a.Phi, rate, design.h) for a in design.agents)
+    transients = [_transient(a.Phi, rate, design.h) for a in design.agents]
+    g1 = max(g for g, _ in transients)
+    fewest = min(k for _, k in transients)
+    if fewest < 400:
+        biggest = max(a.n_i for a in design.agents)
+        notes.append(f"g_1 is sampled at {fewest} instants, not 400 (n_i up to {biggest})")
     g = None
     if cert.theta_norm is not None and lam is not None:
         beta = _exp(z * T) * gam**r
@@ -228,11 +258,21 @@ def events_to_check(design: Design) -> int:
     return min(runs, RANDOM_EVENTS_CHECKED)
 
 
+def _step_cost(m: int, n: int) -> float:
+    """Work of one ``P (F x I) X`` with ``X`` of ``mn`` columns."""
+    return m**3 * n**2 + 2 * m**2 * n**3
+
+
+def _norm_cost(m: int, n: int) -> float:
+    """Work of one mixed norm of an ``mn x mn`` matrix: ``m^2`` spectral norms of ``n x n``."""
+    return 10 * m**2 * n**3
+
+
 def certify(design: Design, z: float) -> Certificate:
     """The mixed norm of the iteration product per event, worst over the first events."""
     m, n, q, T = design.m, design.n, design.q, design.T
     events = events_to_check(design)
-    cost = q * events * (m**3 * n**2 + m**2 * n**3)
+    cost = events * (2 * q * _step_cost(m, n) + 3 * _norm_cost(m, n))
     if cost > PRODUCT_FLOP_BUDGET:
         return Certificate(
             None,
@@ -301,8 +341,8 @@ def _theta_norm(design: Design, S: np.ndarray) -> float:
     for k, a in enumerate(design.agents):
         Q[k * n : (k + 1) * n, c : c + a.n_i] = a.Q
         c += a.n_i
-    E = np.kron(np.eye(m), design.expA_tau)
-    return mixed_norm(E @ S @ Q, n, [a.n_i for a in design.agents])
+    ES = (design.expA_tau @ S.reshape(m, n, -1)).reshape(m * n, -1)  # (I x e^{A tau}) S
+    return mixed_norm(ES @ Q, n, [a.n_i for a in design.agents])
 
 
 def smallest_certified_q(
@@ -312,19 +352,24 @@ def smallest_certified_q(
     m, n, T = design.m, design.n, design.T
     limit = _exp(-z * T)
     P = np.stack([a.P for a in design.agents])
+    step, norm = _step_cost(m, n), _norm_cost(m, n)
+    spent = 0.0
     if design.graph.is_fixed:
         F = flocking_matrix(design.graph.graph(0))
         Pi = np.eye(m * n)
         for q in range(1, cap + 1):
+            spent += step + norm
+            if spent > PRODUCT_FLOP_BUDGET:
+                return None, [
+                    f"search for the smallest certified q stopped at q = {q - 1} (work budget)"
+                ]
             Pi = _apply(F, P, Pi)
             if mixed_norm(Pi, n, n) < limit:
                 return q, []
         return None, [f"no q up to {cap} is certified"]
-    budget = PRODUCT_FLOP_BUDGET / (m**3 * n**2 + m**2 * n**3)
-    spent = 0
     for q in range(1, cap + 1):
-        spent += q * events
-        if spent > budget:
+        spent += events * (2 * q * step + norm)
+        if spent > PRODUCT_FLOP_BUDGET:
             return None, [
                 f"search for the smallest certified q stopped at q = {q - 1} (work budget)"
             ]
@@ -340,19 +385,22 @@ def _exp(x: float) -> float:
     return math.exp(x) if x < 709.0 else math.inf
 
 
-def _transient(Phi: np.ndarray, rate: float, h: float) -> float:
-    """``g_1 = max_k |Phi^k|_2 e^{rate k h}``: the overshoot of a sampled local observer.
+def _transient(Phi: np.ndarray, rate: float, h: float) -> tuple[float, int]:
+    """``(g_1, instants)``: ``g_1 = max_k |Phi^k|_2 e^{rate k h}``, the overshoot of a sampled
+    local observer, and how many instants it was taken over.
 
-    Taken over 400 instants up to ``20/rate`` seconds (numerically, not a proof).
+    Taken over 400 instants up to ``20/rate`` seconds (numerically, not a proof); a large
+    ``n_i`` gets fewer, down to 8, within ``TRANSIENT_FLOP_BUDGET``.
     """
-    samples = max(1, round(20.0 / max(rate, 1e-9) / h / 400))
+    instants = int(min(400, max(8, TRANSIENT_FLOP_BUDGET // (12 * Phi.shape[0] ** 3))))
+    samples = max(1, round(20.0 / max(rate, 1e-9) / h / instants))
     step = np.linalg.matrix_power(Phi, samples)
     M = np.eye(Phi.shape[0])
     worst = 1.0
-    for k in range(1, 401):
+    for k in range(1, instants + 1):
         M = step @ M
         worst = max(worst, float(np.linalg.norm(M, 2)) * _exp(rate * k * samples * h))
-    return worst
+    return worst, instants
 
 
 def initial_errors(design: Design) -> tuple[float, float]:

@@ -23,10 +23,11 @@ from pathlib import Path
 import numpy as np
 
 from hobs.core import estimator
-from hobs.core.design import Design
+from hobs.core.design import MAX_MAGNITUDE, TOO_LARGE, Design, safe_norm
 from hobs.core.estimator import iteration_time
 from hobs.core.graph import flocking_matrix
 from hobs.core.linalg import block_diag_padded
+from hobs.errors import HobsError
 
 MAX_RECORDS = 10_000
 RECORD_BUDGET = 5_000_000
@@ -188,13 +189,37 @@ def simulate(
             j = k // E
             Xhat = estimator.event_update(design.expA_tau, Zq)
             ev_t[j - 1], ev_x[j - 1], ev_xhat[j - 1] = k * h, x, Xhat
+            check_magnitudes(design, k * h, x, W, Xhat)
         if (k + Wn) % E == 0 and k + Wn <= last_event:
             Zq = run_window(design, st, (k + Wn) // E, Xhat, W, flocking)
         if k % stride == 0 or k == total:
             out_t[rec], out_x[rec], out_xhat[rec] = k * h, x, Xhat
             out_w[rec] = W[st.w_mask]
             rec += 1
+    check_magnitudes(design, total * h, x, W, Xhat)
     return Trajectory(out_t, out_x, out_xhat, out_w, st.w_agent, ev_t, ev_x, ev_xhat)
+
+
+def check_magnitudes(
+    design: Design, t: float, x: np.ndarray, W: np.ndarray, Xhat: np.ndarray
+) -> None:
+    """Stop a run whose state, estimates or local observers outgrow ``MAX_MAGNITUDE``: its
+    errors would be printed as nulls. ``build`` refuses what it can foresee (the state, the
+    initial values); this catches the rest, such as a diverging estimator."""
+    found = []
+    if safe_norm(x) > MAX_MAGNITUDE:
+        found.append("|x(t)|")
+    for k, a in enumerate(design.agents):
+        if safe_norm(Xhat[k]) > MAX_MAGNITUDE:
+            found.append(f"|x_{a.id}(t)|")
+        if safe_norm(W[k, : a.n_i]) > MAX_MAGNITUDE:
+            found.append(f"|w_{a.id}(t)|")
+    if found:
+        raise HobsError(
+            f"simulation: {found[0]} exceeds {MAX_MAGNITUDE:.0e} by t = {t:g} s"
+            + (f" (and {len(found) - 1} more)" if len(found) > 1 else "")
+            + f": {TOO_LARGE}"
+        )
 
 
 def _marks(total: int, stride: int, E: int, Wn: int, last_event: int) -> Iterator[int]:
