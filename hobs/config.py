@@ -80,10 +80,11 @@ class ObserverConfig(_Model):
     q: Annotated[int, Field(ge=1)]
     omega: Positive = 2.0
     h: Positive = 0.001
-    rejoin_listen: Annotated[float, Field(ge=0, allow_inf_nan=False)] | Literal["auto"] = 0.0
+    rejoin_listen: Annotated[float, Field(ge=0, allow_inf_nan=False)] | Literal["auto"] = "auto"
     """Simulated seconds an agent that joins a running swarm only listens before its z
-    enters its neighbours' averages (0: at once, as the paper's algorithm does; ``"auto"``:
-    as long as its local observer takes to shrink its error a billionfold)."""
+    enters its neighbours' averages: ``"auto"`` (the default) as long as its local observer
+    takes to shrink its error a billionfold, so that its fresh error does not pull the
+    converged survivors up; 0 at once, the paper's literal rule."""
 
     @field_validator("rejoin_listen", mode="before")
     @classmethod

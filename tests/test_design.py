@@ -126,3 +126,18 @@ def test_rejoin_listen_auto_waits_out_each_local_observer() -> None:
     assert fixed.rejoin_listen == (3.0,) * 4
     with pytest.raises(config.ConfigError, match=r"observer\.rejoin_listen"):
         config.load(EXAMPLES / "resilient4.toml", observer={"rejoin_listen": "later"})
+
+
+def test_rejoin_listen_defaults_to_auto() -> None:
+    """A restarted agent listens first unless told otherwise: its fresh error would pull
+    converged neighbours of ``resilient4.toml`` from 1e-13 up to 0.3. ``0`` stays the
+    paper's literal rule."""
+    import math
+
+    from hobs import config
+
+    assert config.ObserverConfig.model_fields["rejoin_listen"].default == "auto"
+    design = example("resilient4")
+    assert design.rejoin_listen == tuple(math.log(1e9) / a.rate for a in design.agents)
+    assert design.rejoin_listen == pytest.approx((10.36,) * 4, abs=0.01)
+    assert example("paper", observer={"rejoin_listen": 0}).rejoin_listen == (0.0,) * 3
