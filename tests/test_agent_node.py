@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from hobs.agent.node import AgentNode
+from hobs.core.estimator import propagator
 from hobs.plant.process import Plant
 from hobs.protocol.messages import Z
 from hobs.topology.controller import Controller
@@ -99,6 +100,7 @@ def test_a_node_cut_off_starts_afresh_and_its_joined_iterations_wait_for_the_rol
     fresh = old.afresh()
     assert not fresh.started and fresh.timeline is old.timeline
     assert fresh.alive == old.alive and fresh.counts["rejoins"] == 1
+    assert fresh.est is not old.est and fresh.resume_from is None  # lockstep: from xhat0
     fresh.join(5000)
     assert fresh.event == 6 and fresh.roll_call
     box = fresh.inbox[(6, 0)]
@@ -147,3 +149,22 @@ def test_an_agent_whose_numbers_overflow_stops_instead_of_sending_them() -> None
     assert sent == []
     shell.publish_z(1, 4, 0.5, np.zeros(4))
     assert len(sent) == 1
+
+
+def test_in_realtime_a_node_cut_off_goes_on_from_its_own_estimate() -> None:
+    swarm = Swarm()
+    swarm.stream_to(5000)
+    old = swarm.transport.nodes[2]
+    old.lockstep = False
+    sent = old.inbox[(6, 0)][2].copy()
+    fresh = old.afresh()
+    assert fresh.est is old.est and fresh.resume_from == (5000, 5)
+    fresh.join(5000)
+    assert fresh.speaks_from == 6 and not fresh.roll_call  # it speaks at once
+    assert np.allclose(fresh.inbox[(6, 0)][2], sent, rtol=1e-14, atol=0)
+    later = old.afresh()
+    x5 = later.est.estimate.copy()
+    later.join(7000)  # 2000 samples later: its estimate of t = 5 is carried to t_8 - tau
+    expected = propagator(swarm.design.A, 7.5 - 5.0) @ x5
+    assert later.event == 8
+    assert np.allclose(later.inbox[(8, 0)][2], expected, rtol=1e-12, atol=0)

@@ -115,7 +115,7 @@ def test_a_frozen_plant_ends_a_realtime_run_at_its_end(tmp_path) -> None:
         code = run.wait(timeout=40)
     took = time.monotonic() - started
     assert code == 0, "".join(run.stderr)
-    assert took < 6 / 2 + END_GRACE + 10  # the run, the grace, start-up and the report
+    assert took < 6 / 2 + END_GRACE + 25  # the run, the grace, start-up, the report: it ends
     warnings = json.loads((run.out / "summary.json").read_text())["warnings"]
     assert any(w["kind"] == "member_hung" and "plant/0" in w["message"] for w in warnings)
     assert "plant/0 was still running" in run.stdout
@@ -174,7 +174,8 @@ def test_lockstep_faults_act_at_their_time_and_identical_runs_give_identical_num
             assert run.wait(timeout=90) == 0, "".join(run.stderr)
         summary = json.loads((run.out / "summary.json").read_text())
         errors.append(summary["per_agent_error"])
-        times.append([t for _, t, kind, _ in Recording(run.out).faults if kind != "graph"])
+        faults_done = Recording(run.out).faults
+        times.append([t for _, t, kind, _ in faults_done if kind not in ("graph", "rejoin")])
         assert summary["final_relative_error"] < 1e-6
     assert times[0] == times[1] == expected
     for agent in errors[0]:

@@ -88,6 +88,9 @@ class AgentNode:
         """Realtime: the latest ``(event, iteration)`` whose slot has opened."""
         self.separated: set[int] = set()
         """Agents an injected partition puts out of reach."""
+        self.resume_from: tuple[int, int] | None = None
+        """After ``afresh``: the sample its local observer is at and the event its estimate
+        is of; ``join`` goes on from there."""
         self.roll_call = False
         """Lockstep, after joining: iterations wait until the process has asked every
         neighbour for the ``z(0)`` it sent before this agent was there (``roll_call_done``):
@@ -96,9 +99,17 @@ class AgentNode:
 
     def afresh(self) -> AgentNode:
         """A node that has not started, for an agent the swarm counted dead (it was frozen
-        past the lease): it joins the running swarm again like a restarted agent, keeping
-        only what is still true (the graph, who is alive, whom it listens to, its counts)."""
+        past the lease): it joins the running swarm again like a restarted agent. In
+        realtime it goes on from its own estimate and local observer, predicted over what
+        it missed (it knows more than an agent that starts from its initial estimate, and
+        sends its z at once). In lockstep it starts from its initial estimate: its own
+        state after the freeze depends on how much of what was in flight it took before it
+        noticed, and lockstep runs must be reproducible. It keeps what is still true: the
+        graph, who is alive, whom it listens to, its counts."""
         node = AgentNode(self.design, self.id, self.lockstep, self.out)
+        if not self.lockstep:
+            node.est = self.est
+            node.resume_from = (self.next_sample, self.event - 1)
         node.timeline = self.timeline
         node.alive = set(self.alive)
         node.topology_alive = self.topology_alive
@@ -134,10 +145,15 @@ class AgentNode:
         self.next_sample = k
         self.event = max(1, -(-(k + d.window_samples) // d.event_samples))
         self.joined_event = self.event
-        listen = d.rejoin_listen[self.id - 1] if d.rejoin_listen else 0.0
-        self.speaks_from = self.event + math.ceil(listen / d.T - 1e-9)
         self.done = 0
-        self.est.join(propagator(d.A, self.tau_k(1) - k * d.h))
+        if self.resume_from is None:
+            listen = d.rejoin_listen[self.id - 1] if d.rejoin_listen else 0.0
+            self.speaks_from = self.event + math.ceil(listen / d.T - 1e-9)
+            self.est.join(propagator(d.A, self.tau_k(1) - k * d.h))
+        else:
+            sample, event = self.resume_from
+            self.speaks_from = self.event
+            self.est.resume(propagator(d.A, self.tau_k(1) - event * d.T), max(0, k - sample))
         self.counts["joined_at_sample"] = k
         self._keep_plausible()
         if self.event > d.events:
@@ -247,6 +263,10 @@ class AgentNode:
             return
         if alive:
             self.alive.add(agent)
+            if agent not in self.first_event:  # its z may have come before its token
+                held = [j for (j, _), box in self.inbox.items() if agent in box]
+                if held and min(held) >= self.event:
+                    self.first_event[agent] = min(held)
         else:
             self.alive.discard(agent)
             self.first_event.pop(agent, None)  # if it comes back, it joins anew
@@ -348,6 +368,11 @@ class AgentNode:
         use = [s for s in neighbors if s in box and s not in self.separated]
         waiting = [s for s in neighbors if s not in box and self._awaited(s)]
         return None if waiting else use
+
+    def expect(self, agent: int, event: int) -> None:
+        """A joiner said it sends its z from ``event`` on: wait for it from there."""
+        if event >= self.event:
+            self.first_event[agent] = event
 
     def roll_call_done(self) -> None:
         self.roll_call = False

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import contextlib
 import logging
 import time
 from typing import Any
@@ -22,12 +23,13 @@ import zenoh
 
 from hobs.agent.node import FUTURE_EVENTS, AgentNode
 from hobs.core.estimator import iteration_time
-from hobs.deploy.runtime import Process
+from hobs.deploy.runtime import EXIT_REJOIN, Process
 from hobs.protocol import codec
 from hobs.protocol.codec import Rejected
 from hobs.protocol.keys import member
 from hobs.protocol.messages import Clock
 from hobs.protocol.netfaults import NetFaults
+from hobs.protocol.session import LEASE_MS
 
 log = logging.getLogger("hobs")
 
@@ -41,8 +43,15 @@ than the plant lets the swarm run ahead of its slowest agent (``LOOKAHEAD``), so
 neighbour that is not waited for (one that only listens after joining) can catch up."""
 AHEAD_SAMPLES_S = 1.0
 """Samples further ahead of the plant's clock than this (simulated seconds) are rejected."""
-AWAIT_PLANT = 3.0
-"""Seconds a rejoining agent ignores samples at most while it waits to see the plant again."""
+FIND_STREAM = 10.0
+"""Seconds a rejoining agent asks the plant at most where its stream is."""
+GRAPH_AFTER_PLANT = 2.0
+"""Seconds it goes on asking the topology controller for the graph once the plant answered
+(a controller that does not answer is gone: the agent then keeps the graph it had)."""
+SURELY_CUT_OFF = 0.9
+"""A pause of this fraction of the lease or more is a cut-off without further evidence."""
+LINGER = 10.0
+"""Seconds a done agent stays at most for neighbours that are not done yet."""
 CUT_OFF_WITHIN = 3.0
 """Wall seconds around a pause of this process within which losing other members' tokens
 means the swarm cut this agent off (it was frozen past the lease): it then rejoins."""
@@ -69,16 +78,25 @@ class AgentShell:
         self._last_iteration = 0.0
         self.alive_members: dict[str, bool] = {}
         self.last_z: tuple[int, int, np.ndarray] | None = None
+        self.done_agents: set[int] = set()
+        """Agents seen done (their estimate of the last event)."""
+        self.all_done = asyncio.Event()
+        self.silent = False
+        """Cut off and leaving: nothing more is sent."""
         self.paused_at: float | None = None
         self.lost_at: float | None = None
         self.awaiting_plant = False
-        """After a rejoin: samples count only once the plant is seen again (what came before
-        was sent before this agent was cut off)."""
+        """After a rejoin, until the plant said where its stream is: samples wait."""
+        self.rejoin_at = 0
+        """After a rejoin: the first sample it may join at (what comes before was sent
+        before this agent was cut off, and is still on its way)."""
         proc.status_extra = self.status
         proc.on_resumed = self.on_resumed
 
     # -- Outputs of the node -------------------------------------------------------------
     def publish_z(self, j: int, k: int, t: float, z: np.ndarray) -> None:
+        if self.silent:
+            return
         if not np.isfinite(z).all():
             self.proc.fail(f"agent {self.id}: z of event {j}, iteration {k} is not finite")
             return
@@ -94,6 +112,8 @@ class AgentShell:
         self._last_iteration = now
 
     def publish_estimate(self, j: int, t: float, x: np.ndarray) -> None:
+        if self.silent:
+            return
         if not np.isfinite(x).all():
             self.proc.fail(f"agent {self.id}: its estimate of event {j} is not finite")
             return
@@ -114,7 +134,7 @@ class AgentShell:
         except Rejected as exc:
             self.proc.reject(str(sample.key_expr), exc)
             return
-        if self.awaiting_plant:
+        if self.awaiting_plant or (msg.k0 < self.rejoin_at and not self.node.started):
             self.node.counts["samples_before_rejoin"] += msg.y.shape[0]
             return
         if self.node.started and msg.k0 > self._plausible_sample():
@@ -205,8 +225,14 @@ class AgentShell:
 
     async def _roll_call(self, j: int) -> None:
         """Lockstep, on joining: the ``z(0)`` of event ``j`` every neighbour sent before this
-        agent was there (so that it waits for each of them from this event on)."""
-        replies = await self.proc.link.get(f"{self.keys.prefix}/agent/*/z/{j}/0", timeout=0.5)
+        agent was there (so that it waits for each of them from this event on). The query
+        says from which event this agent sends its own z, so that every neighbour waits for
+        it from that event on, whenever its first z arrives (one that only listens first
+        would otherwise be waited for from wherever each neighbour happened to be)."""
+        plan = msgpack.packb({"agent": self.id, "sends_from": self.node.speaks_from})
+        replies = await self.proc.link.get(
+            f"{self.keys.prefix}/agent/*/z/{j}/0", payload=plan, timeout=0.5
+        )
         with self.proc.link.lock:
             for sample in replies:
                 self.on_z(sample)
@@ -229,11 +255,10 @@ class AgentShell:
                 node.done,
             )
         self.alive_members[name] = alive
+        self.all_done.set()  # a lingering agent looks again
         if not alive and role in ("agent", "plant", "topology", "recorder"):
             self.lost_at = time.monotonic()
             self._rejoin_if_cut_off()
-        if name == "plant/0" and alive:
-            self.awaiting_plant = False
         if role == "agent":
             self.node.on_alive(ident, alive)
         elif role == "topology":
@@ -243,9 +268,13 @@ class AgentShell:
 
     # -- cut off and back ---------------------------------------------------------------
     def on_resumed(self, paused: float) -> None:
-        """The process did not run for ``paused`` seconds (see ``runtime.heartbeat``)."""
+        """The process did not run for ``paused`` seconds (see ``runtime.heartbeat``): past
+        most of the lease the others have counted it dead; a shorter pause is a cut-off only
+        if it also sees the others' tokens go."""
         with self.proc.link.lock:
             self.paused_at = time.monotonic()
+            if paused >= SURELY_CUT_OFF * LEASE_MS / 1000:
+                self.lost_at = self.paused_at
             self._rejoin_if_cut_off()
 
     def _rejoin_if_cut_off(self) -> None:
@@ -259,30 +288,60 @@ class AgentShell:
         self.paused_at = None
         self.rejoin()
 
-    def _stop_awaiting_plant(self) -> None:
+    async def _find_stream(self) -> None:
+        """Ask the topology controller for the graph this agent missed, and the plant
+        which sample it is at (they answer once this agent's links are back): the rejoin is
+        at a block from there on."""
+        deadline = time.monotonic() + FIND_STREAM
+        graph, at = False, None
+        while time.monotonic() < deadline:
+            graph = graph or bool(await self._query_graph())
+            for sample in await self.proc.link.get(self.keys.status("plant"), timeout=0.5):
+                with contextlib.suppress(Exception):
+                    at = int(msgpack.unpackb(sample.payload.to_bytes(), raw=False)["sample"])
+                    deadline = min(deadline, time.monotonic() + GRAPH_AFTER_PLANT)
+            if at is not None and graph:
+                break
+            await asyncio.sleep(0.2)
         with self.proc.link.lock:
+            self.rejoin_at = at or 0
             self.awaiting_plant = False
+            self.proc.link.token(self.keys.alive("agent", self.id))
+        if not graph:
+            log.warning("no answer from the topology controller: joining with the graph it had")
+        log.info("the plant is at sample %s: joining there", at)
 
     def rejoin(self) -> None:
         old = self.node
+        where = f"event {old.event}, iteration {old.done}"
+        if self.proc.supervised:
+            # Zenoh does not always restore every link of a peer its neighbours dropped; a
+            # new process connects to every member, as a restarted agent does. Meanwhile
+            # this one sends nothing: what it would compute now is of a past it missed.
+            self.silent = True
+            self.proc.leave(
+                EXIT_REJOIN,
+                f"cut off from the swarm at {where} (the others counted this agent dead): "
+                "exiting, for the launcher to start it again",
+            )
+            return
         if self.slot_timer is not None:
             self.slot_timer.cancel()
             self.slot_timer = None
         self.node = old.afresh()
         self.history.clear()
         self.last_z = None
-        # what the plant sent before we were cut off may still be on its way: join at the
-        # samples that come after the plant is seen again (or, if it never went, a while on)
+        # what the plant sent before we were cut off may still be on its way: join at a
+        # block from the sample the plant says it is at
         self.awaiting_plant = True
-        self.loop.call_later(AWAIT_PLANT, self._stop_awaiting_plant)
-        # the others see this agent leave and come back, and wait for it from its first z
-        self.proc.link.token(self.keys.alive("agent", self.id))
-        self.proc.link.spawn(self._query_graph())
+        self.proc.link.spawn(self._find_stream())
+        # the others see this agent leave, and come back once it knows where the stream is:
+        # they wait for it from its new first z
+        self.proc.link.untoken(self.keys.alive("agent", self.id))
         log.warning(
-            "cut off from the swarm at event %d, iteration %d (the others counted this agent "
-            "dead): rejoining as a newcomer",
-            old.event,
-            old.done,
+            "cut off from the swarm at %s (the others counted this agent dead): rejoining as a "
+            "newcomer",
+            where,
         )
 
     def on_network(self, sample: zenoh.Sample) -> None:
@@ -306,6 +365,12 @@ class AgentShell:
 
     def on_z_query(self, query: zenoh.Query) -> None:
         chunks = self.keys.parse(str(query.key_expr)) or ()
+        if query.payload is not None:  # a joiner's roll call: from when to wait for it
+            with contextlib.suppress(Exception):
+                plan = msgpack.unpackb(query.payload.to_bytes(), raw=False)
+                agent, start = int(plan["agent"]), int(plan["sends_from"])
+                if 1 <= agent <= self.proc.design.m and agent != self.id:
+                    self.node.expect(agent, start)
         for (j, k), payload in self.history.items():
             if len(chunks) == 5 and chunks[3] in ("*", str(j)) and chunks[4] in ("*", str(k)):
                 query.reply(self.keys.z(self.id, j, k), payload)
@@ -386,6 +451,7 @@ class AgentShell:
             "sample": node.next_sample,
             "neighbors": node.neighbors_used,
             "graph_version": None if version is None else version.version,
+            "graph_latest": node.timeline.latest.version if len(node.timeline) else None,
             "horizon": node.timeline.horizon if np.isfinite(node.timeline.horizon) else None,
             "rejected": self.rejected(),
             "counts": dict(node.counts),
@@ -407,9 +473,39 @@ class AgentShell:
             else {"j": self.last_z[0], "k": self.last_z[1], "z": self.last_z[2].tolist()},
         }
 
-    async def _query_graph(self) -> None:
-        for sample in await self.proc.link.get(self.keys.graph, timeout=1.0):
-            self.on_graph(sample)
+    def on_estimate(self, sample: zenoh.Sample) -> None:
+        chunks = self.keys.parse(str(sample.key_expr)) or ()
+        if len(chunks) == 3 and chunks[1].isdigit():
+            with contextlib.suppress(Rejected):
+                est = self.wire.read_estimate(int(chunks[1]), sample.payload.to_bytes())
+                if est.j >= self.proc.design.events:
+                    self.done_agents.add(est.agent)
+                    self.all_done.set()
+
+    async def _linger(self) -> None:
+        """Done, but a neighbour that lags (one that only listens, or joined late) may still
+        ask for this agent's last z: stay until every live agent is done (at most
+        ``LINGER`` s)."""
+        deadline = time.monotonic() + LINGER
+        while time.monotonic() < deadline:
+            alive = {
+                int(name.split("/")[1])
+                for name, up in self.alive_members.items()
+                if up and name.startswith("agent/")
+            }
+            if alive <= self.done_agents | {self.id}:
+                return
+            self.all_done.clear()
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self.all_done.wait(), deadline - time.monotonic())
+
+    async def _query_graph(self) -> int:
+        """Ask the topology controller for the graph; returns how many answered."""
+        replies = await self.proc.link.get(self.keys.graph, timeout=1.0)
+        for sample in replies:
+            with self.proc.link.lock:
+                self.on_graph(sample)
+        return len(replies)
 
     async def run(self) -> None:
         self.loop = asyncio.get_running_loop()
@@ -420,6 +516,7 @@ class AgentShell:
         link.subscribe(keys.y(self.id), self.on_y, sender=0)
         link.subscribe(keys.graph, self.on_graph)
         link.subscribe(keys.clock, self.on_clock)
+        link.subscribe(keys.estimates, self.on_estimate)
         link.queryable(f"{keys.prefix}/agent/{self.id}/z/*/*", self.on_z_query)
         await self._query_graph()
         await self.graph_ready.wait()
@@ -433,6 +530,7 @@ class AgentShell:
             self.node.timeline.horizon,
         )
         await self.finished.wait()
+        await self._linger()
         c = self.node.counts
         period = percentiles(self.iteration_times)
         lateness = percentiles(self.slot_lateness)

@@ -97,6 +97,17 @@ class AgentEstimator:
         self.w = self.design.w0.copy()
         self._to_window = to_window
 
+    def resume(self, to_window: np.ndarray, samples: int) -> None:
+        """Go on mid-run from this estimator's own state after ``samples`` samples it did not
+        receive: ``w_i`` is predicted over them (``e^{Abar_i h}`` each, as ``predict_sample``
+        does one at a time) and ``to_window = e^{A (t_j - tau - s)}`` carries the estimate,
+        ``s`` its time, to the next window."""
+        step = self.design.Phi - self.design.Gamma @ self.design.Cbar
+        self.w = np.linalg.matrix_power(step, samples) @ self.w
+        self.z = None
+        self._offset = None
+        self._to_window = to_window
+
     def observe(self, y: np.ndarray) -> None:
         """Advance the local observer over one sample with measurement ``y_i``."""
         self.w = observer_step(self._Phi, self._Gamma, self.w[None], y[None])[0]

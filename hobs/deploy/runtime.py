@@ -47,6 +47,9 @@ FREEZE_NOTICE = 0.5
 """A pause of this many seconds is reported: half the lease, after which the others may
 already have counted this process dead."""
 STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)
+EXIT_REJOIN = 75
+"""Exit status of a member that was cut off from the swarm: its launcher starts it again,
+connected to every member (EX_TEMPFAIL: try again)."""
 
 
 @dataclass
@@ -74,6 +77,10 @@ class Process:
     pauses: list[float] = field(default_factory=list)
     failure: str | None = None
     """Why this process gave up (``fail``): it then stops and exits with status 1."""
+    exit_status: int = 0
+    supervised: bool = False
+    """Started by a launcher (``--parent``), which starts it again when it exits with
+    ``EXIT_REJOIN``."""
 
     @property
     def name(self) -> str:
@@ -84,8 +91,15 @@ class Process:
         others stop waiting for a member that has gone."""
         if self.failure is None:
             self.failure = why
+            self.exit_status = 1
             log.error("%s: stopping", why)
         self.link.loop.call_soon_threadsafe(self.stop.set)  # may be on Zenoh's thread
+
+    def leave(self, status: int, why: str) -> None:
+        """Stop and exit with ``status`` (``EXIT_REJOIN``: start me again)."""
+        self.exit_status = status
+        log.warning("%s", why)
+        self.link.loop.call_soon_threadsafe(self.stop.set)
 
     def reject(self, key: str, error: Rejected) -> None:
         """Count a rejected message by reason; log each reason the first time only."""
@@ -276,6 +290,7 @@ def serve(
                 stop,
                 network=network,
             )
+            proc.supervised = args.parent is not None
             procs.append(proc)
             status_key = proc.keys.status(role, ident)
             link.queryable(
@@ -297,7 +312,7 @@ def serve(
             log.info("stopping")
 
     asyncio.run(main())
-    code = 1 if procs and procs[0].failure else 0
+    code = procs[0].exit_status if procs else 0
     if links and not links[0].closed_cleanly:
         # Zenoh's close still waits on a frozen peer in a thread; everything of ours is done
         logging.shutdown()

@@ -33,7 +33,7 @@ from hobs.core.design import Design
 from hobs.deploy import registry
 from hobs.deploy.faults import Fault
 from hobs.deploy.guardian import Guardian
-from hobs.deploy.runtime import cache_design
+from hobs.deploy.runtime import EXIT_REJOIN, cache_design
 from hobs.files import write_atomic
 from hobs.protocol import codec, session
 from hobs.protocol.keys import Keys
@@ -112,6 +112,7 @@ class Swarm:
     """What the launcher saw that makes the run's numbers mean less than they seem."""
     scripted: list[Fault] = field(default_factory=list)
     _iterations: dict[str, int] = field(default_factory=dict)
+    stopping: bool = False
     released: list[int] = field(default_factory=list)
     """Lockstep: the scripted holds released so far (in the launcher's status)."""
 
@@ -224,9 +225,31 @@ class Swarm:
             self.guardian.remove(process.pid)
         if member.process is process:
             member.exit_code = code
+            if code == EXIT_REJOIN and member.role == "agent" and not self.stopping:
+                task = asyncio.ensure_future(self._start_again(member))
+                self.reapers.add(task)
+                task.add_done_callback(self.reapers.discard)
         self.exited.set()
         if self.clock is not None:
             self.clock.poke()  # a fault may wait for this (a restart of the plant in lockstep)
+
+    async def _start_again(self, member: Member) -> None:
+        """A member that was cut off exited for this: it joins again as a new process."""
+        self.acting += 1
+        try:
+            if self.mode == "lockstep" and self.link is not None:
+                self.link.put(
+                    self.keys.hold, msgpack.packb({"hold_for": member.name}, use_bin_type=True)
+                )
+            await self.spawn(member)
+            self.register()
+            t = self.clock.t if self.clock is not None else 0.0
+            done = f"start {member.name} again: it was cut off (pid {member.pid})"
+            self.publish_fault(Fault(t, "rejoin", member.name), done, time.time())
+            self.faults_done.append(f"t = {t:.6g} s: {done}")
+        finally:
+            self.acting -= 1
+            self.exited.set()
 
     def register(self) -> None:
         registry.register(
@@ -252,7 +275,9 @@ class Swarm:
 
     def failed_early(self) -> list[Member]:
         return [
-            m for m in self.members.values() if m.starts == 1 and m.exit_code not in (None, 0, -9)
+            m
+            for m in self.members.values()
+            if m.starts == 1 and m.exit_code not in (None, 0, -9, EXIT_REJOIN)
         ]
 
     async def wait_finished(self) -> str | None:
@@ -275,7 +300,7 @@ class Swarm:
             streamed = not plant.running and plant.exit_code == 0
             agents_done = not self.running("agent")
             now = time.monotonic()
-            if (streamed or agents_done) and not self.pending_restart:
+            if (streamed or agents_done) and not self.pending_restart and not self.acting:
                 over_since = over_since or now
                 if now - over_since >= END_GRACE:
                     for member in self.running("agent") + self.running("plant"):
@@ -488,14 +513,18 @@ class Swarm:
     def _live_agents(self, but: str | None = None) -> list[Member]:
         return [m for m in self.running("agent") if not m.stopped and m.name != but]
 
-    async def _until(self, what: str, ok: Callable[[dict[str, dict[str, Any]]], bool]) -> None:
-        """Ask every status until ``ok`` holds of them (at most ``SETTLE_TIMEOUT`` s)."""
+    async def _until(
+        self, what: str, missing: Callable[[dict[str, dict[str, Any]]], str | None]
+    ) -> None:
+        """Ask every status until ``missing`` finds nothing missing (at most
+        ``SETTLE_TIMEOUT`` s; then say what still was)."""
         deadline = time.monotonic() + SETTLE_TIMEOUT
         while True:
-            if ok(await self._statuses()):
+            why = missing(await self._statuses())
+            if why is None:
                 return
             if time.monotonic() > deadline:
-                log.warning("%s: not seen within %g s; going on", what, SETTLE_TIMEOUT)
+                log.warning("%s: not seen within %g s (%s); going on", what, SETTLE_TIMEOUT, why)
                 return
             await asyncio.sleep(SETTLE_POLL)
 
@@ -504,21 +533,23 @@ class Swarm:
         controller has seen the clock there."""
         t = k * self.design.h
 
-        def ok(status: dict[str, dict[str, Any]]) -> bool:
+        def missing(status: dict[str, dict[str, Any]]) -> str | None:
             for m in self._live_agents():
                 s = status.get(m.name)
-                if s is None or not (
+                if s is None:
+                    return f"{m.name} does not answer"
+                if not (
                     s.get("finished") or not s.get("started", True) or s.get("quiescent_at") == k
                 ):
-                    return False
+                    return f"{m.name} is at event {s.get('event')}, iteration {s.get('iteration')}"
             topo = self.members["topology/0"]
             if topo.running and not topo.stopped:
                 s = status.get("topology/0")
                 if s is None or s.get("t", -1.0) < t - self.design.h / 2:
-                    return False
-            return True
+                    return "the topology controller has not seen the clock"
+            return None
 
-        await self._until(f"the swarm at rest at t = {t:.6g} s", ok)
+        await self._until(f"the swarm at rest at t = {t:.6g} s", missing)
 
     async def seen_dead(self, name: str) -> bool:
         """Whether every live agent but ``name`` sees ``name`` dead."""
@@ -528,48 +559,67 @@ class Swarm:
             status.get(m.name, {}).get("alive", {}).get(name) is False for m in others
         )
 
+    def _seen(self, name: str, alive: bool) -> Callable[[dict[str, dict[str, Any]]], str | None]:
+        """What is still missing before everyone sees ``name`` alive (or dead); a newcomer
+        must also wait for its first samples, know where the stream is, see everyone and
+        have the current graph."""
+        role = name.split("/")[0]
+
+        def missing(status: dict[str, dict[str, Any]]) -> str | None:
+            for m in self._live_agents(but=name):
+                if status.get(m.name, {}).get("alive", {}).get(name) is not alive:
+                    return f"{m.name} does not see it {'alive' if alive else 'dead'}"
+            if role == "agent" and self.members["topology/0"].running:
+                agent = int(name.split("/")[1])
+                if (agent in status.get("topology/0", {}).get("alive", [])) is not alive:
+                    return "the topology controller does not see it"
+            if not (alive and role == "agent"):
+                return None
+            s = status.get(name)
+            if s is None:
+                return "it does not answer"
+            if s.get("started", True):
+                return "it has started already"
+            if s.get("awaiting_plant"):
+                return "it does not know where the stream is yet"
+            graph = status.get("topology/0", {}).get("graph_version")
+            latest = s.get("graph_latest")
+            if graph is not None and (latest is None or latest < graph):
+                return f"it has graph version {latest}, not {graph}"
+            seen_by_it = s.get("alive", {})
+            for other in [m.name for m in self._live_agents(but=name)] + ["plant/0"]:
+                if not seen_by_it.get(other):
+                    return f"it does not see {other}"
+            return None
+
+        return missing
+
     async def settle(self, fault: Fault, was_dead: bool) -> None:
         """Until what ``fault`` changed is seen by everyone whose next step depends on it."""
         name, action = fault.target, fault.action
         role = name.split("/")[0]
-
-        def seen(alive: bool) -> Callable[[dict[str, dict[str, Any]]], bool]:
-            def ok(status: dict[str, dict[str, Any]]) -> bool:
-                for m in self._live_agents(but=name):
-                    if status.get(m.name, {}).get("alive", {}).get(name) is not alive:
-                        return False
-                if role == "agent" and self.members["topology/0"].running:
-                    agent = int(name.split("/")[1])
-                    if (agent in status.get("topology/0", {}).get("alive", [])) is not alive:
-                        return False
-                if alive and role == "agent":  # and it waits for its first samples
-                    s = status.get(name)
-                    return s is not None and not s.get("started", True)
-                return True
-
-            return ok
-
         if role in ("agent", "topology") and action == "kill":
-            await self._until(f"{name} dead", seen(False))
+            await self._until(f"{name} dead", self._seen(name, False))
         elif role in ("agent", "topology") and (
             action == "restart" or (action == "cont" and was_dead)
         ):
-            await self._until(f"{name} back", seen(True))
+            await self._until(f"{name} back", self._seen(name, True))
         elif action in ("partition", "heal"):
             groups = None if fault.groups is None else [sorted(g) for g in fault.groups]
 
-            def parted(status: dict[str, dict[str, Any]]) -> bool:
-                return all(
-                    status.get(m.name, {}).get("partition", "?") == groups
-                    for m in self._live_agents()
-                )
+            def missing(status: dict[str, dict[str, Any]]) -> str | None:
+                for m in self._live_agents():
+                    if status.get(m.name, {}).get("partition", "?") != groups:
+                        return f"{m.name} has not applied it"
+                return None
 
-            await self._until(fault.describe(), parted)
+            await self._until(fault.describe(), missing)
 
     # -- stopping ------------------------------------------------------------------------
     async def stop(self, grace: float = STOP_GRACE) -> None:
         """SIGCONT and SIGTERM everyone (a member may have been stopped from outside too),
         then SIGKILL whoever is still there after ``grace`` seconds."""
+        self.stopping = True
         for member in self.running():
             self.signal(member, signal.SIGCONT)
             member.stopped = False

@@ -10,9 +10,8 @@ iteration window opens (the agents need it for ``w_i(t_j - tau)``), which keeps 
 message rate low without delaying what the estimators wait for.
 
 The true state goes to the recorder (``plant/truth``) at the instants the simulator
-records and at every event; ``plant/clock`` tells the others how far the stream is, at
-every multiple of ``CLOCK_EVERY`` (blocks never straddle one, so the clocks, and what the
-topology controller derives from them, are the same in every run).
+records and at every event; ``plant/clock`` tells the others how far the stream is, after
+each block that crosses a multiple of ``CLOCK_EVERY``, and at each hold.
 
 Lockstep faults happen at their simulated time exactly: the launcher gives the plant the
 times of its scripted faults (``--hold-at``), and the plant stops the stream there (after
@@ -256,8 +255,7 @@ class PlantShell:
                 if room <= 0:
                     await self._wait_for_room()
                     continue
-                to_clock = self.clock_every - self.plant.k % self.clock_every
-                self.publish(min(BLOCK, room, to_clock))
+                self.publish(min(BLOCK, room))
                 await asyncio.sleep(0)
         else:
             if not resumed:

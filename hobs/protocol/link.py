@@ -245,14 +245,18 @@ class Link:
     def token(self, key: str) -> None:
         """Declare the liveliness token ``key`` (again, if it was: the others then see it go
         and come back, as for a process that restarted)."""
+        self.untoken(key)
+        token = self.session.liveliness().declare_token(key)
+        self._tokens[key] = token
+        self._declared.append(token)
+
+    def untoken(self, key: str) -> None:
+        """Undeclare the liveliness token ``key``, if declared."""
         old = self._tokens.pop(key, None)
         if old is not None:
             self._declared.remove(old)
             with contextlib.suppress(Exception):
                 old.undeclare()
-        token = self.session.liveliness().declare_token(key)
-        self._tokens[key] = token
-        self._declared.append(token)
 
     def queryable(self, key: str, handler: Callable[[zenoh.Query], None]) -> None:
         """``handler(query)`` on the loop; it must reply at once (the query ends when dropped)."""
