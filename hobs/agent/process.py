@@ -143,8 +143,11 @@ class AgentShell:
         if not self.node.started and self.node.next_sample == 0:
             if msg.k0 > 0:
                 self._join(msg.k0)  # our first sample is not the stream's first: join it
-            else:  # the stream's first sample, before (or without) its first clock
+            elif self.clock is not None or not self.lockstep:
+                # the stream's first sample, before (or without) its first clock
                 self.node.start(self.clock.members if self.clock is not None else None)
+            # lockstep without a clock yet: observe, and start once a clock says who takes
+            # part (else whom the first events wait for would depend on timing)
         self.node.on_samples(msg.k0, msg.y)
 
     def _plausible_sample(self) -> int:
@@ -202,7 +205,8 @@ class AgentShell:
             self.proc.reject(str(sample.key_expr), Rejected("stale", f"clock at sample {clock.k}"))
             return
         self.clock = clock
-        if first and clock.k == 0:
+        early = self.lockstep and self.node.next_sample > 0 and self.node.joined_at is None
+        if first and not self.node.started and (clock.k == 0 or early):
             self.node.start(clock.members)
         if first and not self.lockstep and self.node.started:
             self._schedule_slot()
