@@ -206,7 +206,7 @@ def main() -> int:
                 EXAMPLES / "resilient4.toml",
                 ("--stop", "2@8", "--cont", "2@14"),
             ),
-            ("partition 1,2 | 3,4 from 8 s to 11 s", partition, ()),
+            ("partition {1, 2} {3, 4} from 8 s to 11 s", partition, ()),
         ):
             times, worst = lockstep_faults(work, config, *faults)
             rows.append(

@@ -341,7 +341,10 @@ class Swarm:
                 )
                 return "deadline"
         if self.mode == "lockstep" and clock.moved_at is not None:
-            if time.monotonic() - clock.moved_at > STALL and not await self._iterating():
+            idle = time.monotonic() - clock.moved_at
+            if idle > STALL / 2 and await self._iterating():
+                return None
+            if idle > STALL:
                 stopped = [m.name for m in self.members.values() if m.running and m.stopped]
                 self.warn(
                     "stalled",
@@ -433,11 +436,13 @@ class Swarm:
     async def _iterating(self) -> bool:
         """Whether some agent iterated since the last look (a slow lockstep run is no stall)."""
         status = await self._statuses()
-        done = {n: s.get("counts", {}).get("iterations", 0) for n, s in status.items()}
-        moved = any(done.get(n, 0) != c for n, c in self._iterations.items()) or (
-            not self._iterations and any(done.values())
-        )
-        self._iterations = {n: c for n, c in done.items() if n.startswith("agent/")}
+        done = {
+            n: s.get("counts", {}).get("iterations", 0)
+            for n, s in status.items()
+            if n.startswith("agent/")
+        }
+        moved = bool(self._iterations) and done != self._iterations
+        self._iterations = done
         if moved:
             self.clock.moved_at = time.monotonic()
         return moved
