@@ -185,7 +185,7 @@ class Monitor:
 
     def _state_of(self, name: str, up: bool) -> str:
         if not up:
-            return "DOWN"
+            return "done" if self.ended else "DOWN"
         status = self.status.get(name, {})
         if status.get("degraded"):
             return f"DEGRADED ({status.get('unwritten', '?')} rows not written)"
