@@ -4,12 +4,16 @@ separate OS processes on this machine, watch them, inject faults, and stop them 
 Each process listens on its own free port on 127.0.0.1 and connects to the processes started
 before it (gossip completes the mesh), so two swarms never share a port. Children run in
 their own session (a Ctrl-C reaches only the launcher, which then stops them in order) and
-ask the kernel to SIGTERM them if the launcher dies, so none is left behind. Stopping is
-SIGTERM to all, then SIGKILL to any still alive after the grace period.
+ask the kernel to SIGTERM them if the launcher dies; a guardian process ends those that
+cannot act on it (stopped ones), so none is left behind. Stopping is SIGCONT and SIGTERM to
+all, then SIGKILL to any still alive after the grace period. The run is over when the plant
+and every agent are done, or by the deadlines of ``wait_finished``, whatever is frozen.
 
 The launcher also carries out faults, scripted or asked for over ``control/launcher``:
 kill (SIGKILL), stop and cont (SIGSTOP, SIGCONT), restart (kill if alive, then start again
 on a fresh port), and network partitions; each is published on ``fault`` for the recording.
+In lockstep a scripted fault acts at its sample exactly (``run_faults``). An agent that
+exits with ``EXIT_REJOIN`` (it was cut off) is started again at once.
 """
 
 from __future__ import annotations
