@@ -268,3 +268,31 @@ def test_by_default_a_restarted_agent_leaves_the_converged_survivors_undisturbed
     assert float(np.nanmax(survivors)) < 1e-8, float(np.nanmax(survivors))
     assert np.all(rel[-1] < 1e-6), rel[-1]
     assert "listens until event 28 before it sends" in run.log("agent/2")
+
+
+def test_a_recorder_frozen_past_the_lease_records_its_gap_not_everyone_leaving(tmp_path) -> None:
+    """When the recorder comes back, the tokens it sees go and come back are its own links:
+    the recording says that it paused, and the summary that events are missing, not that
+    every agent was gone."""
+    from hobs.recorder.store import Recording
+
+    with swarm_up(
+        EXAMPLES / "resilient4.toml",
+        tmp_path,
+        "--duration",
+        "16",
+        "--speed",
+        "2",
+        "--stop",
+        "recorder@5",
+        "--cont",
+        "recorder@9",
+    ) as run:
+        assert run.wait(timeout=60) == 0, "".join(run.stderr)
+    rec = Recording(run.out)
+    assert next(d for _, _, kind, d in rec.faults if kind == "paused").startswith(
+        "the recorder did not run for "
+    )
+    kinds = {w["kind"] for w in json.loads((run.out / "summary.json").read_text())["warnings"]}
+    assert "recording_gap" in kinds
+    assert not kinds & {"not_observable", "not_strongly_connected", "member_lost"}, kinds

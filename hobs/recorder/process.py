@@ -29,10 +29,18 @@ from hobs.errors import HobsError
 from hobs.protocol import codec
 from hobs.protocol.codec import Rejected
 from hobs.protocol.keys import member
+from hobs.protocol.session import LEASE_MS
 from hobs.recorder.store import FILENAME, Store, describe, vector
 
 log = logging.getLogger("hobs")
 
+SURELY_DROPPED = 0.9
+"""A pause of this fraction of the lease or more: the others have dropped the recorder."""
+RESUME_WINDOW = 0.5
+"""Wall seconds before a noticed pause whose membership rows are dropped (they came in on
+the thaw, before the pause was noticed)."""
+CUT_OFF_AFTER = 3.0
+"""Wall seconds after a pause in which membership changes are the recorder's own links."""
 FLUSH_EVERY = 0.1
 FLUSH_ROWS = 2000
 RETRY_FIRST = 0.25
@@ -79,6 +87,34 @@ class RecorderShell:
         }.items():
             self.store.add("meta", (key, value))
         proc.status_extra = self.status
+        proc.on_resumed = self.on_resumed
+        self.blind_until = 0.0
+        """Monotonic time until which membership changes are this recorder's own links
+        going and coming back after it was paused, not the members'."""
+
+    def on_resumed(self, paused: float) -> None:
+        """The recorder did not run for ``paused`` seconds. Past most of the lease the
+        others dropped it: what was sent meanwhile is not in the recording, and the tokens it
+        now sees go and come back are its own links (not the members') going and coming
+        back. Say so in the recording instead. (A shorter pause loses nothing: it was
+        buffered.)"""
+        if paused < SURELY_DROPPED * LEASE_MS / 1000:
+            return
+        with self.proc.link.lock:
+            now = time.time()
+            rows = self.store.pending.get("membership", [])
+            keep = [r for r in rows if r[0] < now - RESUME_WINDOW]
+            self.store.pending["membership"] = keep
+            self.store.queued -= len(rows) - len(keep)
+            self.blind_until = time.monotonic() + CUT_OFF_AFTER
+            t = self.sim_time()
+            if self.proc.mode == "realtime":
+                t -= paused * self.proc.speed
+            detail = (
+                f"the recorder did not run for {paused:.3g} s: what was sent meanwhile is missing"
+            )
+            self._add("faults", (now - paused, t, "paused", detail))
+            self._queued()
 
     def status(self) -> dict[str, Any]:
         """The recorder's part of its status (``status/recorder/0``)."""
@@ -250,6 +286,8 @@ class RecorderShell:
     def on_alive(self, key: str, alive: bool) -> None:
         who = member(self.proc.keys.parse(key) or ())
         if who is None or who[0] in ("cli", "launcher"):
+            return
+        if time.monotonic() < self.blind_until:
             return
         self._add("membership", (time.time(), self.sim_time(), who[0], who[1], int(alive)))
         self._queued()
