@@ -36,7 +36,7 @@ from hobs.errors import HobsError
 from hobs.protocol import session
 from hobs.protocol.codec import Rejected
 from hobs.protocol.keys import Keys
-from hobs.protocol.link import Link
+from hobs.protocol.link import UNFINISHED_CLOSES, Link
 from hobs.protocol.messages import Wire
 
 log = logging.getLogger("hobs")
@@ -266,7 +266,6 @@ def serve(
     network = network_settings(args) if role == "agent" else {}
     check_positive("--speed", args.speed)
 
-    links: list[Link] = []
     procs: list[Process] = []
 
     async def main() -> None:
@@ -276,7 +275,6 @@ def serve(
             loop.add_signal_handler(sig, stop.set)
         wire = Wire(swarm, design.n, [a.s_i for a in design.agents], design.q, design.events)
         async with Link(session.config(listen, connect)) as link:
-            links.append(link)
             proc = Process(
                 role,
                 ident,
@@ -313,7 +311,7 @@ def serve(
 
     asyncio.run(main())
     code = procs[0].exit_status if procs else 0
-    if links and not links[0].closed_cleanly:
+    if any(t.is_alive() for t in UNFINISHED_CLOSES):
         # Zenoh's close still waits on a frozen peer in a thread; everything of ours is done
         logging.shutdown()
         os._exit(code)

@@ -37,6 +37,9 @@ log = logging.getLogger(__name__)
 
 MAX_PENDING = 1_000_000
 """Items the inbox holds before it drops (a flood must not exhaust memory); counted."""
+UNFINISHED_CLOSES: list[threading.Thread] = []
+"""Closes still running in the background: a process with one must leave with ``os._exit``
+(the interpreter aborts at exit on a thread still inside Zenoh)."""
 CLOSE_TIMEOUT = 1.0
 """Seconds ``Link.close`` waits for Zenoh to close the session. Closing blocks on a peer
 that is frozen (SIGSTOP) until its lease expires, and a process that is stopping must not
@@ -166,6 +169,7 @@ class Link:
         closer.join(timeout)
         if closer.is_alive():
             self.closed_cleanly = False
+            UNFINISHED_CLOSES.append(closer)
             log.warning(
                 "the Zenoh session did not close within %.1f s (a peer is frozen?): not waiting",
                 timeout,
