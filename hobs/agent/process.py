@@ -13,8 +13,10 @@ from __future__ import annotations
 import asyncio
 import collections
 import contextlib
+import io
 import logging
 import time
+from pathlib import Path
 from typing import Any
 
 import msgpack
@@ -23,7 +25,8 @@ import zenoh
 
 from hobs.agent.node import FUTURE_EVENTS, AgentNode
 from hobs.core.estimator import iteration_time
-from hobs.deploy.runtime import EXIT_REJOIN, Process
+from hobs.deploy.runtime import EXIT_REJOIN, Process, resume_file
+from hobs.files import write_atomic
 from hobs.protocol import codec
 from hobs.protocol.codec import Rejected
 from hobs.protocol.keys import member
@@ -92,6 +95,8 @@ class AgentShell:
         before this agent was cut off, and is still on its way)."""
         proc.status_extra = self.status
         proc.on_resumed = self.on_resumed
+        if getattr(proc, "resume", None) is not None and not self.lockstep:
+            self._take_state(proc.resume)
 
     # -- Outputs of the node -------------------------------------------------------------
     def publish_z(self, j: int, k: int, t: float, z: np.ndarray) -> None:
@@ -323,6 +328,8 @@ class AgentShell:
             # new process connects to every member, as a restarted agent does. Meanwhile
             # this one sends nothing: what it would compute now is of a past it missed.
             self.silent = True
+            if not self.lockstep and self.proc.run_dir is not None:
+                self._leave_state(old)
             self.proc.leave(
                 EXIT_REJOIN,
                 f"cut off from the swarm at {where} (the others counted this agent dead): "
@@ -347,6 +354,45 @@ class AgentShell:
             "newcomer",
             where,
         )
+
+    def _leave_state(self, node: AgentNode) -> None:
+        """Realtime: the estimate and local observer for the next process (it goes on from
+        them, predicted over the gap, instead of from the initial estimate)."""
+        buffer = io.BytesIO()
+        np.savez(
+            buffer,
+            estimate=node.est.estimate,
+            w=node.est.w,
+            resume_from=np.array([node.next_sample, node.event - 1]),
+        )
+        try:
+            write_atomic(self.proc.run_dir / resume_file(self.id), buffer.getvalue())
+        except OSError as exc:
+            log.warning("could not leave the state for the next process: %s", exc)
+
+    def _take_state(self, path: Path) -> None:
+        """The state a cut-off predecessor left (validated: a bad file is ignored)."""
+        a = self.proc.design.agents[self.id - 1]
+        try:
+            with np.load(path, allow_pickle=False) as f:
+                estimate, w, at = f["estimate"], f["w"], f["resume_from"]
+            if (
+                estimate.shape != (self.proc.design.n,)
+                or w.shape != a.w0.shape
+                or at.shape != (2,)
+                or not (np.isfinite(estimate).all() and np.isfinite(w).all())
+            ):
+                raise ValueError("shapes or values are not this agent's")
+        except (OSError, ValueError, KeyError) as exc:
+            log.warning("%s: not a state to resume from (%s): starting afresh", path, exc)
+            return
+        finally:
+            with contextlib.suppress(OSError):
+                path.unlink()
+        self.node.est.estimate = estimate.astype(float)
+        self.node.est.w = w.astype(float)
+        self.node.resume_from = (int(at[0]), int(at[1]))
+        log.info("goes on from the state its predecessor left at sample %d", int(at[0]))
 
     def on_network(self, sample: zenoh.Sample) -> None:
         """The launcher starts or heals a partition (``{"groups": [[...], ...]}`` or ``None``)."""

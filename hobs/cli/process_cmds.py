@@ -41,6 +41,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     runtime.add_process_arguments(p)
     p.add_argument("--id", type=int, required=True, metavar="I", help="the agent's label, 1..m")
+    p.add_argument("--resume", metavar="FILE", help=argparse.SUPPRESS)
     p.set_defaults(func=run_agent)
 
     p = add_command(

@@ -81,6 +81,10 @@ class Process:
     supervised: bool = False
     """Started by a launcher (``--parent``), which starts it again when it exits with
     ``EXIT_REJOIN``."""
+    run_dir: Path | None = None
+    """The launcher's run directory (where its cached design is), if any."""
+    resume: Path | None = None
+    """``--resume``: the state a cut-off predecessor left (see ``resume_file``)."""
 
     @property
     def name(self) -> str:
@@ -289,6 +293,8 @@ def serve(
                 network=network,
             )
             proc.supervised = args.parent is not None
+            proc.run_dir = Path(args.design).parent if args.design else None
+            proc.resume = Path(args.resume) if getattr(args, "resume", None) else None
             procs.append(proc)
             status_key = proc.keys.status(role, ident)
             link.queryable(
@@ -341,6 +347,12 @@ def heartbeat(proc: Process, loop: asyncio.AbstractEventLoop) -> None:
             loop.call_later(HEARTBEAT, tick)
 
     loop.call_later(HEARTBEAT, tick)
+
+
+def resume_file(agent: int) -> str:
+    """The file in the run directory where agent ``agent``, cut off in realtime, leaves its
+    estimate and local observer for the process the launcher starts in its place."""
+    return f"resume-agent-{agent}.npz"
 
 
 def cache_design(design: Design, path: Path) -> Path:

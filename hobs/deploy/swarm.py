@@ -37,7 +37,7 @@ from hobs.core.design import Design
 from hobs.deploy import registry
 from hobs.deploy.faults import Fault
 from hobs.deploy.guardian import Guardian
-from hobs.deploy.runtime import EXIT_REJOIN, cache_design
+from hobs.deploy.runtime import EXIT_REJOIN, cache_design, resume_file
 from hobs.files import write_atomic
 from hobs.protocol import codec, session
 from hobs.protocol.keys import Keys
@@ -181,6 +181,9 @@ class Swarm:
             argv += ["--connect", other]
         if member.role == "agent":
             argv += ["--id", str(member.ident), "--network", json.dumps(self.network)]
+            carried = self.out / resume_file(member.ident)
+            if member.starts > 0 and self.mode == "realtime" and carried.exists():
+                argv += ["--resume", str(carried)]
         elif member.role == "recorder":
             argv += ["--out", str(out)]
         elif member.role == "plant":
