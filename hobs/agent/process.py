@@ -6,6 +6,10 @@ every message (checked by ``Wire``) into a call on the node. In realtime mode it
 keeps the slot timer: iteration ``k`` of event ``j`` may run from ``tau_k`` on, as soon as
 its inputs are in, and runs at the latest ``DEADLINE`` of the way through its slot with
 what has arrived.
+
+It also notices when it did not run for a while (``on_resumed``): if the others counted it
+dead meanwhile, it was cut off, and it joins again (``rejoin``): through its launcher, as a
+new process, or within this one when it was started by hand.
 """
 
 from __future__ import annotations
