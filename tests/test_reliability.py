@@ -207,15 +207,14 @@ def test_a_normal_ending_is_no_departure(tmp_path) -> None:
     assert json.loads((run.out / "summary.json").read_text())["warnings"] == []
 
 
-def test_a_disk_already_full_is_one_line_and_starts_nothing(disk, tmp_path, capsys) -> None:
+def test_a_disk_already_full_is_one_line_and_starts_nothing(
+    disk, tmp_path, capsys, monkeypatch
+) -> None:
     from hobs.cli import main
 
     disk.fill()
-    os.environ["HOBS_RUNTIME_DIR"] = str(tmp_path / "registry")
-    try:
-        code = main(["swarm", "up", str(EXAMPLES / "paper.toml"), "--out", str(disk.path / "run")])
-    finally:
-        del os.environ["HOBS_RUNTIME_DIR"]
+    monkeypatch.setenv("HOBS_RUNTIME_DIR", str(tmp_path / "registry"))
+    code = main(["swarm", "up", str(EXAMPLES / "paper.toml"), "--out", str(disk.path / "run")])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2
     assert err[-1] == (

@@ -240,14 +240,18 @@ class Swarm:
         if self.clock is not None:
             self.clock.poke()  # a fault may wait for this (a restart of the plant in lockstep)
 
+    def hold_for(self, member: Member) -> None:
+        """Lockstep: the plant holds its stream until ``member``, starting again, is alive."""
+        if self.mode == "lockstep" and self.link is not None:
+            self.link.put(
+                self.keys.hold, msgpack.packb({"hold_for": member.name}, use_bin_type=True)
+            )
+
     async def _start_again(self, member: Member) -> None:
         """A member that was cut off exited for this: it joins again as a new process."""
         self.acting += 1
         try:
-            if self.mode == "lockstep" and self.link is not None:
-                self.link.put(
-                    self.keys.hold, msgpack.packb({"hold_for": member.name}, use_bin_type=True)
-                )
+            self.hold_for(member)
             await self.spawn(member)
             self.register()
             t = self.clock.t if self.clock is not None else 0.0
@@ -408,10 +412,8 @@ class Swarm:
                 member.stopped = fault.action == "stop"
                 done = f"{fault.action} {member.name} (pid {member.pid})"
             else:
-                if self.mode == "lockstep" and member.role == "agent" and self.link is not None:
-                    self.link.put(
-                        self.keys.hold, msgpack.packb({"hold_for": member.name}, use_bin_type=True)
-                    )
+                if member.role == "agent":
+                    self.hold_for(member)
                 if member.running:
                     self.signal(member, signal.SIGCONT)
                     self.signal(member, signal.SIGKILL)
