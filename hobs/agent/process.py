@@ -35,8 +35,8 @@ from hobs.protocol import codec
 from hobs.protocol.codec import Rejected
 from hobs.protocol.keys import member
 from hobs.protocol.messages import Clock
-from hobs.protocol.netfaults import NetFaults
-from hobs.protocol.session import LEASE_MS
+from hobs.node.netfaults import NetFaults
+from hobs.node.session import LEASE_MS
 
 log = logging.getLogger("hobs")
 

@@ -48,7 +48,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Run the command line; returns the exit status (2 for any bad input)."""
     code = _main(argv)
-    link = sys.modules.get("hobs.protocol.link")  # loaded only by commands that joined a swarm
+    link = sys.modules.get("hobs.node.bridge")  # loaded only by commands that joined a swarm
     if argv is None and link is not None and any(t.is_alive() for t in link.UNFINISHED_CLOSES):
         # a Zenoh close still waits on a frozen peer: leave without waiting for it
         with contextlib.suppress(Exception):

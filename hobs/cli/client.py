@@ -9,9 +9,9 @@ from typing import Any
 
 from hobs.deploy import registry
 from hobs.errors import HobsError
-from hobs.protocol import session
+from hobs.node import session
 from hobs.protocol.keys import Keys, check_swarm, member
-from hobs.protocol.link import Link
+from hobs.node.bridge import Link
 
 
 def add_client_arguments(p: Any) -> None:

@@ -27,7 +27,7 @@ from hobs.deploy.monitor import statuses
 from hobs.errors import HobsError
 from hobs.protocol import codec
 from hobs.protocol.keys import ROLES, Keys, member
-from hobs.protocol.link import Link
+from hobs.node.bridge import Link
 
 PROCESS_ROLES = ("plant", "agent", "topology", "recorder")
 """What ``hobs ls`` lists; ``--all`` adds the launcher and command-line peers."""

@@ -140,15 +140,30 @@ class Design:
     def outputs(self) -> int:
         return sum(a.s_i for a in self.agents)
 
+    def computed(self) -> Computed:
+        return Computed(self.agents, self.Ad, self.bd, self.expA_tau, self.expA_rest)
+
     def replace(self, **changes: object) -> Design:
         from dataclasses import replace
 
         return replace(self, **changes)
 
 
-def build(config: Config) -> Design:
-    """Check ``config`` and compute every agent's design. Raises ``ConfigError``."""
-    from scipy.linalg import expm  # scipy is imported where designs are built, not where they run
+@dataclass(frozen=True, eq=False)
+class Computed:
+    """The part of a design that takes time to compute (gains, samplings, exponentials):
+    a process that is given it (``hobs.deploy.designs``) does not import scipy."""
+
+    agents: tuple[AgentDesign, ...]
+    Ad: np.ndarray
+    bd: np.ndarray
+    expA_tau: np.ndarray
+    expA_rest: np.ndarray
+
+
+def build(config: Config, computed: Computed | None = None) -> Design:
+    """Check ``config`` and compute every agent's design (or take ``computed``, made from
+    the same config). Raises ``ConfigError``."""
 
     A = matrix(config.system.A, "system.A")
     n = A.shape[0]
@@ -216,11 +231,13 @@ def build(config: Config) -> Design:
             config.system.noise.std, config.system.noise.seed, sum(C.shape[0] for C in Cs)
         )
 
-    agents = tuple(
-        design_agent(i, A, Cs[i - 1], bases[i - 1], config.agents[i - 1], obs.omega, obs.h)
-        for i in range(1, m + 1)
-    )
-    Ad, bd = discretize(A, b, obs.h)
+    if computed is None:
+        computed = compute(config, A, b, Cs, bases)
+    elif len(computed.agents) != m or not all(
+        np.array_equal(a.C, C) for a, C in zip(computed.agents, Cs, strict=True)
+    ):
+        raise ConfigError("agents", "differ from the ones the precomputed design was made for")
+    agents = computed.agents
     return Design(
         name=config.name,
         A=A,
@@ -236,12 +253,26 @@ def build(config: Config) -> Design:
         omega=obs.omega,
         graph=schedule,
         duration=config.run.duration,
-        Ad=Ad,
-        bd=bd,
-        expA_tau=expm(A * obs.tau),
-        expA_rest=expm(A * (obs.T - obs.tau)),
+        Ad=computed.Ad,
+        bd=computed.bd,
+        expA_tau=computed.expA_tau,
+        expA_rest=computed.expA_rest,
         rejoin_listen=rejoin_listen(obs.rejoin_listen, agents),
     )
+
+
+def compute(
+    config: Config, A: np.ndarray, b: np.ndarray, Cs: list[np.ndarray], bases: list[np.ndarray]
+) -> Computed:
+    from scipy.linalg import expm  # scipy is imported where designs are built, not where they run
+
+    obs = config.observer
+    agents = tuple(
+        design_agent(i, A, Cs[i - 1], bases[i - 1], config.agents[i - 1], obs.omega, obs.h)
+        for i in range(1, len(Cs) + 1)
+    )
+    Ad, bd = discretize(A, b, obs.h)
+    return Computed(agents, Ad, bd, expm(A * obs.tau), expm(A * (obs.T - obs.tau)))
 
 
 def too_many_states(n: int) -> str:

@@ -23,7 +23,7 @@ from hobs.core.design import Design
 from hobs.protocol import codec
 from hobs.protocol.codec import Rejected
 from hobs.protocol.keys import Keys, member
-from hobs.protocol.link import Link
+from hobs.node.bridge import Link
 from hobs.protocol.messages import Wire
 
 

@@ -3,14 +3,21 @@
 ``hobs swarm up`` writes ``<dir>/<swarm>.json`` (endpoints, pids, run directory) and removes
 it when the swarm stops; ``<dir>`` is ``$HOBS_RUNTIME_DIR``, else ``$XDG_RUNTIME_DIR/hobs``,
 else ``/tmp/hobs-<uid>``. An entry whose launcher is no longer alive is ignored.
+
+The directory is made with mode 0700; one that is not this user's own, or that others
+may write to, is refused (another local user who made ``/tmp/hobs-<uid>`` first could
+otherwise point every swarm command at endpoints and files of theirs).
 """
 
 from __future__ import annotations
 
 import json
 import os
+import stat
 from pathlib import Path
 from typing import Any
+
+from hobs.errors import HobsError
 
 
 def directory() -> Path:
@@ -22,7 +29,27 @@ def directory() -> Path:
     else:
         path = Path(f"/tmp/hobs-{os.getuid()}")
     path.mkdir(parents=True, exist_ok=True, mode=0o700)
+    check_private(path)
     return path
+
+
+def check_private(path: Path) -> None:
+    """Refuse a runtime directory that is a symbolic link, not this user's, or writable
+    by group or others. Raises ``HobsError`` naming it."""
+    st = os.lstat(path)
+    fix = "remove it, or set HOBS_RUNTIME_DIR to a directory of your own"
+    if stat.S_ISLNK(st.st_mode) or not stat.S_ISDIR(st.st_mode):
+        raise HobsError(f"runtime directory {path}: is not a directory but a link or file; {fix}")
+    if st.st_uid != os.getuid():
+        raise HobsError(
+            f"runtime directory {path}: owned by uid {st.st_uid}, not by you (uid "
+            f"{os.getuid()}); refusing to use it: {fix}"
+        )
+    if st.st_mode & 0o022:
+        raise HobsError(
+            f"runtime directory {path}: writable by {'group' if st.st_mode & 0o020 else 'others'}"
+            f" (mode {stat.S_IMODE(st.st_mode):o}); refusing to use it: chmod 700 {path}"
+        )
 
 
 def _alive(pid: int) -> bool:

@@ -39,7 +39,8 @@ from hobs.deploy.faults import Fault
 from hobs.deploy.guardian import Guardian
 from hobs.deploy.runtime import EXIT_REJOIN, cache_design, resume_file
 from hobs.files import write_atomic
-from hobs.protocol import codec, session
+from hobs.node import session
+from hobs.protocol import codec
 from hobs.protocol.keys import Keys
 
 log = logging.getLogger("hobs")

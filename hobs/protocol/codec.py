@@ -58,8 +58,11 @@ def encode(kind: str, swarm: str, sender: str, t: float, **fields: Any) -> bytes
     return msgpack.packb(body, use_bin_type=True)
 
 
-def decode(payload: bytes, kind: str, swarm: str, sender: str | None = None) -> dict[str, Any]:
-    """The map of a ``kind`` message from ``sender`` in ``swarm``, checked; raises ``Rejected``."""
+def decode(
+    payload: bytes, kind: str | None, swarm: str, sender: str | None = None
+) -> dict[str, Any]:
+    """The map of a ``kind`` message (any kind: None) from ``sender`` in ``swarm``, checked;
+    raises ``Rejected``."""
     try:
         body = msgpack.unpackb(payload, raw=False, strict_map_key=True)
     except Exception as exc:  # msgpack raises several types for garbage
@@ -68,7 +71,7 @@ def decode(payload: bytes, kind: str, swarm: str, sender: str | None = None) -> 
         raise Rejected("malformed", "not a map")
     if body.get("v") != VERSION:
         raise Rejected("version", f"schema version {body.get('v')!r}, expected {VERSION}")
-    if body.get("kind") != kind:
+    if kind is not None and body.get("kind") != kind:
         raise Rejected("kind", f"{body.get('kind')!r} on a {kind} key")
     if body.get("swarm") != swarm:
         raise Rejected("swarm", f"swarm {body.get('swarm')!r}")

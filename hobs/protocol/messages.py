@@ -7,12 +7,15 @@ agree with the key it came on. Everything else raises ``codec.Rejected``.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
-from hobs.protocol import codec
+from hobs.protocol import codec, schema
 from hobs.protocol.codec import Rejected
+from hobs.protocol.control import KINDS, STATUS_OF_ROLE, ProcessStatus
 from hobs.protocol.keys import Keys
 
 MAX_BLOCK = 100_000
@@ -88,43 +91,140 @@ class GraphUpdate:
     horizon: float = 0.0
 
 
-@dataclass(frozen=True)
-class Command:
-    """A runtime change for the topology controller: ``set``, ``remove`` or ``add``."""
+class ControlWire:
+    """Encoder and checking decoder of one swarm's control plane (a tool that knows no
+    design uses it: then the kinds' checks against the swarm's size are left out)."""
 
-    op: str
-    agent: int
-    neighbors: list[int] | None
-    at: float | None
-    force: bool
-
-
-def encode_command(swarm: str, cmd: Command) -> bytes:
-    """A command as the CLI sends it (no design needed to encode one)."""
-    return codec.encode(
-        "command",
-        swarm,
-        "cli/0",
-        0.0,
-        op=cmd.op,
-        agent=cmd.agent,
-        neighbors=cmd.neighbors,
-        at=cmd.at,
-        force=cmd.force,
-    )
-
-
-class Wire:
-    """Encoder and checking decoder for one swarm."""
-
-    def __init__(self, swarm: str, n: int, outputs: list[int], q: int, events: int) -> None:
+    def __init__(self, swarm: str, m: int | None = None) -> None:
         self.keys = Keys(swarm)
         self.swarm = swarm
+        self.m = m
+
+    # -- the control plane ---------------------------------------------------------------
+    def control(self, msg: Any, sender: str, seq: int | None = None, t: float = 0.0) -> bytes:
+        """A control-plane message (``hobs.protocol.control``) from ``sender``: its fields
+        in the envelope's ``body`` map; a ``CONTROL`` kind needs its sender's next sequence
+        number ``seq``."""
+        fields: dict[str, Any] = {"body": schema.pack(msg)}
+        if getattr(msg, "CONTROL", False):
+            if seq is None:
+                raise ValueError(f"a {msg.KIND} message needs a sequence number")
+            fields["seq"] = seq
+        return codec.encode(msg.KIND, self.swarm, sender, t, **fields)
+
+    def read_control(
+        self, kinds: type | tuple[type, ...], payload: bytes, sender: str | None = None
+    ) -> Envelope:
+        """One of ``kinds`` from a sender its kind allows (``sender`` exactly, when the key
+        names one), checked field by field and against the swarm's size."""
+        kinds = kinds if isinstance(kinds, tuple) else (kinds,)
+        body = codec.decode(payload, None, self.swarm, sender)
+        kind = body.get("kind")
+        cls = next((k for k in kinds if k.KIND == kind), None)
+        if cls is None:
+            raise Rejected("kind", f"{kind!r} where {', '.join(k.KIND for k in kinds)} is expected")
+        source = body.get("from")
+        if not isinstance(source, str) or not allowed(cls, source):
+            raise Rejected("sender", f"{cls.KIND} from {source!r}")
+        seq = None
+        if getattr(cls, "CONTROL", False):
+            seq = codec.integer(body, "seq")
+        msg = schema.unpack(cls, body.get("body"), cls.KIND)
+        if self.m is not None and hasattr(msg, "check"):
+            msg.check(self.m)
+        return Envelope(msg, source, seq, body["t"])
+
+    def encode(
+        self, msg: Any, sender: str, next_seq: Callable[[], int], t: float = 0.0
+    ) -> bytes:
+        """Any message of this wire's plane from ``sender`` (``next_seq``: its numbering)."""
+        if not hasattr(msg, "KIND"):
+            raise TypeError(f"{type(msg).__name__} is not a control-plane message")
+        return self.control(msg, sender, next_seq() if getattr(msg, "CONTROL", False) else None, t)
+
+    def decode(self, kinds: type | tuple[type, ...], key: str, payload: bytes) -> Envelope:
+        """The message on ``key``: one of ``kinds``, checked; raises ``Rejected``."""
+        if kinds in STATUS_CLASSES:
+            status = self.read_status(key, payload)
+            return Envelope(status, f"{status.role}/{status.id}", None, 0.0)
+        return self.read_control(kinds, payload)
+
+    def read_status(self, key: str, payload: bytes) -> ProcessStatus:
+        """A status reply on ``status/<role>/<id>``, in its role's schema, from that member."""
+        chunks = self.keys.parse(key) or ()
+        if len(chunks) != 3 or chunks[0] != "status" or chunks[1] not in STATUS_OF_ROLE:
+            raise Rejected("sender", key)
+        return self.read_control(
+            STATUS_OF_ROLE[chunks[1]], payload, f"{chunks[1]}/{chunks[2]}"
+        ).message
+
+
+
+
+class Wire(ControlWire):
+    """Encoder and checking decoder for one swarm, data plane and control plane."""
+
+    def __init__(self, swarm: str, n: int, outputs: list[int], q: int, events: int) -> None:
+        super().__init__(swarm, len(outputs))
         self.n = n
-        self.m = len(outputs)
         self.outputs = outputs
         self.q = q
         self.events = events
+
+    @classmethod
+    def of(cls, swarm: str, design: Any) -> Wire:
+        """The wire of a swarm running ``design``."""
+        return cls(swarm, design.n, [a.s_i for a in design.agents], design.q, design.events)
+
+    def encode(
+        self, msg: Any, sender: str, next_seq: Callable[[], int], t: float = 0.0
+    ) -> bytes:
+        kind = type(msg)
+        if kind is Z:
+            return self.z(msg.agent, msg.j, msg.k, msg.t, msg.z)
+        if kind is Samples:
+            return self.samples(msg.agent, msg.k0, t, msg.y)
+        if kind is Estimate:
+            return self.estimate(msg.agent, msg.j, msg.t, msg.x)
+        if kind is Truth:
+            return self.truth(msg.k, msg.t, msg.x)
+        if kind is Clock:
+            return self.clock(msg)
+        if kind is GraphUpdate:
+            return self.graph(msg)
+        return super().encode(msg, sender, next_seq, t)
+
+    def decode(self, kinds: type | tuple[type, ...], key: str, payload: bytes) -> Envelope:
+        if kinds is Z:
+            msg = self.read_z(self.keys.parse(key) or (), payload)
+            return Envelope(msg, f"agent/{msg.agent}", None, msg.t)
+        if kinds is Samples:
+            msg = self.read_samples(self._label(key, ("plant", "y", None)), payload)
+            return Envelope(msg, "plant/0", None, 0.0)
+        if kinds is Estimate:
+            msg = self.read_estimate(self._label(key, ("agent", None, "estimate")), payload)
+            return Envelope(msg, f"agent/{msg.agent}", None, msg.t)
+        if kinds is Truth:
+            msg = self.read_truth(payload)
+            return Envelope(msg, "plant/0", None, msg.t)
+        if kinds is Clock:
+            msg = self.read_clock(payload)
+            return Envelope(msg, "plant/0", None, msg.t)
+        if kinds is GraphUpdate:
+            return Envelope(self.read_graph(payload), "topology/0", None, 0.0)
+        return super().decode(kinds, key, payload)
+
+    def _label(self, key: str, pattern: tuple[str | None, ...]) -> int:
+        """The agent label in ``key`` where ``pattern`` has None (``agent/<i>/estimate``)."""
+        chunks = self.keys.parse(key) or ()
+        if len(chunks) != len(pattern) or any(
+            p is not None and c != p for c, p in zip(chunks, pattern, strict=True)
+        ):
+            raise Rejected("sender", key)
+        label = chunks[pattern.index(None)]
+        if not label.isdigit() or not 1 <= int(label) <= self.m:
+            raise Rejected("sender", key)
+        return int(label)
 
     # -- plant ---------------------------------------------------------------------------
     def samples(self, agent: int, k0: int, t: float, y: np.ndarray) -> bytes:
@@ -246,14 +346,59 @@ class Wire:
             )
         return GraphUpdate(versions, codec.real(body, "horizon"))
 
-    def read_command(self, payload: bytes) -> Command:
-        body = codec.decode(payload, "command", self.swarm)
-        op = body.get("op")
-        if op not in ("set", "remove", "add"):
-            raise Rejected("malformed", f"operation {op!r}")
-        agent = codec.integer(body, "agent", 1, self.m)
-        neighbors = body.get("neighbors")
-        if neighbors is not None:
-            codec.neighbor_table([neighbors] * self.m, self.m)
-        at = None if body.get("at") is None else codec.real(body, "at")
-        return Command(op, agent, neighbors, at, bool(body.get("force", False)))
+
+@dataclass(frozen=True)
+class Envelope:
+    """A checked control message with who sent it, its sequence number and its time."""
+
+    message: Any
+    sender: str
+    seq: int | None
+    t: float
+
+
+def allowed(cls: type, sender: str) -> bool:
+    """Whether ``sender`` (``role/id``) may send a ``cls`` message."""
+    role, _, ident = sender.partition("/")
+    if not ident.isdigit():
+        return False
+    return any(s == sender or s == role for s in cls.SENDERS)
+
+
+STATUS_CLASSES = frozenset(STATUS_OF_ROLE.values())
+
+
+def kind_of(name: str) -> type | None:
+    """The control-plane class of wire kind ``name``."""
+    return KINDS.get(name)
+
+
+class Sequences:
+    """The newest sequence number taken from each sender, per kind: a ``CONTROL`` message
+    that is not newer than it is ``stale`` (a replay, or one overtaken by a newer one)."""
+
+    def __init__(self) -> None:
+        self.newest: dict[tuple[str, str], int] = {}
+
+    def take(self, envelope: Envelope) -> None:
+        if envelope.seq is None:
+            return
+        key = (envelope.sender, envelope.message.KIND)
+        last = self.newest.get(key)
+        if last is not None and envelope.seq <= last:
+            raise Rejected("stale", f"{key[1]} number {envelope.seq} from {key[0]} (had {last})")
+        self.newest[key] = envelope.seq
+
+
+class Numbering:
+    """A sender's sequence numbers: from its start's wall clock in nanoseconds, so that a
+    sender that starts again (or a new command-line process) goes on above the old ones."""
+
+    def __init__(self) -> None:
+        import time
+
+        self.last = time.time_ns()
+
+    def next(self) -> int:
+        self.last += 1
+        return self.last

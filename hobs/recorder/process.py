@@ -29,7 +29,7 @@ from hobs.errors import HobsError
 from hobs.protocol import codec
 from hobs.protocol.codec import Rejected
 from hobs.protocol.keys import member
-from hobs.protocol.session import LEASE_MS
+from hobs.node.session import LEASE_MS
 from hobs.recorder.store import FILENAME, Store, describe, vector
 
 log = logging.getLogger("hobs")

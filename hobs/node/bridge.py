@@ -31,7 +31,7 @@ from typing import Any
 
 import zenoh
 
-from hobs.protocol.netfaults import NetFaults
+from hobs.protocol.control import InboxStats
 
 log = logging.getLogger(__name__)
 
@@ -86,7 +86,10 @@ class Inbox:
         self.delivered += len(items)
         with self._handler_lock:
             for handler, item in items:
-                run_handler(handler, item)
+                if type(item) is tuple:
+                    run_handler(handler, *item)
+                else:
+                    run_handler(handler, item)
 
     def close(self) -> None:
         with self._lock:
@@ -94,9 +97,9 @@ class Inbox:
             self._items.clear()
 
 
-def run_handler(handler: Callable[[Any], None], item: Any) -> None:
+def run_handler(handler: Callable[..., None], *item: Any) -> None:
     try:
-        handler(item)
+        handler(*item)
     except Exception:  # a handler's bug must not stop the others, the loop or Zenoh's thread
         log.exception("handler %s failed", getattr(handler, "__qualname__", handler))
 
@@ -107,8 +110,6 @@ class Link:
     def __init__(self, config: zenoh.Config) -> None:
         self._config = config
         self.lock = threading.RLock()
-        self.faults: NetFaults | None = None
-        """Injected network faults on subscriptions that name their sender (off: None)."""
         self.loop: asyncio.AbstractEventLoop | None = None
         self.session: zenoh.Session | None = None
         self.inbox: Inbox | None = None
@@ -180,50 +181,34 @@ class Link:
         assert inbox is not None
         return zenoh.handlers.Callback(lambda item: inbox.push(handler, item), indirect=True)
 
-    def _locked(self, handler: Callable[[Any], None]) -> Callable[[Any], None]:
+    def _locked(self, handler: Callable[[str, bytes], None]) -> Callable[[Any], None]:
         lock, inbox = self.lock, self.inbox
 
-        def deliver(item: Any) -> None:
+        def deliver(item: tuple[str, bytes]) -> None:
             with lock:
                 if not inbox.closed:
-                    run_handler(handler, item)
+                    run_handler(handler, *item)
 
         return deliver
 
-    def _through_faults(
-        self, deliver: Callable[[Any], None], handler: Callable[[Any], None], sender: int
-    ) -> Callable[[Any], None]:
-        """``deliver`` as the injected network faults of the link from ``sender`` decide."""
-        faults, loop, later = self.faults, self.loop, self._locked(handler)
-
-        def arrive(item: Any) -> None:
-            for delay in faults.decide(sender):
-                if delay <= 0:
-                    deliver(item)
-                else:
-                    loop.call_soon_threadsafe(loop.call_later, delay, later, item)
-
-        return arrive
-
     # -- declarations --------------------------------------------------------------------
     def subscribe(
-        self,
-        key: str,
-        handler: Callable[[zenoh.Sample], None],
-        inline: bool = False,
-        sender: int | None = None,
+        self, key: str, handler: Callable[[str, bytes], None], inline: bool = False
     ) -> None:
-        """Deliver samples on ``key`` to ``handler``: on the loop, or ``inline`` on Zenoh's
-        callback thread (see the module docstring). ``sender`` names the link for injected
-        network faults (an agent label, 0 for the plant). Idempotent per key and handler;
-        several handlers on one key each get every sample."""
+        """``handler(key, payload)`` for every sample on ``key``: on the loop, or ``inline``
+        on Zenoh's callback thread (see the module docstring). Idempotent per key and
+        handler; several handlers on one key each get every sample."""
         if (key, handler) in self._subscriptions:
             return
         inbox = self.inbox
         deliver = self._locked(handler) if inline else (lambda item: inbox.push(handler, item))
-        if self.faults is not None and sender is not None:
-            deliver = self._through_faults(deliver, handler, sender)
-        sub = self.session.declare_subscriber(key, zenoh.handlers.Callback(deliver, indirect=True))
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            deliver((str(sample.key_expr), sample.payload.to_bytes()))
+
+        sub = self.session.declare_subscriber(
+            key, zenoh.handlers.Callback(on_sample, indirect=True)
+        )
         self._subscriptions[(key, handler)] = sub
         self._declared.append(sub)
 
@@ -262,10 +247,18 @@ class Link:
             with contextlib.suppress(Exception):
                 old.undeclare()
 
-    def queryable(self, key: str, handler: Callable[[zenoh.Query], None]) -> None:
-        """``handler(query)`` on the loop; it must reply at once (the query ends when dropped)."""
-        self._declared.append(self.session.declare_queryable(key, self._callback(handler)))
+    def queryable(self, key: str, handler: Callable[[ZenohQuery], None]) -> None:
+        """``handler(query)`` on the loop; it replies, then calls ``query.finish()``."""
+
+        def on_query(query: zenoh.Query) -> None:
+            handler(ZenohQuery(query))
+
+        self._declared.append(self.session.declare_queryable(key, self._callback(on_query)))
         self.queryables.append(key)
+
+    def inbox_stats(self) -> InboxStats:
+        inbox = self.inbox
+        return InboxStats(inbox.wakeups, inbox.delivered, inbox.dropped)
 
     # -- traffic -------------------------------------------------------------------------
     def put(self, key: str, payload: bytes, *, block: bool = True, express: bool = False) -> None:
@@ -311,15 +304,15 @@ class Link:
 
     async def get(
         self, key: str, payload: bytes | None = None, timeout: float = 1.0
-    ) -> list[zenoh.Sample]:
-        """Query ``key``; the replies that came within ``timeout`` seconds."""
+    ) -> list[tuple[str, bytes]]:
+        """Query ``key``; the replies ``(key, payload)`` that came within ``timeout`` seconds."""
         loop = asyncio.get_running_loop()
         done = loop.create_future()
-        replies: list[zenoh.Sample] = []
+        replies: list[tuple[str, bytes]] = []
 
         def on_reply(reply: zenoh.Reply) -> None:
             if reply.ok is not None:
-                replies.append(reply.ok)
+                replies.append((str(reply.ok.key_expr), reply.ok.payload.to_bytes()))
 
         def on_end(_: object = None) -> None:
             if not done.done():
@@ -360,3 +353,22 @@ class Link:
         with contextlib.suppress(TimeoutError):
             await asyncio.wait_for(done, timeout + 0.5)
         return keys
+
+
+class ZenohQuery:
+    """A Zenoh query as a ``Port`` sees it."""
+
+    __slots__ = ("_query", "key", "payload")
+
+    def __init__(self, query: zenoh.Query) -> None:
+        self._query = query
+        self.key = str(query.key_expr)
+        self.payload = query.payload.to_bytes() if query.payload is not None else None
+
+    def reply(self, key: str, payload: bytes) -> None:
+        self._query.reply(key, payload)
+
+    def finish(self) -> None:
+        """The query is answered: Zenoh ends it for the asker now, not when it is collected."""
+        with contextlib.suppress(Exception):
+            self._query.drop()

@@ -1,0 +1,412 @@
+"""The seam every swarm process sees: typed messages in and out, queries, liveliness.
+
+A process is ``async def run(port, ...)``. The ``Port`` encodes what it publishes and
+decodes and checks what it receives (``hobs.protocol.messages.Wire``): a handler only
+ever sees a well-formed message of the kind it asked for, and everything else is counted
+in ``Port.rejected`` under its reason. Control messages must be newer than the last one
+from their sender (``stale`` otherwise).
+
+Below the port is a ``Transport`` that moves bytes: ``hobs.node.bridge.Link`` over Zenoh,
+or ``hobs.node.memory.MemoryTransport`` for unit tests. Handlers run holding
+``Port.lock`` (on the event loop, or inline on the transport's thread for the lockstep hot
+path), so state they share is never touched by two threads at once.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import inspect
+import logging
+import os
+import socket
+import threading
+import time
+from collections import Counter
+from collections.abc import Awaitable, Callable, Coroutine
+from typing import Any, Protocol, TypeVar
+
+from hobs.node.netfaults import NetFaults
+from hobs.protocol.codec import Rejected
+from hobs.protocol.control import InboxStats, ProcessStatus
+from hobs.protocol.keys import Keys, member
+from hobs.protocol.messages import ControlWire, Numbering, Sequences, Wire
+
+log = logging.getLogger("hobs")
+
+M = TypeVar("M")
+Kinds = type | tuple[type, ...]
+
+
+class TransportQuery(Protocol):
+    """A query as a transport delivers it."""
+
+    key: str
+    payload: bytes | None
+
+    def reply(self, key: str, payload: bytes) -> None: ...
+
+    def finish(self) -> None: ...
+
+
+class Transport(Protocol):
+    """What moves bytes for a ``Port``: publish, subscribe, query, liveliness."""
+
+    lock: threading.RLock
+    loop: asyncio.AbstractEventLoop | None
+    closed: bool
+
+    def subscribe(
+        self, key: str, handler: Callable[[str, bytes], None], inline: bool = False
+    ) -> None: ...
+
+    def unsubscribe(self, key: str) -> None: ...
+
+    def put(self, key: str, payload: bytes, *, block: bool = True, express: bool = False) -> None: ...
+
+    def queryable(self, key: str, handler: Callable[[TransportQuery], None]) -> None: ...
+
+    async def get(
+        self, key: str, payload: bytes | None = None, timeout: float = 1.0
+    ) -> list[tuple[str, bytes]]: ...
+
+    def watch_liveliness(self, key: str, handler: Callable[[str, bool], None]) -> None: ...
+
+    def token(self, key: str) -> None: ...
+
+    def untoken(self, key: str) -> None: ...
+
+    async def liveliness_get(self, key: str, timeout: float = 1.0) -> list[str]: ...
+
+    async def routed(self, keys: list[str], timeout: float) -> list[str]: ...
+
+    def spawn(self, coro: Coroutine[Any, Any, Any]) -> asyncio.Task: ...
+
+    def inbox_stats(self) -> InboxStats: ...
+
+    @property
+    def queryables(self) -> list[str]: ...
+
+
+class Request:
+    """A query to one of this process's queryables: its checked ``message`` (None without
+    a payload), or the ``error`` that turned it away; ``reply`` answers it."""
+
+    def __init__(
+        self,
+        port: Port,
+        query: TransportQuery,
+        message: Any = None,
+        error: Rejected | None = None,
+        sender: str | None = None,
+    ) -> None:
+        self.port = port
+        self.key = query.key
+        self.message = message
+        self.error = error
+        self.sender = sender
+        self._query = query
+
+    def reply(self, key: str, msg: Any) -> None:
+        self._query.reply(key, self.port.encode(msg))
+
+    def reply_payload(self, key: str, payload: bytes) -> None:
+        self._query.reply(key, payload)
+
+
+class Port:
+    """One process's view of the swarm (see the module docstring)."""
+
+    def __init__(
+        self,
+        transport: Transport,
+        wire: ControlWire,
+        role: str,
+        ident: int = 0,
+        *,
+        mode: str = "",
+        faults: NetFaults | None = None,
+    ) -> None:
+        self.transport = transport
+        self.wire = wire
+        self.keys: Keys = wire.keys
+        self.role = role
+        self.ident = ident
+        self.name = f"{role}/{ident}"
+        self.mode = mode
+        self.faults = faults
+        """Injected network faults on subscriptions that name their sender (None: off)."""
+        self.lock = transport.lock
+        self.rejected: Counter[str] = Counter()
+        self.sequences = Sequences()
+        self._numbering = Numbering()
+        self.started_wall = time.time()
+        self.pauses: list[float] = []
+        self._pause_handlers: list[Callable[[float], None]] = []
+        self.stopped = asyncio.Event()
+        self.exit_status = 0
+        self.failure: str | None = None
+        self.ready_event = asyncio.Event()
+        """Set once the process said it is ready (``ready``): its token is declared."""
+
+    @property
+    def loop(self) -> asyncio.AbstractEventLoop:
+        assert self.transport.loop is not None
+        return self.transport.loop
+
+    # -- lifetime ------------------------------------------------------------------------
+    def stop(self, status: int | None = None, why: str | None = None) -> None:
+        """End this process (from any thread), with exit ``status`` if given."""
+        if status is not None and not self.stopped.is_set():
+            self.exit_status = status
+        if why:
+            log.warning("%s", why)
+        self.loop.call_soon_threadsafe(self.stopped.set)
+
+    def fail(self, why: str) -> None:
+        """Stop as failed (exit status 1): what it would send next cannot be trusted."""
+        if self.failure is None:
+            self.failure = why
+            self.exit_status = 1
+            log.error("%s: stopping", why)
+        self.loop.call_soon_threadsafe(self.stopped.set)
+
+    def ready(self) -> None:
+        """The process is ready: declare its liveliness token (the others now count it)."""
+        self.transport.token(self.keys.alive(self.role, self.ident))
+        self.ready_event.set()
+
+    def withdraw(self) -> None:
+        """Undeclare the token: the others see this process leave (it may come back)."""
+        self.transport.untoken(self.keys.alive(self.role, self.ident))
+
+    def spawn(self, coro: Coroutine[Any, Any, Any]) -> asyncio.Task:
+        """Run ``coro`` for as long as the port lives (cancelled when it closes)."""
+        return self.transport.spawn(coro)
+
+    def on_pause(self, handler: Callable[[float], None]) -> None:
+        """``handler(seconds)`` after this process did not run for a while."""
+        self._pause_handlers.append(handler)
+
+    def paused(self, seconds: float) -> None:
+        """The runtime noticed a pause of ``seconds`` (or a test pretends one)."""
+        self.pauses.append(seconds)
+        for handler in self._pause_handlers:
+            handler(seconds)
+
+    # -- messages ------------------------------------------------------------------------
+    def encode(self, msg: Any, t: float = 0.0) -> bytes:
+        return self.wire.encode(msg, self.name, self._numbering.next, t)
+
+    def publish(
+        self, key: str, msg: Any, *, block: bool = True, express: bool = False, t: float = 0.0
+    ) -> bytes:
+        """Encode ``msg`` and put it on ``key``; returns the payload."""
+        payload = self.encode(msg, t)
+        self.transport.put(key, payload, block=block, express=express)
+        return payload
+
+    def publish_payload(
+        self, key: str, payload: bytes, *, block: bool = True, express: bool = False
+    ) -> None:
+        """Put an already encoded message (one kept to answer queries)."""
+        self.transport.put(key, payload, block=block, express=express)
+
+    def decode(self, kinds: Kinds, key: str, payload: bytes) -> Any:
+        """The message on ``key``, checked (stale control messages too); raises ``Rejected``."""
+        envelope = self.wire.decode(kinds, key, payload)
+        if envelope.seq is not None:
+            self.sequences.take(envelope)
+        return envelope.message
+
+    def reject(self, key: str, error: Rejected) -> None:
+        """Count a rejected message by reason; log each reason the first time only."""
+        self.rejected[error.reason] += 1
+        if self.rejected[error.reason] == 1:
+            log.warning(
+                "rejected a message on %s: %s (further %s rejects are counted, not logged)",
+                key,
+                error,
+                error.reason,
+            )
+
+    def subscribe(
+        self,
+        key: str,
+        kinds: Kinds,
+        handler: Callable[[Any], None],
+        *,
+        inline: bool = False,
+        sender: int | None = None,
+    ) -> None:
+        """``handler(message)`` for every well-formed ``kinds`` message on ``key``: on the
+        loop, or ``inline`` on the transport's thread (lockstep z: no hand-over). ``sender``
+        names the link for injected network faults (an agent label, 0 for the plant)."""
+
+        def deliver(k: str, payload: bytes) -> None:
+            try:
+                msg = self.decode(kinds, k, payload)
+            except Rejected as exc:
+                self.reject(k, exc)
+                return
+            handler(msg)
+
+        self.transport.subscribe(key, self._through_faults(deliver, sender), inline)
+
+    def subscribe_payload(self, key: str, handler: Callable[[str, bytes], None]) -> None:
+        """``handler(key, payload)`` unchecked (for tools that show any message)."""
+        self.transport.subscribe(key, handler)
+
+    def unsubscribe(self, key: str) -> None:
+        self.transport.unsubscribe(key)
+
+    def _through_faults(
+        self, deliver: Callable[[str, bytes], None], sender: int | None
+    ) -> Callable[[str, bytes], None]:
+        faults = self.faults
+        if faults is None or sender is None:
+            return deliver
+        lock = self.lock
+
+        def later(k: str, payload: bytes) -> None:
+            with lock:
+                if not self.transport.closed:
+                    deliver(k, payload)
+
+        def arrive(k: str, payload: bytes) -> None:
+            for delay in faults.decide(sender):
+                if delay <= 0:
+                    deliver(k, payload)
+                else:
+                    loop = self.loop
+                    loop.call_soon_threadsafe(loop.call_later, delay, later, k, payload)
+
+        return arrive
+
+    # -- queries -------------------------------------------------------------------------
+    def queryable(
+        self,
+        key: str,
+        handler: Callable[[Request], Awaitable[None] | None],
+        kinds: Kinds | None = None,
+    ) -> None:
+        """Answer queries on ``key``: ``handler(request)`` replies at once or, as a
+        coroutine, when it is done. A payload is decoded as one of ``kinds``; a query whose
+        payload is not one is counted and handed over with its ``error`` (to answer why)."""
+
+        def on_query(query: TransportQuery) -> None:
+            message, error = None, None
+            if query.payload is not None and kinds is not None:
+                try:
+                    message = self.decode(kinds, query.key, query.payload)
+                except Rejected as exc:
+                    self.reject(query.key, exc)
+                    error = exc
+            elif query.payload is not None:
+                error = Rejected("malformed", "this queryable takes no payload")
+                self.reject(query.key, error)
+            result = handler(Request(self, query, message, error))
+            if inspect.isawaitable(result):
+
+                async def finish() -> None:
+                    try:
+                        await result
+                    finally:
+                        query.finish()
+
+                self.spawn(finish())
+            else:
+                query.finish()
+
+        self.transport.queryable(key, on_query)
+
+    async def query(
+        self, key: str, kinds: Kinds, request: Any = None, timeout: float = 1.0
+    ) -> list[Any]:
+        """The well-formed ``kinds`` replies to a query on ``key`` within ``timeout`` s."""
+        payload = None if request is None else self.encode(request)
+        out = []
+        for k, body in await self.transport.get(key, payload, timeout):
+            try:
+                out.append(self.decode(kinds, k, body))
+            except Rejected as exc:
+                self.reject(k, exc)
+        return out
+
+    async def query_payloads(
+        self, key: str, payload: bytes | None = None, timeout: float = 1.0
+    ) -> list[tuple[str, bytes]]:
+        """The raw replies ``(key, payload)`` to a query (for tools)."""
+        return await self.transport.get(key, payload, timeout)
+
+    async def statuses(
+        self, key: str | None = None, timeout: float = 1.0
+    ) -> dict[str, ProcessStatus]:
+        """Every process's status (or those matching ``key``), by ``role/id``."""
+        out: dict[str, ProcessStatus] = {}
+        for k, body in await self.transport.get(key or self.keys.all_status, None, timeout):
+            try:
+                status = self.wire.read_status(k, body)
+            except Rejected as exc:
+                self.reject(k, exc)
+                continue
+            out[f"{status.role}/{status.id}"] = status
+        return out
+
+    async def status_of(self, name: str, timeout: float = 1.0) -> ProcessStatus | None:
+        role, _, ident = name.partition("/")
+        found = await self.statuses(self.keys.status(role, int(ident)), timeout)
+        return found.get(name)
+
+    def serve_status(self, provider: Callable[[dict[str, Any]], ProcessStatus]) -> None:
+        """Answer ``status/<role>/<id>`` with ``provider(common)``, where ``common`` holds the
+        fields every process status has (``ProcessStatus``)."""
+        key = self.keys.status(self.role, self.ident)
+        self.queryable(key, lambda request: request.reply(key, provider(self.common_status())))
+
+    def common_status(self) -> dict[str, Any]:
+        now = time.time()
+        return {
+            "role": self.role,
+            "id": self.ident,
+            "pid": os.getpid(),
+            "host": socket.gethostname(),
+            "started": self.started_wall,
+            "uptime_s": now - self.started_wall,
+            "mode": self.mode,
+            "rejected": dict(self.rejected),
+            "queryables": list(self.transport.queryables),
+            "pauses": len(self.pauses),
+            "paused_s": float(sum(self.pauses)),
+            "inbox": self.transport.inbox_stats(),
+        }
+
+    # -- membership ----------------------------------------------------------------------
+    def watch(self, handler: Callable[[str, int, bool], None], role: str = "*") -> None:
+        """``handler(role, id, alive)`` for every member's token (``role``: one role
+        only), the ones alive now included."""
+        keys = self.keys
+
+        def on_token(key: str, alive: bool) -> None:
+            who = member(keys.parse(key) or ())
+            if who is not None:
+                handler(who[0], who[1], alive)
+
+        self.transport.watch_liveliness(f"{keys.prefix}/alive/{role}/*", on_token)
+
+    async def alive_now(self, timeout: float = 1.0) -> set[str]:
+        """``role/id`` of every member whose token is alive now."""
+        out = set()
+        for key in await self.transport.liveliness_get(self.keys.all_alive, timeout):
+            who = member(self.keys.parse(key) or ())
+            if who is not None:
+                out.add(f"{who[0]}/{who[1]}")
+        return out
+
+    async def routed(self, keys: list[str], timeout: float) -> list[str]:
+        """Wait until each of ``keys`` has a subscriber; returns those still without one."""
+        return await self.transport.routed(keys, timeout)
+
+
+def wire_for(swarm: str, design: Any | None) -> ControlWire:
+    """The full wire of a design's swarm, or the control plane only without one."""
+    return ControlWire(swarm) if design is None else Wire.of(swarm, design)

@@ -1,0 +1,333 @@
+"""The control plane's messages: one frozen dataclass per kind, checked like the data plane.
+
+Every kind names its wire ``KIND`` and who may send it (``SENDERS``: roles, or a single
+``role/id``). Kinds marked ``CONTROL`` change what a process does (a partition, a hold, a
+command, a fault): they carry a per-sender sequence number, and a receiver turns away one
+that is not newer than the last it took from that sender as ``stale`` (a replayed
+command). ``check(m)`` is each kind's own validation against the swarm's size.
+
+Status replies (``status/<role>/<id>``) are one schema per role, each a ``ProcessStatus``
+with the fields every process has first.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import ClassVar
+
+from hobs.protocol.codec import Rejected
+from hobs.protocol.keys import ROLES
+
+LAUNCHER_OPS = ("kill", "restart", "stop", "cont")
+COMMAND_OPS = ("set", "remove", "add")
+OPERATORS = ("cli", "launcher")
+"""Roles that may send commands and launcher requests."""
+
+
+def check_labels(labels: list[int], m: int, what: str) -> None:
+    if not all(1 <= j <= m for j in labels):
+        raise Rejected("malformed", f"{what}: agent labels must be 1..{m}")
+
+
+def check_member(name: str, m: int, what: str) -> None:
+    """``role/id`` of a swarm member: an agent 1..m, or plant, topology, recorder 0."""
+    role, _, ident = name.partition("/")
+    if role not in ROLES or not ident.isdigit():
+        raise Rejected("malformed", f"{what} {name!r} is not a member")
+    if (role == "agent" and not 1 <= int(ident) <= m) or (role != "agent" and ident != "0"):
+        raise Rejected("malformed", f"{what} {name!r} is not a member of this swarm")
+
+
+# -- commands and requests ------------------------------------------------------------
+@dataclass(frozen=True)
+class Command:
+    """A runtime change for the topology controller: ``set``, ``remove`` or ``add``."""
+
+    KIND: ClassVar[str] = "command"
+    SENDERS: ClassVar[tuple[str, ...]] = OPERATORS
+    CONTROL: ClassVar[bool] = True
+    op: str
+    agent: int
+    neighbors: list[int] | None = None
+    at: float | None = None
+    force: bool = False
+
+    def check(self, m: int) -> None:
+        if self.op not in COMMAND_OPS:
+            raise Rejected("malformed", f"operation {self.op!r}")
+        check_labels([self.agent], m, "agent")
+        if self.neighbors is not None:
+            check_labels(self.neighbors, m, "neighbors")
+
+
+@dataclass(frozen=True)
+class CommandReply:
+    """The topology controller's answer: accepted (from ``at`` on) or refused, and why."""
+
+    KIND: ClassVar[str] = "command_reply"
+    SENDERS: ClassVar[tuple[str, ...]] = ("topology/0",)
+    ok: bool
+    message: str
+    at: float | None = None
+
+
+@dataclass(frozen=True)
+class LauncherRequest:
+    """``control/launcher``: kill, restart, stop or cont a member (``who`` is ``role/id``)."""
+
+    KIND: ClassVar[str] = "launcher_request"
+    SENDERS: ClassVar[tuple[str, ...]] = ("cli",)
+    CONTROL: ClassVar[bool] = True
+    op: str
+    who: str
+
+    def check(self, m: int) -> None:
+        if self.op not in LAUNCHER_OPS:
+            raise Rejected("malformed", f"unknown operation {self.op!r}")
+        check_member(self.who, m, "who")
+
+
+@dataclass(frozen=True)
+class LauncherReply:
+    KIND: ClassVar[str] = "launcher_reply"
+    SENDERS: ClassVar[tuple[str, ...]] = ("launcher/0",)
+    ok: bool
+    message: str
+
+
+# -- from the launcher to the swarm ---------------------------------------------------
+@dataclass(frozen=True)
+class Partition:
+    """``control/network``: the agents split into ``groups`` that hear only each other
+    (``None``: the partition heals)."""
+
+    KIND: ClassVar[str] = "partition"
+    SENDERS: ClassVar[tuple[str, ...]] = ("launcher/0",)
+    CONTROL: ClassVar[bool] = True
+    groups: list[list[int]] | None
+
+    def check(self, m: int) -> None:
+        for g in self.groups or []:
+            check_labels(g, m, "groups")
+        if self.groups is not None:
+            labels = [j for g in self.groups for j in g]
+            if len(labels) != len(set(labels)):
+                raise Rejected("malformed", "groups overlap")
+
+
+@dataclass(frozen=True)
+class HoldFor:
+    """``control/plant``, lockstep: hold the stream until ``member`` (restarting) is alive."""
+
+    KIND: ClassVar[str] = "hold_for"
+    SENDERS: ClassVar[tuple[str, ...]] = ("launcher/0",)
+    CONTROL: ClassVar[bool] = True
+    member: str
+
+    def check(self, m: int) -> None:
+        check_member(self.member, m, "member")
+
+
+@dataclass(frozen=True)
+class Release:
+    """``control/plant``, lockstep: the scripted hold before sample ``k`` is over."""
+
+    KIND: ClassVar[str] = "release"
+    SENDERS: ClassVar[tuple[str, ...]] = ("launcher/0",)
+    CONTROL: ClassVar[bool] = True
+    k: int
+
+    def check(self, m: int) -> None:
+        if self.k < 0:
+            raise Rejected("malformed", f"release of sample {self.k}")
+
+
+@dataclass(frozen=True)
+class FaultRecord:
+    """``fault``: a fault the launcher injected (for the recording and the live view);
+    ``wall`` is when it acted (Unix seconds)."""
+
+    KIND: ClassVar[str] = "fault"
+    SENDERS: ClassVar[tuple[str, ...]] = ("launcher/0",)
+    CONTROL: ClassVar[bool] = True
+    action: str
+    target: str
+    detail: str
+    wall: float
+
+
+@dataclass(frozen=True)
+class RollCall:
+    """A joining agent's query for its neighbours' ``z(0)``: it sends its own ``z`` from
+    event ``sends_from`` on (wait for it from there)."""
+
+    KIND: ClassVar[str] = "roll_call"
+    SENDERS: ClassVar[tuple[str, ...]] = ("agent",)
+    agent: int
+    sends_from: int
+
+    def check(self, m: int) -> None:
+        check_labels([self.agent], m, "agent")
+
+
+# -- status ---------------------------------------------------------------------------
+@dataclass(frozen=True)
+class InboxStats:
+    wakeups: int = 0
+    delivered: int = 0
+    dropped: int = 0
+
+
+@dataclass(frozen=True)
+class ProcessStatus:
+    """What every process says about itself."""
+
+    role: str
+    id: int
+    pid: int
+    host: str
+    started: float
+    """Unix time the process started."""
+    uptime_s: float
+    mode: str
+    rejected: dict[str, int]
+    """Messages turned away, by reason (``codec.REASONS``)."""
+    queryables: list[str]
+    pauses: int
+    """Times this process did not run for half a lease or more (stopped, or starved)."""
+    paused_s: float
+    inbox: InboxStats
+
+
+@dataclass(frozen=True)
+class ClockSeen:
+    wall0: float
+    speed: float
+
+
+@dataclass(frozen=True)
+class LastZ:
+    j: int
+    k: int
+    z: list[float]
+
+
+@dataclass(frozen=True)
+class AgentStatus(ProcessStatus):
+    KIND: ClassVar[str] = "status.agent"
+    SENDERS: ClassVar[tuple[str, ...]] = ("agent",)
+    event: int
+    """The event ``j`` being worked on (the last one when finished)."""
+    iteration: int
+    """Iterations of that event done."""
+    started_run: bool
+    finished: bool
+    quiescent_at: int | None
+    """Lockstep: the sample before which this agent waits with nothing in flight."""
+    awaiting_plant: bool
+    partition: list[list[int]] | None
+    sample: int
+    """The next sample this agent expects."""
+    neighbors: list[int]
+    graph_version: int | None
+    graph_latest: int | None
+    horizon: float | None
+    counts: dict[str, int]
+    late: int
+    missing: int
+    iteration_period_s: dict[str, float]
+    slot_lateness_s: dict[str, float]
+    alive: dict[str, bool]
+    """Every member this agent has seen, by ``role/id``: alive or not."""
+    listening: list[int]
+    network_faults: dict[str, int]
+    first_event: dict[str, int]
+    sends_from_event: int
+    clock: ClockSeen | None
+    estimate: list[float]
+    last_z: LastZ | None
+
+
+@dataclass(frozen=True)
+class PlantStatus(ProcessStatus):
+    KIND: ClassVar[str] = "status.plant"
+    SENDERS: ClassVar[tuple[str, ...]] = ("plant/0",)
+    sample: int
+    """Samples streamed so far."""
+    t: float
+    total: int
+    waiting_for: list[str]
+    held_at: int | None
+
+
+@dataclass(frozen=True)
+class TopologyStatus(ProcessStatus):
+    KIND: ClassVar[str] = "status.topology"
+    SENDERS: ClassVar[tuple[str, ...]] = ("topology/0",)
+    t: float
+    horizon: float
+    versions: int
+    graph_version: int | None
+    neighbors: list[list[int]] | None
+    absent: list[int]
+    changes: list[str]
+    refused: int
+    alive: list[int]
+
+
+@dataclass(frozen=True)
+class RecorderStatus(ProcessStatus):
+    KIND: ClassVar[str] = "status.recorder"
+    SENDERS: ClassVar[tuple[str, ...]] = ("recorder/0",)
+    t: float
+    written: int
+    pending: int
+    path: str
+    estimates: dict[str, int]
+    degraded: bool
+    write_errors: int
+    last_write_error: str | None
+    unwritten: int
+    lost: int
+    after_close: int
+
+
+@dataclass(frozen=True)
+class MemberState:
+    pid: int | None
+    running: bool
+
+
+@dataclass(frozen=True)
+class LauncherStatus(ProcessStatus):
+    KIND: ClassVar[str] = "status.launcher"
+    SENDERS: ClassVar[tuple[str, ...]] = ("launcher/0",)
+    t: float
+    members: dict[str, MemberState]
+    faults_done: list[str]
+    released: list[int]
+
+
+STATUS_OF_ROLE: dict[str, type[ProcessStatus]] = {
+    "agent": AgentStatus,
+    "plant": PlantStatus,
+    "topology": TopologyStatus,
+    "recorder": RecorderStatus,
+    "launcher": LauncherStatus,
+}
+KINDS: dict[str, type] = {
+    cls.KIND: cls
+    for cls in (
+        Command,
+        CommandReply,
+        LauncherRequest,
+        LauncherReply,
+        Partition,
+        HoldFor,
+        Release,
+        FaultRecord,
+        RollCall,
+        *STATUS_OF_ROLE.values(),
+    )
+}
+"""Every control-plane kind by its wire name."""
