@@ -4,14 +4,17 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import os
 from collections.abc import AsyncIterator
 from typing import Any
 
 from hobs.deploy import registry
 from hobs.errors import HobsError
 from hobs.node import session
-from hobs.protocol.keys import Keys, check_swarm, member
 from hobs.node.bridge import Link
+from hobs.node.port import Port
+from hobs.protocol.keys import check_swarm
+from hobs.protocol.messages import ControlWire
 
 
 def add_client_arguments(p: Any) -> None:
@@ -63,18 +66,31 @@ def resolve(swarm: str | None, connect: list[str]) -> tuple[str, list[str], dict
 
 @contextlib.asynccontextmanager
 async def joined(
-    swarm: str, endpoints: list[str], listen: bool | list[str] = True
-) -> AsyncIterator[tuple[Link, Keys]]:
-    """A session in the swarm, listening on a free port, on ``listen`` when it is a list, or
-    not at all. Without listening it only talks to the ``endpoints`` it connects to, and the
-    other members never link to it: a command for one process then costs the rest nothing
-    (a new peer makes every member it links to exchange state)."""
+    swarm: str,
+    endpoints: list[str],
+    listen: bool | list[str] = True,
+    *,
+    wire: ControlWire | None = None,
+    role: str = "cli",
+    ident: int | None = None,
+) -> AsyncIterator[Port]:
+    """A port in the swarm (``cli/<pid>`` unless ``role`` and ``ident`` say otherwise),
+    listening on a free port, on ``listen`` when it is a list, or not at all. Without
+    listening it only talks to the ``endpoints`` it connects to, and the other members never
+    link to it: a command for one process then costs the rest nothing (a new peer makes
+    every member it links to exchange state). ``wire``: the swarm's full wire, when the
+    command knows the design (else only the control plane is decoded)."""
     if isinstance(listen, list):
         ports = listen
     else:
         ports = [session.endpoint(session.free_ports(1)[0])] if listen else []
     async with Link(session.config(ports, endpoints)) as link:
-        yield link, Keys(swarm)
+        yield Port(
+            link,
+            wire or ControlWire(swarm),
+            role,
+            os.getpid() if ident is None else ident,
+        )
 
 
 def member_endpoint(entry: dict[str, Any] | None, name: str, endpoints: list[str]) -> list[str]:
@@ -85,21 +101,20 @@ def member_endpoint(entry: dict[str, Any] | None, name: str, endpoints: list[str
 
 
 async def wait_for(
-    link: Link, keys: Keys, wanted: set[str], timeout: float, seen: set[str] | None = None
+    port: Port, wanted: set[str], timeout: float, seen: set[str] | None = None
 ) -> set[str]:
     """Wait until the ``role/id`` members in ``wanted`` are seen alive; returns those seen
     (``seen``, when given, fills as they come)."""
     seen = set() if seen is None else seen
     event = asyncio.Event()
 
-    def on_alive(key: str, alive: bool) -> None:
-        who = member(keys.parse(key) or ())
-        if who is not None and alive:
-            seen.add(f"{who[0]}/{who[1]}")
+    def on_member(role: str, ident: int, alive: bool) -> None:
+        if alive:
+            seen.add(f"{role}/{ident}")
             if wanted <= seen:
                 event.set()
 
-    link.watch_liveliness(keys.all_alive, on_alive)
+    port.watch(on_member)
     with contextlib.suppress(TimeoutError):
         await asyncio.wait_for(event.wait(), timeout)
     return seen
