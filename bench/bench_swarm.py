@@ -69,7 +69,7 @@ PING = textwrap.dedent("""
 
 def free_ports(count: int) -> list[int]:
     sys.path.insert(0, str(ROOT))
-    from hobs.protocol.session import free_ports as fp
+    from hobs.node.session import free_ports as fp
 
     return fp(count)
 

@@ -12,9 +12,9 @@ import msgpack
 import numpy as np
 import zenoh
 
+from hobs.node.bridge import Link
 from hobs.protocol import codec
 from hobs.protocol.keys import Keys
-from hobs.protocol.link import Link
 
 
 def _repack(payload: bytes, **change) -> bytes:

@@ -152,7 +152,7 @@ def test_graph_is_the_config_s_and_draws(live, tmp_path) -> None:
 
 
 def test_errors_are_one_line_with_status_2_and_nothing_hangs(live) -> None:
-    from hobs.protocol.session import endpoint, free_ports
+    from hobs.node.session import endpoint, free_ports
 
     cases = [
         (["ls", "--swarm", "nosuch"], "no swarm named 'nosuch' is running here"),

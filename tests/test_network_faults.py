@@ -7,7 +7,7 @@ import re
 import numpy as np
 import pytest
 
-from hobs.protocol.netfaults import NetFaults
+from hobs.node.netfaults import NetFaults
 from tests.conftest import EXAMPLES
 from tests.swarm import swarm_up
 from tests.test_resilience import relative

@@ -19,9 +19,9 @@ import numpy as np
 import pytest
 
 from hobs import cli
+from hobs.node.session import endpoint, free_ports
 from hobs.protocol.keys import Keys
 from hobs.protocol.messages import Wire
-from hobs.protocol.session import endpoint, free_ports
 from hobs.recorder import process as recorder
 from hobs.recorder.store import Recording, Store, recent_faults, vector
 
@@ -306,8 +306,8 @@ def test_a_recorder_started_on_a_full_disk_exits_74_with_one_line(disk, tmp_path
 
 
 def test_a_recorder_stopped_while_the_disk_is_full_exits_74_naming_the_rows(disk, tmp_path) -> None:
-    from hobs.protocol.link import Link
-    from hobs.protocol.session import config
+    from hobs.node.bridge import Link
+    from hobs.node.session import config
 
     db = disk.path / "run" / "recording.db"
     port, mine = free_ports(2)

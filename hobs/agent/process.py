@@ -1,8 +1,8 @@
-"""``hobs agent CONFIG --id I``: one agent as an asyncio process over Zenoh.
+"""``hobs agent CONFIG --id I``: one agent as ``run(port, design, settings)``.
 
 The shell around ``AgentNode``: it subscribes to ``y_i``, to the z of its current and
 coming neighbours, to the graph and the plant's clock, watches who is alive, and turns
-every message (checked by ``Wire``) into a call on the node. In realtime mode it also
+every message (checked by the port) into a call on the node. In realtime mode it also
 keeps the slot timer: iteration ``k`` of event ``j`` may run from ``tau_k`` on, as soon as
 its inputs are in, and runs at the latest ``DEADLINE`` of the way through its slot with
 what has arrived.
@@ -20,23 +20,21 @@ import contextlib
 import io
 import logging
 import time
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
-import msgpack
 import numpy as np
-import zenoh
 
 from hobs.agent.node import FUTURE_EVENTS, AgentNode
+from hobs.core.design import Design
 from hobs.core.estimator import iteration_time
-from hobs.deploy.runtime import EXIT_REJOIN, Process, resume_file
 from hobs.files import write_atomic
-from hobs.protocol import codec
-from hobs.protocol.codec import Rejected
-from hobs.protocol.keys import member
-from hobs.protocol.messages import Clock
-from hobs.node.netfaults import NetFaults
+from hobs.node.port import Port, Request
+from hobs.node.runtime import EXIT_REJOIN
 from hobs.node.session import LEASE_MS
+from hobs.protocol.codec import Rejected
+from hobs.protocol.control import AgentStatus, ClockSeen, LastZ, Partition, PlantStatus, RollCall
+from hobs.protocol.messages import Clock, Estimate, GraphUpdate, Samples, Z
 
 log = logging.getLogger("hobs")
 
@@ -64,16 +62,37 @@ CUT_OFF_WITHIN = 3.0
 means the swarm cut this agent off (it was frozen past the lease): it then rejoins."""
 
 
-class AgentShell:
-    """Zenoh in, Zenoh out, and the clock, around one ``AgentNode``."""
+def resume_file(agent: int) -> str:
+    """The file in the run directory where agent ``agent``, cut off in realtime, leaves its
+    estimate and local observer for the process the launcher starts in its place."""
+    return f"resume-agent-{agent}.npz"
 
-    def __init__(self, proc: Process, agent: int) -> None:
-        self.proc = proc
-        self.id = agent
-        self.keys = proc.keys
-        self.wire = proc.wire
-        self.lockstep = proc.mode == "lockstep"
-        self.node = AgentNode(proc.design, agent, self.lockstep, self)
+
+@dataclass(frozen=True)
+class AgentSettings:
+    """How agent ``agent`` runs: realtime ``speed``; ``supervised``: started by a launcher,
+    which starts it again when it exits with ``EXIT_REJOIN``; ``run_dir``: the launcher's
+    run directory (where a cut-off agent leaves its state); ``resume``: the state a cut-off
+    predecessor left (``resume_file``)."""
+
+    agent: int
+    speed: float = 1.0
+    supervised: bool = False
+    run_dir: Path | None = None
+    resume: Path | None = None
+
+
+class AgentShell:
+    """The port in, the port out, and the clock, around one ``AgentNode``."""
+
+    def __init__(self, port: Port, design: Design, settings: AgentSettings) -> None:
+        self.port = port
+        self.design = design
+        self.settings = settings
+        self.id = settings.agent
+        self.keys = port.keys
+        self.lockstep = port.mode == "lockstep"
+        self.node = AgentNode(design, self.id, self.lockstep, self)
         self.history: collections.OrderedDict[tuple[int, int], bytes] = collections.OrderedDict()
         self.graph_ready = asyncio.Event()
         self.finished = asyncio.Event()
@@ -97,24 +116,23 @@ class AgentShell:
         self.rejoin_at = 0
         """After a rejoin: the first sample it may join at (what comes before was sent
         before this agent was cut off, and is still on its way)."""
-        proc.status_extra = self.status
-        proc.on_resumed = self.on_resumed
-        if getattr(proc, "resume", None) is not None and not self.lockstep:
-            self._take_state(proc.resume)
+        if settings.resume is not None and not self.lockstep:
+            self._take_state(settings.resume)
 
     # -- Outputs of the node -------------------------------------------------------------
     def publish_z(self, j: int, k: int, t: float, z: np.ndarray) -> None:
         if self.silent:
             return
         if not np.isfinite(z).all():
-            self.proc.fail(f"agent {self.id}: z of event {j}, iteration {k} is not finite")
+            self.port.fail(f"agent {self.id}: z of event {j}, iteration {k} is not finite")
             return
-        payload = self.wire.z(self.id, j, k, t, z)
+        payload = self.port.publish(
+            self.keys.z(self.id, j, k), Z(self.id, j, k, t, z), block=self.lockstep, express=True
+        )
         self.history[(j, k)] = payload
         self.last_z = (j, k, z.copy())
-        while len(self.history) > HISTORY_EVENTS * self.proc.design.q:
+        while len(self.history) > HISTORY_EVENTS * self.design.q:
             self.history.popitem(last=False)
-        self.proc.link.put(self.keys.z(self.id, j, k), payload, block=self.lockstep, express=True)
         now = time.perf_counter()
         if k > 0 and self._last_iteration:
             self.iteration_times.append(now - self._last_iteration)
@@ -124,30 +142,23 @@ class AgentShell:
         if self.silent:
             return
         if not np.isfinite(x).all():
-            self.proc.fail(f"agent {self.id}: its estimate of event {j} is not finite")
+            self.port.fail(f"agent {self.id}: its estimate of event {j} is not finite")
             return
-        self.proc.link.put(
-            self.keys.estimate(self.id), self.wire.estimate(self.id, j, t, x), block=True
-        )
+        self.port.publish(self.keys.estimate(self.id), Estimate(self.id, j, t, x))
         if self.node.finished:
             self.finished.set()
 
     def listen_to(self, agents: set[int]) -> None:
         for s in agents:
-            self.proc.link.subscribe(self.keys.z_of(s), self.on_z, inline=self.lockstep, sender=s)
+            self.port.subscribe(self.keys.z_of(s), Z, self.on_z, inline=self.lockstep, sender=s)
 
     # -- messages ------------------------------------------------------------------------
-    def on_y(self, sample: zenoh.Sample) -> None:
-        try:
-            msg = self.wire.read_samples(self.id, sample.payload.to_bytes())
-        except Rejected as exc:
-            self.proc.reject(str(sample.key_expr), exc)
-            return
+    def on_y(self, msg: Samples) -> None:
         if self.awaiting_plant or (msg.k0 < self.rejoin_at and not self.node.started):
             self.node.counts["samples_before_rejoin"] += msg.y.shape[0]
             return
         if self.node.started and msg.k0 > self._plausible_sample():
-            self.proc.reject(str(sample.key_expr), Rejected("future", f"samples from {msg.k0}"))
+            self.port.reject(self.keys.y(self.id), Rejected("future", f"samples from {msg.k0}"))
             return
         if not self.node.started and self.node.next_sample == 0:
             if msg.k0 > 0:
@@ -162,7 +173,7 @@ class AgentShell:
     def _plausible_sample(self) -> int:
         """The furthest sample the plant can have sent by now: in lockstep a few events past
         ours (the plant never runs further ahead), in realtime the clock's sample now."""
-        d, node = self.proc.design, self.node
+        d, node = self.design, self.node
         if self.lockstep or self.clock is None:
             return node.next_sample + FUTURE_EVENTS * d.event_samples
         now = (time.time() - self.clock.wall0) * self.clock.speed
@@ -171,20 +182,14 @@ class AgentShell:
     def rejected(self) -> dict[str, int]:
         """Messages turned away, by reason: malformed on the wire (the codec's reasons), or
         implausible to the estimator (``future``, ``stale``, ``duplicate``)."""
-        out = collections.Counter(self.proc.rejected)
+        out = collections.Counter(self.port.rejected)
         c = self.node.counts
         for reason in ("future", "stale", "duplicate"):
             out[reason] += c[f"rejected_{reason}"]
         out["stale"] += c["blocks_stale"]
         return {reason: n for reason, n in sorted(out.items()) if n}
 
-    def on_z(self, sample: zenoh.Sample) -> None:
-        key = str(sample.key_expr)
-        try:
-            msg = self.wire.read_z(self.keys.parse(key) or (), sample.payload.to_bytes())
-        except Rejected as exc:
-            self.proc.reject(key, exc)
-            return
+    def on_z(self, msg: Z) -> None:
         if msg.agent == self.id:
             return
         before = (self.node.event, self.node.done)
@@ -192,26 +197,16 @@ class AgentShell:
         if not self.lockstep and (self.node.event, self.node.done) != before:
             self._schedule_slot()
 
-    def on_graph(self, sample: zenoh.Sample) -> None:
-        try:
-            update = self.wire.read_graph(sample.payload.to_bytes())
-        except Rejected as exc:
-            self.proc.reject(str(sample.key_expr), exc)
-            return
+    def on_graph(self, update: GraphUpdate) -> None:
         if not self.node.on_graph(update):
             self.node.counts["graph_repeated"] += 1  # as the answer to our query, or a replay
         if len(self.node.timeline):
             self.graph_ready.set()
 
-    def on_clock(self, sample: zenoh.Sample) -> None:
-        try:
-            clock = self.wire.read_clock(sample.payload.to_bytes())
-        except Rejected as exc:
-            self.proc.reject(str(sample.key_expr), exc)
-            return
+    def on_clock(self, clock: Clock) -> None:
         first = self.clock is None
         if not first and clock.k < self.clock.k:
-            self.proc.reject(str(sample.key_expr), Rejected("stale", f"clock at sample {clock.k}"))
+            self.port.reject(self.keys.clock, Rejected("stale", f"clock at sample {clock.k}"))
             return
         self.clock = clock
         early = self.lockstep and self.node.next_sample > 0 and self.node.joined_at is None
@@ -225,7 +220,7 @@ class AgentShell:
         log.info(
             "joined the running swarm at sample %d (t = %.6g s): first event %d%s",
             k,
-            k * self.proc.design.h,
+            k * self.design.h,
             self.node.event,
             f"; listens until event {self.node.speaks_from} before it sends"
             if self.node.speaks_from > self.node.event
@@ -234,7 +229,7 @@ class AgentShell:
         if not self.lockstep and self.clock is not None:
             self._schedule_slot()
         if self.node.roll_call:
-            self.proc.link.spawn(self._roll_call(self.node.event))
+            self.port.spawn(self._roll_call(self.node.event))
 
     async def _roll_call(self, j: int) -> None:
         """Lockstep, on joining: the ``z(0)`` of event ``j`` every neighbour sent before this
@@ -242,23 +237,21 @@ class AgentShell:
         says from which event this agent sends its own z, so that every neighbour waits for
         it from that event on, whenever its first z arrives (one that only listens first
         would otherwise be waited for from wherever each neighbour happened to be)."""
-        plan = msgpack.packb({"agent": self.id, "sends_from": self.node.speaks_from})
-        replies = await self.proc.link.get(
-            f"{self.keys.prefix}/agent/*/z/{j}/0", payload=plan, timeout=0.5
+        replies = await self.port.query(
+            f"{self.keys.prefix}/agent/*/z/{j}/0",
+            Z,
+            RollCall(self.id, self.node.speaks_from),
+            timeout=0.5,
         )
-        with self.proc.link.lock:
-            for sample in replies:
-                self.on_z(sample)
+        with self.port.lock:
+            for msg in replies:
+                self.on_z(msg)
             self.node.roll_call_done()
 
-    def on_alive(self, key: str, alive: bool) -> None:
-        who = member(self.keys.parse(key) or ())
-        if who is None:
-            return
-        role, ident = who
+    def on_member(self, role: str, ident: int, alive: bool) -> None:
         name = f"{role}/{ident}"
         if self.node.started and self.alive_members.get(name) != alive and role != "cli":
-            d, node = self.proc.design, self.node
+            d, node = self.design, self.node
             ending = node.finished or (node.event >= d.events and node.done >= d.q - 1)
             log.info(
                 "%s %s (event %d, iteration %d)",
@@ -277,14 +270,14 @@ class AgentShell:
         elif role == "topology":
             self.node.on_topology_alive(alive)
             if alive and not self.graph_ready.is_set():
-                self.proc.link.spawn(self._query_graph())
+                self.port.spawn(self._query_graph())
 
     # -- cut off and back ---------------------------------------------------------------
     def on_resumed(self, paused: float) -> None:
         """The process did not run for ``paused`` seconds (see ``runtime.heartbeat``): past
         most of the lease the others have counted it dead; a shorter pause is a cut-off only
         if it also sees the others' tokens go."""
-        with self.proc.link.lock:
+        with self.port.lock:
             self.paused_at = time.monotonic()
             if paused >= SURELY_CUT_OFF * LEASE_MS / 1000:
                 self.lost_at = self.paused_at
@@ -309,17 +302,17 @@ class AgentShell:
         graph, at = False, None
         while time.monotonic() < deadline:
             graph = graph or bool(await self._query_graph())
-            for sample in await self.proc.link.get(self.keys.status("plant"), timeout=0.5):
-                with contextlib.suppress(Exception):
-                    at = int(msgpack.unpackb(sample.payload.to_bytes(), raw=False)["sample"])
-                    deadline = min(deadline, time.monotonic() + GRAPH_AFTER_PLANT)
+            plant = await self.port.status_of("plant/0", timeout=0.5)
+            if isinstance(plant, PlantStatus):
+                at = plant.sample
+                deadline = min(deadline, time.monotonic() + GRAPH_AFTER_PLANT)
             if at is not None and graph:
                 break
-            await asyncio.sleep(0.2)
-        with self.proc.link.lock:
+            await asyncio.sleep(0.2)  # a member that is not back yet answers no query
+        with self.port.lock:
             self.rejoin_at = at or 0
             self.awaiting_plant = False
-            self.proc.link.token(self.keys.alive("agent", self.id))
+            self.port.ready()
         if not graph:
             log.warning("no answer from the topology controller: joining with the graph it had")
         log.info("the plant is at sample %s: joining there", at)
@@ -327,14 +320,14 @@ class AgentShell:
     def rejoin(self) -> None:
         old = self.node
         where = f"event {old.event}, iteration {old.done}"
-        if self.proc.supervised:
+        if self.settings.supervised:
             # Zenoh does not always restore every link of a peer its neighbours dropped; a
             # new process connects to every member, as a restarted agent does. Meanwhile
             # this one sends nothing: what it would compute now is of a past it missed.
             self.silent = True
-            if not self.lockstep and self.proc.run_dir is not None:
+            if not self.lockstep and self.settings.run_dir is not None:
                 self._leave_state(old)
-            self.proc.leave(
+            self.port.stop(
                 EXIT_REJOIN,
                 f"cut off from the swarm at {where} (the others counted this agent dead): "
                 "exiting, for the launcher to start it again",
@@ -349,10 +342,10 @@ class AgentShell:
         # what the plant sent before we were cut off may still be on its way: join at a
         # block from the sample the plant says it is at
         self.awaiting_plant = True
-        self.proc.link.spawn(self._find_stream())
+        self.port.spawn(self._find_stream())
         # the others see this agent leave, and come back once it knows where the stream is:
         # they wait for it from its new first z
-        self.proc.link.untoken(self.keys.alive("agent", self.id))
+        self.port.withdraw()
         log.warning(
             "cut off from the swarm at %s (the others counted this agent dead): rejoining as a "
             "newcomer",
@@ -370,18 +363,18 @@ class AgentShell:
             resume_from=np.array([node.next_sample, node.event - 1]),
         )
         try:
-            write_atomic(self.proc.run_dir / resume_file(self.id), buffer.getvalue())
+            write_atomic(self.settings.run_dir / resume_file(self.id), buffer.getvalue())
         except OSError as exc:
             log.warning("could not leave the state for the next process: %s", exc)
 
     def _take_state(self, path: Path) -> None:
         """The state a cut-off predecessor left (validated: a bad file is ignored)."""
-        a = self.proc.design.agents[self.id - 1]
+        a = self.design.agents[self.id - 1]
         try:
             with np.load(path, allow_pickle=False) as f:
                 estimate, w, at = f["estimate"], f["w"], f["resume_from"]
             if (
-                estimate.shape != (self.proc.design.n,)
+                estimate.shape != (self.design.n,)
                 or w.shape != a.w0.shape
                 or at.shape != (2,)
                 or not (np.isfinite(estimate).all() and np.isfinite(w).all())
@@ -398,41 +391,27 @@ class AgentShell:
         self.node.resume_from = (int(at[0]), int(at[1]))
         log.info("goes on from the state its predecessor left at sample %d", int(at[0]))
 
-    def on_network(self, sample: zenoh.Sample) -> None:
-        """The launcher starts or heals a partition (``{"groups": [[...], ...]}`` or ``None``)."""
-        try:
-            body = msgpack.unpackb(sample.payload.to_bytes(), raw=False)
-            groups = body.get("groups")
-            if groups is not None:
-                groups = [
-                    codec.neighbor_table([g] * self.proc.design.m, self.proc.design.m)[0]
-                    for g in groups
-                ]
-        except (Rejected, ValueError, AttributeError, TypeError, msgpack.UnpackException) as exc:
-            self.proc.reject(
-                str(sample.key_expr), exc if isinstance(exc, Rejected) else Rejected("malformed")
-            )
-            return
-        self.proc.link.faults.partition(groups)
+    def on_network(self, msg: Partition) -> None:
+        """The launcher starts or heals a partition."""
+        groups = msg.groups
+        if self.port.faults is not None:
+            self.port.faults.partition(groups)
         self.node.partition(groups)
         log.warning("network partition %s", groups if groups is not None else "healed")
 
-    def on_z_query(self, query: zenoh.Query) -> None:
-        chunks = self.keys.parse(str(query.key_expr)) or ()
-        if query.payload is not None:  # a joiner's roll call: from when to wait for it
-            with contextlib.suppress(Exception):
-                plan = msgpack.unpackb(query.payload.to_bytes(), raw=False)
-                agent, start = int(plan["agent"]), int(plan["sends_from"])
-                if 1 <= agent <= self.proc.design.m and agent != self.id:
-                    self.node.expect(agent, start)
+    def on_z_query(self, request: Request) -> None:
+        chunks = self.keys.parse(request.key) or ()
+        plan = request.message
+        if isinstance(plan, RollCall) and plan.agent != self.id:
+            self.node.expect(plan.agent, plan.sends_from)  # a joiner: from when to wait for it
         for (j, k), payload in self.history.items():
             if len(chunks) == 5 and chunks[3] in ("*", str(j)) and chunks[4] in ("*", str(k)):
-                query.reply(self.keys.z(self.id, j, k), payload)
+                request.reply_payload(self.keys.z(self.id, j, k), payload)
 
     # -- timers --------------------------------------------------------------------------
     def _schedule_slot(self) -> None:
         """Realtime: arm the timer of the node's next iteration: its slot's opening, or deadline."""
-        node, d, clock = self.node, self.proc.design, self.clock
+        node, d, clock = self.node, self.design, self.clock
         if self.slot_timer is not None:
             self.slot_timer.cancel()
             self.slot_timer = None
@@ -450,7 +429,7 @@ class AgentShell:
         )
 
     def _on_slot(self, j: int, k: int, deadline: bool, wall: float) -> None:
-        with self.proc.link.lock:
+        with self.port.lock:
             self._slot(j, k, deadline, wall)
 
     def _slot(self, j: int, k: int, deadline: bool, wall: float) -> None:
@@ -472,7 +451,7 @@ class AgentShell:
         """Lockstep: every ``FETCH_AFTER`` s, ask the neighbours for a ``z`` the node has
         waited on since the last look, and stop waiting for samples that did not come (a
         lost message must not stall the swarm)."""
-        with self.proc.link.lock:
+        with self.port.lock:
             node = self.node
             state = (node.event, node.done, node.next_sample)
             if node.finished:
@@ -480,61 +459,53 @@ class AgentShell:
             if state == seen:
                 for s in node.waiting_for():
                     node.counts["fetched"] += 1
-                    self.proc.link.spawn(self._fetch_one(s, node.event, node.done))
+                    self.port.spawn(self._fetch_one(s, node.event, node.done))
                 node.skip_gap()
         self.loop.call_later(FETCH_AFTER, self._watch, state)
 
     async def _fetch_one(self, s: int, j: int, k: int) -> None:
-        for sample in await self.proc.link.get(self.keys.z(s, j, k), timeout=0.5):
-            with self.proc.link.lock:
-                self.on_z(sample)
+        for msg in await self.port.query(self.keys.z(s, j, k), Z, timeout=0.5):
+            with self.port.lock:
+                self.on_z(msg)
 
     # -- status --------------------------------------------------------------------------
-    def status(self) -> dict[str, Any]:
-        node = self.node
-        pct = percentiles(self.iteration_times)
-        version = node.timeline.at(node.tau_k(min(node.done + 1, self.proc.design.q)))
-        return {
-            "event": node.event,
-            "iteration": node.done,
-            "started": node.started,
-            "finished": node.finished,
-            "quiescent_at": node.quiescent_at() if self.lockstep else None,
-            "awaiting_plant": self.awaiting_plant,
-            "partition": self.proc.link.faults.groups_list() if self.proc.link.faults else None,
-            "sample": node.next_sample,
-            "neighbors": node.neighbors_used,
-            "graph_version": None if version is None else version.version,
-            "graph_latest": node.timeline.latest.version if len(node.timeline) else None,
-            "horizon": node.timeline.horizon if np.isfinite(node.timeline.horizon) else None,
-            "rejected": self.rejected(),
-            "counts": dict(node.counts),
-            "late": node.counts["late"],
-            "missing": node.counts["missing"],
-            "iteration_period_s": pct,
-            "slot_lateness_s": percentiles(self.slot_lateness),
-            "alive": dict(self.alive_members),
-            "listening": sorted(node.listening),
-            "network_faults": dict(self.proc.link.faults.counts) if self.proc.link.faults else {},
-            "first_event": {str(s): j for s, j in node.first_event.items()},
-            "sends_from_event": node.speaks_from,
-            "clock": None
-            if self.clock is None
-            else {"wall0": self.clock.wall0, "speed": self.clock.speed},
-            "estimate": node.est.estimate.tolist(),
-            "last_z": None
-            if self.last_z is None
-            else {"j": self.last_z[0], "k": self.last_z[1], "z": self.last_z[2].tolist()},
-        }
+    def status(self, common: dict) -> AgentStatus:
+        node, faults = self.node, self.port.faults
+        version = node.timeline.at(node.tau_k(min(node.done + 1, self.design.q)))
+        clock, last_z = self.clock, self.last_z
+        return AgentStatus(
+            **{**common, "rejected": self.rejected()},
+            event=node.event,
+            iteration=node.done,
+            started_run=node.started,
+            finished=node.finished,
+            quiescent_at=node.quiescent_at() if self.lockstep else None,
+            awaiting_plant=self.awaiting_plant,
+            partition=faults.groups_list() if faults is not None else None,
+            sample=node.next_sample,
+            neighbors=list(node.neighbors_used),
+            graph_version=None if version is None else version.version,
+            graph_latest=node.timeline.latest.version if len(node.timeline) else None,
+            horizon=node.timeline.horizon if np.isfinite(node.timeline.horizon) else None,
+            counts=dict(node.counts),
+            late=node.counts["late"],
+            missing=node.counts["missing"],
+            iteration_period_s=percentiles(self.iteration_times),
+            slot_lateness_s=percentiles(self.slot_lateness),
+            alive=dict(self.alive_members),
+            listening=sorted(node.listening),
+            network_faults=dict(faults.counts) if faults is not None else {},
+            first_event={str(s): j for s, j in node.first_event.items()},
+            sends_from_event=node.speaks_from,
+            clock=None if clock is None else ClockSeen(clock.wall0, clock.speed),
+            estimate=node.est.estimate.tolist(),
+            last_z=None if last_z is None else LastZ(last_z[0], last_z[1], last_z[2].tolist()),
+        )
 
-    def on_estimate(self, sample: zenoh.Sample) -> None:
-        chunks = self.keys.parse(str(sample.key_expr)) or ()
-        if len(chunks) == 3 and chunks[1].isdigit():
-            with contextlib.suppress(Rejected):
-                est = self.wire.read_estimate(int(chunks[1]), sample.payload.to_bytes())
-                if est.j >= self.proc.design.events:
-                    self.done_agents.add(est.agent)
-                    self.all_done.set()
+    def on_estimate(self, est: Estimate) -> None:
+        if est.j >= self.design.events:
+            self.done_agents.add(est.agent)
+            self.all_done.set()
 
     async def _linger(self) -> None:
         """Done, but a neighbour that lags (one that only listens, or joined late) may still
@@ -555,26 +526,27 @@ class AgentShell:
 
     async def _query_graph(self) -> int:
         """Ask the topology controller for the graph; returns how many answered."""
-        replies = await self.proc.link.get(self.keys.graph, timeout=1.0)
-        for sample in replies:
-            with self.proc.link.lock:
-                self.on_graph(sample)
+        replies = await self.port.query(self.keys.graph, GraphUpdate, timeout=1.0)
+        for update in replies:
+            with self.port.lock:
+                self.on_graph(update)
         return len(replies)
 
     async def run(self) -> None:
         self.loop = asyncio.get_running_loop()
-        link, keys = self.proc.link, self.keys
-        link.watch_liveliness(keys.all_alive, self.on_alive)
-        link.faults = NetFaults(self.proc.network, self.id)
-        link.subscribe(keys.network, self.on_network)
-        link.subscribe(keys.y(self.id), self.on_y, sender=0)
-        link.subscribe(keys.graph, self.on_graph)
-        link.subscribe(keys.clock, self.on_clock)
-        link.subscribe(keys.estimates, self.on_estimate)
-        link.queryable(f"{keys.prefix}/agent/{self.id}/z/*/*", self.on_z_query)
+        port, keys = self.port, self.keys
+        port.watch(self.on_member)
+        port.on_pause(self.on_resumed)
+        port.subscribe(keys.network, Partition, self.on_network)
+        port.subscribe(keys.y(self.id), Samples, self.on_y, sender=0)
+        port.subscribe(keys.graph, GraphUpdate, self.on_graph)
+        port.subscribe(keys.clock, Clock, self.on_clock)
+        port.subscribe(keys.estimates, Estimate, self.on_estimate)
+        port.queryable(keys.z_of(self.id), self.on_z_query, kinds=RollCall)
+        port.serve_status(self.status)
         await self._query_graph()
         await self.graph_ready.wait()
-        link.token(keys.alive("agent", self.id))
+        port.ready()
         if self.lockstep:
             self._watch((0, 0, 0))
         log.info(
@@ -628,5 +600,7 @@ def percentiles(values: collections.deque[float]) -> dict[str, float]:
     return {"p50": pick(50), "p90": pick(90), "p99": pick(99), "max": ordered[-1]}
 
 
-async def main(proc: Process, agent: int) -> None:
-    await AgentShell(proc, agent).run()
+async def run(port: Port, design: Design, settings: AgentSettings) -> None:
+    """Agent ``settings.agent`` until it has published its last estimate (and lingered for
+    neighbours that still need its z)."""
+    await AgentShell(port, design, settings).run()

@@ -25,9 +25,9 @@ from hobs.cli.client import add_client_arguments, joined, resolve
 from hobs.cli.common import add_command, stdout
 from hobs.deploy.monitor import statuses
 from hobs.errors import HobsError
+from hobs.node.bridge import Link
 from hobs.protocol import codec
 from hobs.protocol.keys import ROLES, Keys, member
-from hobs.node.bridge import Link
 
 PROCESS_ROLES = ("plant", "agent", "topology", "recorder")
 """What ``hobs ls`` lists; ``--all`` adds the launcher and command-line peers."""

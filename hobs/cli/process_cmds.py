@@ -8,7 +8,7 @@ import math
 from pathlib import Path
 
 from hobs.cli.common import add_command
-from hobs.deploy import runtime
+from hobs.deploy import member
 from hobs.errors import ConfigError
 
 
@@ -19,7 +19,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "Run the plant: the true system, streaming y_i to the agents.",
         "hobs plant examples/paper.toml --mode lockstep",
     )
-    runtime.add_process_arguments(p)
+    member.add_process_arguments(p)
     p.add_argument(
         "--expect-recorder", action="store_true", help="also wait for the recorder before streaming"
     )
@@ -39,7 +39,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "Run one agent: local observer, parameter estimator, hybrid update.",
         "hobs agent examples/paper.toml --id 2",
     )
-    runtime.add_process_arguments(p)
+    member.add_process_arguments(p)
     p.add_argument("--id", type=int, required=True, metavar="I", help="the agent's label, 1..m")
     p.add_argument("--resume", metavar="FILE", help=argparse.SUPPRESS)
     p.set_defaults(func=run_agent)
@@ -50,17 +50,20 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "Record truth, estimates, graph and membership to RUN/recording.db.",
         "hobs record examples/paper.toml --out runs/paper",
     )
-    runtime.add_process_arguments(p)
+    member.add_process_arguments(p)
     p.add_argument("--out", required=True, metavar="RUN", help="the run directory")
     p.set_defaults(func=run_record)
 
 
 def run_plant(args: argparse.Namespace) -> int:
-    from hobs.plant.process import main
+    from hobs.plant.process import PlantSettings, run
 
-    return runtime.serve(
-        "plant", 0, args, lambda proc: main(proc, args.expect_recorder, args.hold_at)
-    )
+    def body(port, design):
+        return run(
+            port, design, PlantSettings(args.speed, args.expect_recorder, tuple(args.hold_at))
+        )
+
+    return member.start("plant", 0, args, body)
 
 
 def _times(text: str) -> list[float]:
@@ -74,21 +77,45 @@ def _times(text: str) -> list[float]:
 
 
 def run_agent(args: argparse.Namespace) -> int:
-    from hobs.agent.process import main
+    from hobs.agent.process import AgentSettings, run
 
-    design = runtime.load(args)
+    design = member.load(args)
     if not 1 <= args.id <= design.m:
         raise ConfigError("--id", f"{args.id} is not an agent (agents are 1..{design.m})")
-    return runtime.serve("agent", args.id, args, lambda proc: main(proc, args.id))
+
+    def body(port, design):
+        settings = AgentSettings(
+            args.id,
+            speed=args.speed,
+            supervised=args.parent is not None,
+            run_dir=Path(args.run) if args.run else None,
+            resume=Path(args.resume) if args.resume else None,
+        )
+        return run(port, design, settings)
+
+    return member.start("agent", args.id, args, body)
+
+
+def run_topology(args: argparse.Namespace) -> int:
+    from hobs.topology.process import run
+
+    return member.start("topology", 0, args, run)
 
 
 def run_record(args: argparse.Namespace) -> int:
     """Exit status 74 (``EXIT_CANNOT_WRITE``) when the recording cannot be written."""
-    from hobs.recorder.process import EXIT_CANNOT_WRITE, CannotWrite, main
+    from hobs.recorder.process import EXIT_CANNOT_WRITE, CannotWrite, RecorderSettings, run
 
     text = Path(args.config).read_text()
     try:
-        return runtime.serve("recorder", 0, args, lambda proc: main(proc, Path(args.out), text))
+        return member.start(
+            "recorder",
+            0,
+            args,
+            lambda port, design: run(
+                port, design, RecorderSettings(Path(args.out), text, args.speed)
+            ),
+        )
     except CannotWrite as exc:
         logging.getLogger("hobs").error("%s", exc)
         return EXIT_CANNOT_WRITE

@@ -6,13 +6,11 @@ import argparse
 import asyncio
 import sys
 
-import msgpack
-
 from hobs.cli.client import add_client_arguments, joined, member_endpoint, resolve, wait_for
 from hobs.cli.common import Formatter
-from hobs.deploy import runtime
+from hobs.deploy import member
 from hobs.errors import HobsError
-from hobs.protocol.messages import Command, encode_command
+from hobs.protocol.control import Command, CommandReply
 
 USAGE = """\
 hobs topology CONFIG [--mode ...]                   run the topology controller
@@ -72,7 +70,7 @@ def _controller_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="hobs topology", usage=USAGE, epilog=EXAMPLES, formatter_class=Formatter
     )
-    runtime.add_process_arguments(p)
+    member.add_process_arguments(p)
     return p
 
 
@@ -85,9 +83,9 @@ def run(args: argparse.Namespace) -> int:
         change = _change_parser(rest[0]).parse_args(rest[1:])
         return asyncio.run(send(rest[0], change))
     proc_args = _controller_parser().parse_args(rest)
-    from hobs.topology.process import main
+    from hobs.cli.process_cmds import run_topology
 
-    return runtime.serve("topology", 0, proc_args, main)
+    return run_topology(proc_args)
 
 
 def parse_neighbors(text: str) -> list[int]:
@@ -105,19 +103,16 @@ def parse_neighbors(text: str) -> list[int]:
 async def send(op: str, args: argparse.Namespace) -> int:
     neighbors = parse_neighbors(args.neighbors) if op == "set" else None
     swarm, endpoints, entry = resolve(args.swarm, args.connect)
-    async with joined(swarm, member_endpoint(entry, "topology/0", endpoints), listen=False) as (
-        link,
-        keys,
-    ):
-        if "topology/0" not in await wait_for(link, keys, {"topology/0"}, args.timeout):
+    async with joined(swarm, member_endpoint(entry, "topology/0", endpoints), listen=False) as port:
+        if "topology/0" not in await wait_for(port, {"topology/0"}, args.timeout):
             raise HobsError(f"swarm {swarm!r} has no topology controller answering")
-        payload = encode_command(swarm, Command(op, args.agent, neighbors, args.at, args.force))
-        replies = await link.get(keys.command, payload, timeout=args.timeout)
+        command = Command(op, args.agent, neighbors, args.at, args.force)
+        replies = await port.query(port.keys.command, CommandReply, command, args.timeout)
     if not replies:
         raise HobsError("the topology controller did not answer")
-    reply = msgpack.unpackb(replies[0].payload.to_bytes(), raw=False)
-    if not reply.get("ok"):
-        print(f"hobs: error: refused: {reply.get('message')}", file=sys.stderr)
+    reply = replies[0]
+    if not reply.ok:
+        print(f"hobs: error: refused: {reply.message}", file=sys.stderr)
         return 2
-    print(f"accepted: {reply['message']}")
+    print(f"accepted: {reply.message}")
     return 0

@@ -137,6 +137,7 @@ class Port:
         """Injected network faults on subscriptions that name their sender (None: off)."""
         self.lock = transport.lock
         self.rejected: Counter[str] = Counter()
+        self._subscribed: set[tuple[str, Callable[[Any], None]]] = set()
         self.sequences = Sequences()
         self._numbering = Numbering()
         self.started_wall = time.time()
@@ -240,7 +241,11 @@ class Port:
     ) -> None:
         """``handler(message)`` for every well-formed ``kinds`` message on ``key``: on the
         loop, or ``inline`` on the transport's thread (lockstep z: no hand-over). ``sender``
-        names the link for injected network faults (an agent label, 0 for the plant)."""
+        names the link for injected network faults (an agent label, 0 for the plant).
+        Subscribing the same handler to the same key again changes nothing."""
+        if (key, handler) in self._subscribed:
+            return
+        self._subscribed.add((key, handler))
 
         def deliver(k: str, payload: bytes) -> None:
             try:
@@ -257,6 +262,8 @@ class Port:
         self.transport.subscribe(key, handler)
 
     def unsubscribe(self, key: str) -> None:
+        """Every subscription on ``key``."""
+        self._subscribed = {(k, h) for k, h in self._subscribed if k != key}
         self.transport.unsubscribe(key)
 
     def _through_faults(

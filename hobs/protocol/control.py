@@ -169,6 +169,10 @@ class RollCall:
     def check(self, m: int) -> None:
         check_labels([self.agent], m, "agent")
 
+    def check_sender(self, sender: str) -> None:
+        if sender != f"agent/{self.agent}":
+            raise Rejected("sender", f"a roll call of agent {self.agent} from {sender}")
+
 
 # -- status ---------------------------------------------------------------------------
 @dataclass(frozen=True)

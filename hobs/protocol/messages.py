@@ -132,6 +132,8 @@ class ControlWire:
         msg = schema.unpack(cls, body.get("body"), cls.KIND)
         if self.m is not None and hasattr(msg, "check"):
             msg.check(self.m)
+        if hasattr(msg, "check_sender"):
+            msg.check_sender(source)
         return Envelope(msg, source, seq, body["t"])
 
     def encode(
