@@ -16,18 +16,17 @@ import time
 from collections import defaultdict
 from typing import Any
 
-import msgpack
 import numpy as np
 from rich.table import Table
 from rich.tree import Tree
 
 from hobs.cli.client import add_client_arguments, joined, resolve
 from hobs.cli.common import add_command, stdout
-from hobs.deploy.monitor import statuses
 from hobs.errors import HobsError
-from hobs.node.bridge import Link
-from hobs.protocol import codec
-from hobs.protocol.keys import ROLES, Keys, member
+from hobs.node.port import Port
+from hobs.protocol import codec, schema
+from hobs.protocol.codec import Rejected
+from hobs.protocol.keys import ROLES, Keys
 
 PROCESS_ROLES = ("plant", "agent", "topology", "recorder")
 """What ``hobs ls`` lists; ``--all`` adds the launcher and command-line peers."""
@@ -108,17 +107,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 class Peer:
     """A read-only view of one swarm: its live members and their statuses."""
 
-    def __init__(self, link: Link, keys: Keys, expected: set[str]) -> None:
-        self.link, self.keys, self.expected = link, keys, expected
+    def __init__(self, port: Port, expected: set[str]) -> None:
+        self.port, self.keys, self.expected = port, port.keys, expected
         self.alive: dict[str, bool] = {}
         self._changed = asyncio.Event()
-        link.watch_liveliness(keys.all_alive, self._on_alive)
+        port.watch(self._on_member)
 
-    def _on_alive(self, key: str, alive: bool) -> None:
-        who = member(self.keys.parse(key) or ())
-        if who is not None:
-            self.alive[f"{who[0]}/{who[1]}"] = alive
-            self._changed.set()
+    def _on_member(self, role: str, ident: int, alive: bool) -> None:
+        self.alive[f"{role}/{ident}"] = alive
+        self._changed.set()
 
     async def settle(self, timeout: float) -> None:
         """Until every member the registry knows has been heard of (alive or not, within
@@ -142,7 +139,9 @@ class Peer:
         return sorted((n for n, up in self.alive.items() if up), key=_member_order)
 
     async def statuses(self, timeout: float) -> dict[str, dict[str, Any]]:
-        return await statuses(self.link, self.keys, timeout)
+        """Every live member's status, as the plain fields it has on the wire."""
+        found = await self.port.statuses(timeout=timeout)
+        return {name: schema.pack(status) for name, status in found.items()}
 
 
 def _member_order(name: str) -> tuple[int, int]:
@@ -182,8 +181,8 @@ def absolute(keys: Keys, keyexpr: str) -> str:
 # -- hobs ls -------------------------------------------------------------------------------
 async def ls(args: argparse.Namespace) -> int:
     swarm, endpoints, expected = await _session(args)
-    async with joined(swarm, endpoints, listen=False) as (link, keys):
-        peer = Peer(link, keys, expected)
+    async with joined(swarm, endpoints, listen=False) as port:
+        peer = Peer(port, expected)
         await peer.settle(args.timeout)
         statuses = await peer.statuses(min(args.timeout, 1.0))
         live = peer.live()
@@ -237,21 +236,21 @@ async def keys_cmd(args: argparse.Namespace) -> int:
     if args.window <= 0:
         raise HobsError("--window: must be positive")
     swarm, endpoints, expected = await _session(args)
-    async with joined(swarm, endpoints, listen=False) as (link, keys):
+    async with joined(swarm, endpoints, listen=False) as port:
+        keys = port.keys
         expr = absolute(keys, args.keyexpr)
-        peer = Peer(link, keys, expected)
+        peer = Peer(port, expected)
         seen: dict[str, list[int]] = defaultdict(lambda: [0, 0, 0])  # messages, bytes, keys
         concrete: dict[str, set[str]] = defaultdict(set)
 
-        def on_sample(sample: Any) -> None:
-            key = str(sample.key_expr)
+        def on_payload(key: str, payload: bytes) -> None:
             pattern = keys.pattern(key)
             entry = seen[pattern]
             entry[0] += 1
-            entry[1] += len(sample.payload)
+            entry[1] += len(payload)
             concrete[pattern].add(key)
 
-        link.subscribe(expr, on_sample)
+        port.subscribe_payload(expr, on_payload)
         await peer.settle(args.timeout)
         started = time.monotonic()
         await asyncio.sleep(args.window)
@@ -328,19 +327,20 @@ async def echo(args: argparse.Namespace) -> int:
     if args.count is not None and args.count <= 0:
         raise HobsError("--count: must be positive")
     swarm, endpoints, _expected = await _session(args)
-    async with joined(swarm, endpoints, listen=False) as (link, keys):
+    async with joined(swarm, endpoints, listen=False) as port:
+        keys = port.keys
         expr = absolute(keys, args.keyexpr)
         queue: asyncio.Queue = asyncio.Queue()
-        link.subscribe(expr, lambda s: queue.put_nowait((time.monotonic(), s)))
+        port.subscribe_payload(expr, lambda k, p: queue.put_nowait((time.monotonic(), (k, p))))
         if args.hz:
             return await _echo_hz(args, keys, queue)
         shown = 0
         while args.count is None or shown < args.count:
             try:
-                _, sample = await asyncio.wait_for(queue.get(), args.timeout)
+                _, (key, payload) = await asyncio.wait_for(queue.get(), args.timeout)
             except TimeoutError:
                 return _silence(args, expr, shown)
-            print(_describe(str(sample.key_expr), sample.payload.to_bytes(), args.json))
+            print(_describe(key, payload, args.json))
             sys.stdout.flush()
             shown += 1
     return 0
@@ -362,10 +362,10 @@ async def _echo_hz(args: argparse.Namespace, keys: Keys, queue: asyncio.Queue) -
         end = time.monotonic() + period
         while (left := end - time.monotonic()) > 0:
             try:
-                when, sample = await asyncio.wait_for(queue.get(), left)
+                when, (key, _) = await asyncio.wait_for(queue.get(), left)
             except TimeoutError:
                 break
-            arrivals[keys.pattern(str(sample.key_expr))].append(when)
+            arrivals[keys.pattern(key)].append(when)
             last_message = when
         if not arrivals and time.monotonic() - last_message > args.timeout:
             return _silence(args, keys.prefix, reports)
@@ -411,7 +411,7 @@ def _describe(key: str, payload: bytes, as_json: bool) -> str:
         out.update(_jsonable(body) if body is not None else {"undecodable": payload[:64].hex()})
         return json.dumps(out)
     if body is None:
-        return f"{key}  <{len(payload)} bytes, not msgpack>"
+        return f"{key}  <{len(payload)} bytes, not a hobs message>"
     fields = " ".join(f"{k}={_show(v)}" for k, v in body.items() if k not in ("v", "swarm"))
     return f"{key}  {fields}"
 
@@ -472,16 +472,20 @@ def status_key(keys: Keys, text: str) -> str:
 
 async def get(args: argparse.Namespace) -> int:
     swarm, endpoints, _expected = await _session(args)
-    async with joined(swarm, endpoints, listen=False) as (link, keys):
-        key = status_key(keys, args.key)
+    async with joined(swarm, endpoints, listen=False) as port:
+        key = status_key(port.keys, args.key)
         name = "/".join(key.split("/")[-2:])
         replies = []
         deadline = time.monotonic() + args.timeout
         while not replies and time.monotonic() < deadline:  # the links may still be coming up
-            replies = await link.get(key, timeout=min(0.5, max(0.05, deadline - time.monotonic())))
+            left = min(0.5, max(0.05, deadline - time.monotonic()))
+            replies = await port.query_payloads(key, timeout=left)
     if not replies:
         raise HobsError(f"{name} of swarm {swarm!r} did not answer within {args.timeout:g} s")
-    status = msgpack.unpackb(replies[0].payload.to_bytes(), raw=False)
+    try:
+        status = schema.pack(port.wire.read_status(*replies[0]))
+    except Rejected as exc:
+        raise HobsError(f"{name} of swarm {swarm!r} answered with a malformed status: {exc}") from None
     if args.json:
         print(json.dumps(_jsonable(status)))
         return 0
@@ -546,52 +550,51 @@ def _status_table(name: str, status: dict[str, Any]) -> Table:
 # -- hobs graph ----------------------------------------------------------------------------
 async def graph(args: argparse.Namespace) -> int:
     swarm, endpoints, expected = await _session(args)
-    async with joined(swarm, endpoints, listen=False) as (link, keys):
-        peer = Peer(link, keys, expected)
+    async with joined(swarm, endpoints, listen=False) as port:
+        peer = Peer(port, expected)
         await peer.settle(args.timeout)
-        replies = await link.get(keys.graph, timeout=min(args.timeout, 1.0))
+        replies = await port.query_payloads(port.keys.graph, timeout=min(args.timeout, 1.0))
         statuses = await peer.statuses(min(args.timeout, 1.0))
         alive = dict(peer.alive)
     if not replies:
         raise HobsError(f"swarm {swarm!r}: the topology controller did not answer")
     try:
-        body = codec.decode(replies[0].payload.to_bytes(), "graph", swarm, "topology/0")
-        versions = sorted(body["versions"], key=lambda v: float(v["at"]))
-        versions[0]["neighbors"]
-    except (codec.Rejected, KeyError, TypeError, IndexError, ValueError):
+        update = port.wire.read_graph(replies[0][1])
+        versions = sorted(update.versions, key=lambda v: v.at)
+        if not versions:
+            raise Rejected("malformed", "no graph version")
+    except Rejected:
         raise HobsError(f"swarm {swarm!r}: the topology controller's graph is malformed") from None
     now = float(statuses.get("plant/0", {}).get("t", 0.0))
-    current = [v for v in versions if v["at"] <= now] or versions[:1]
+    current = [v for v in versions if v.at <= now] or versions[:1]
     version = current[-1]
-    neighbors = version["neighbors"]
+    neighbors = version.neighbors
     m = len(neighbors)
     dead = [i for i in range(1, m + 1) if not alive.get(f"agent/{i}")]
     result = {
         "swarm": swarm,
         "t": now,
-        "version": version["version"],
-        "at": version["at"],
-        "reason": version.get("reason"),
+        "version": version.version,
+        "at": version.at,
+        "reason": version.reason,
         "neighbors": {str(i): neighbors[i - 1] for i in range(1, m + 1)},
-        "absent": version.get("absent", []),
+        "absent": version.absent,
         "dead": dead,
-        "horizon": body.get("horizon"),
+        "horizon": update.horizon,
         "next": [
-            {"version": v["version"], "at": v["at"], "reason": v.get("reason")}
-            for v in versions
-            if v["at"] > now
+            {"version": v.version, "at": v.at, "reason": v.reason} for v in versions if v.at > now
         ],
     }
     if args.plot:
         from hobs.report.plots import graph_figure
 
-        graph_figure(neighbors, dead, args.plot, f"{swarm}: graph version {version['version']}")
+        graph_figure(neighbors, dead, args.plot, f"{swarm}: graph version {version.version}")
     if args.json:
         print(json.dumps(result))
         return 0
     stdout.print(
-        f"swarm {swarm} at t = {now:.3f} s: graph version {version['version']} from "
-        f"t = {version['at']:g} s ({version.get('reason')})"
+        f"swarm {swarm} at t = {now:.3f} s: graph version {version.version} from "
+        f"t = {version.at:g} s ({version.reason})"
     )
     table = Table()
     for col in ("agent", "state", "listens to (N_i)", "heard by"):

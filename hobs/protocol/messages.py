@@ -149,7 +149,34 @@ class ControlWire:
         if kinds in STATUS_CLASSES:
             status = self.read_status(key, payload)
             return Envelope(status, f"{status.role}/{status.id}", None, 0.0)
+        if kinds is GraphUpdate:
+            return Envelope(self.read_graph(payload), "topology/0", None, 0.0)
         return self.read_control(kinds, payload)
+
+    def read_graph(self, payload: bytes) -> GraphUpdate:
+        """Graph versions and the horizon (sized by the swarm, or by the table itself)."""
+        body = codec.decode(payload, "graph", self.swarm, "topology/0")
+        raw = body.get("versions")
+        if not isinstance(raw, list):
+            raise Rejected("malformed", "versions")
+        m = self.m
+        if m is None:  # a tool without the design: the table's own size
+            first = raw[0].get("neighbors") if raw and isinstance(raw[0], dict) else None
+            m = len(first) if isinstance(first, list) and first else 0
+        versions = []
+        for item in raw:
+            if not isinstance(item, dict) or not isinstance(item.get("reason"), str):
+                raise Rejected("malformed", "graph version")
+            versions.append(
+                GraphVersion(
+                    codec.integer(item, "version"),
+                    codec.real(item, "at"),
+                    codec.neighbor_table(item.get("neighbors"), m),
+                    codec.neighbor_table([item.get("absent")] * m, m)[0],
+                    item["reason"],
+                )
+            )
+        return GraphUpdate(versions, codec.real(body, "horizon"))
 
     def read_status(self, key: str, payload: bytes) -> ProcessStatus:
         """A status reply on ``status/<role>/<id>``, in its role's schema, from that member."""
@@ -328,25 +355,6 @@ class Wire(ControlWire):
             horizon=update.horizon,
         )
 
-    def read_graph(self, payload: bytes) -> GraphUpdate:
-        body = codec.decode(payload, "graph", self.swarm, "topology/0")
-        raw = body.get("versions")
-        if not isinstance(raw, list):
-            raise Rejected("malformed", "versions")
-        versions = []
-        for item in raw:
-            if not isinstance(item, dict) or not isinstance(item.get("reason"), str):
-                raise Rejected("malformed", "graph version")
-            versions.append(
-                GraphVersion(
-                    codec.integer(item, "version"),
-                    codec.real(item, "at"),
-                    codec.neighbor_table(item.get("neighbors"), self.m),
-                    codec.neighbor_table([item.get("absent")] * self.m, self.m)[0],
-                    item["reason"],
-                )
-            )
-        return GraphUpdate(versions, codec.real(body, "horizon"))
 
 
 @dataclass(frozen=True)
