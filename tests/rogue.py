@@ -45,8 +45,7 @@ class Rogue:
         self.sent: collections.Counter[str] = collections.Counter()
         link.subscribe(keys.everything, self._capture)
 
-    def _capture(self, sample) -> None:
-        key = str(sample.key_expr)
+    def _capture(self, key: str, payload: bytes) -> None:
         chunks = self.keys.parse(key) or ()
         kind = {
             ("plant", "y"): "y",
@@ -56,7 +55,7 @@ class Rogue:
         if kind is None and len(chunks) == 5 and chunks[0] == "agent" and chunks[2] == "z":
             kind = "z"
         if kind is not None:
-            self.seen[kind].append((key, sample.payload.to_bytes()))
+            self.seen[kind].append((key, payload))
 
     def ready(self) -> bool:
         return all(len(self.seen[k]) >= 2 for k in ("y", "z", "graph", "clock"))
