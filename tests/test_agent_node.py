@@ -7,7 +7,7 @@ import numpy as np
 
 from hobs.agent.node import AgentNode
 from hobs.core.estimator import propagator
-from hobs.plant.process import Plant
+from hobs.core.plant import Plant
 from hobs.protocol.messages import Z
 from hobs.topology.controller import Controller
 from tests.conftest import example
@@ -170,43 +170,34 @@ def test_in_realtime_a_node_cut_off_goes_on_from_its_own_estimate() -> None:
     assert np.allclose(later.inbox[(8, 0)][2], expected, rtol=1e-12, atol=0)
 
 
-def test_a_realtime_agent_started_again_goes_on_from_the_state_its_predecessor_left(
+async def test_a_realtime_agent_started_again_goes_on_from_the_state_its_predecessor_left(
     tmp_path,
 ) -> None:
     """Cut off, the agent leaves its estimate and local observer in the run directory; the
     process the launcher starts in its place takes them (and ignores a file that is not
     this agent's)."""
-    from types import SimpleNamespace
-
-    from hobs.agent.process import AgentShell
-    from hobs.deploy.runtime import resume_file
-    from hobs.protocol.keys import Keys
+    from hobs.agent.process import AgentSettings, AgentShell, resume_file
+    from hobs.node.memory import MemoryBus
     from hobs.protocol.messages import Wire
 
     design = example("paper", run={"duration": 3.0})
+    bus = MemoryBus()
 
     def proc(resume=None):
-        return SimpleNamespace(
-            design=design,
-            keys=Keys("demo"),
-            wire=Wire("demo", design.n, [a.s_i for a in design.agents], design.q, design.events),
-            mode="realtime",
-            link=SimpleNamespace(put=lambda *a, **k: None),
-            run_dir=tmp_path,
-            resume=resume,
-        )
+        port = bus.port(Wire.of("demo", design), "agent", 2, mode="realtime")
+        return port, design, AgentSettings(2, supervised=True, run_dir=tmp_path, resume=resume)
 
-    old = AgentShell(proc(), 2)
+    old = AgentShell(*proc())
     old.node.est.estimate = np.array([1.0, 2.0, 3.0, 4.0])
     old.node.est.w = np.array([5.0])
     old.node.next_sample, old.node.event = 4321, 5
     old._leave_state(old.node)
     path = tmp_path / resume_file(2)
-    new = AgentShell(proc(path), 2)
+    new = AgentShell(*proc(path))
     assert new.node.resume_from == (4321, 4)
     assert new.node.est.estimate.tolist() == [1.0, 2.0, 3.0, 4.0]
     assert not path.exists()  # taken once
     np.savez(path, estimate=np.zeros(7), w=np.zeros(1), resume_from=np.array([1, 0]))
-    fresh = AgentShell(proc(path), 2)
+    fresh = AgentShell(*proc(path))
     assert fresh.node.resume_from is None
     assert fresh.node.est.estimate.tolist() == design.agents[1].xhat0.tolist()

@@ -38,7 +38,8 @@ class Started(Exception):
 def nothing_starts(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> list[str]:
     """A private registry, and traps on every way a command starts processes or a loop."""
     import hobs.cli.swarm_cmd
-    import hobs.deploy.runtime
+    import hobs.deploy.member
+    import hobs.node.runtime
 
     monkeypatch.setenv("HOBS_RUNTIME_DIR", str(tmp_path / "registry"))
     started: list[str] = []
@@ -53,10 +54,10 @@ def nothing_starts(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> list[str]
         return start
 
     monkeypatch.setattr(hobs.cli.swarm_cmd.asyncio, "run", trap("asyncio.run"))
-    monkeypatch.setattr(hobs.deploy.runtime.asyncio, "run", trap("asyncio.run"))
+    monkeypatch.setattr(hobs.node.runtime.asyncio, "run", trap("asyncio.run"))
     monkeypatch.setattr(subprocess, "Popen", trap("subprocess.Popen"))
     # a swarm process dumps its stacks on SIGUSR1 to the real stderr, which capsys replaces
-    monkeypatch.setattr(hobs.deploy.runtime.faulthandler, "register", lambda *a, **k: None)
+    monkeypatch.setattr(hobs.deploy.member.faulthandler, "register", lambda *a, **k: None)
     return started
 
 

@@ -13,15 +13,15 @@ from hobs.agent.node import BEFORE_START, AgentNode
 from hobs.core.graph import is_strongly_connected
 from hobs.protocol import codec
 from hobs.protocol.codec import Rejected
+from hobs.protocol.control import Command
 from hobs.protocol.keys import Keys
 from hobs.protocol.messages import (
     Clock,
-    Command,
     GraphUpdate,
     GraphVersion,
+    Numbering,
     Wire,
     Z,
-    encode_command,
 )
 from hobs.sim.simulator import simulate
 from hobs.topology.controller import Controller, Refused
@@ -57,7 +57,8 @@ def test_round_trips(wire: Wire) -> None:
     v = GraphVersion(3, 2.5, [[1, 2], [2], [2, 3]], [], "set N_2 = [2]")
     assert wire.read_graph(wire.graph(GraphUpdate([v], 4.0))) == GraphUpdate([v], 4.0)
     cmd = Command("set", 2, [1, 2], 9.0, False)
-    assert wire.read_command(encode_command("demo", cmd)) == cmd
+    got = wire.read_control(Command, wire.encode(cmd, "cli/77", Numbering().next))
+    assert (got.message, got.sender) == (cmd, "cli/77") and got.seq is not None
 
 
 def body(**fields) -> bytes:
@@ -123,7 +124,8 @@ def test_random_bytes_never_crash_a_decoder(data: bytes) -> None:
         lambda: w.read_samples(2, data),
         lambda: w.read_graph(data),
         lambda: w.read_clock(data),
-        lambda: w.read_command(data),
+        lambda: w.read_control(Command, data),
+        lambda: w.read_status("hobs/demo/status/agent/1", data),
         lambda: w.read_estimate(1, data),
         lambda: w.read_truth(data),
     ):
@@ -168,7 +170,7 @@ def run_nodes(
     design, lockstep: bool = True, drop=(), transport=None
 ) -> dict[tuple[int, int], np.ndarray]:
     """All agents' nodes in one process, fed samples by the plant model and graph by the controller."""
-    from hobs.plant.process import Plant
+    from hobs.core.plant import Plant
 
     transport = transport or FakeTransport()
     transport.drop = set(drop)

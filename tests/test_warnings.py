@@ -19,7 +19,7 @@ import pytest
 from hobs import config
 from hobs.cli import main
 from hobs.core.design import build
-from hobs.deploy.runtime import cache_design
+from hobs.deploy import designs
 from hobs.recorder.store import Store, vector
 from hobs.report import summary as summaries
 from hobs.report.runs import report_run
@@ -58,8 +58,7 @@ def make_run(
     design, traj = sim
     gone, back = gone or {}, back or {}
     path.mkdir()
-    (path / "config.toml").write_text(CONFIG.read_text())
-    cache_design(design, path / "design.pkl")
+    designs.write(design, CONFIG.read_text(), path)
     store = Store(path / "recording.db")
     for key, value in {"config": CONFIG.read_text(), "swarm": "w", "mode": "lockstep"}.items():
         store.add("meta", (key, value))

@@ -34,6 +34,7 @@ def write(design: Design, config_text: str, run: Path) -> Path:
             arrays[f"agent{a.id}.{name}"] = getattr(a, name)
         arrays[f"agent{a.id}.K_source"] = np.array(a.K_source)
     arrays["m"] = np.array(design.m)
+    arrays["duration"] = np.array(design.duration)
     buffer = io.BytesIO()
     np.savez(buffer, **arrays)
     write_atomic(run / CONFIG, config_text)
@@ -42,8 +43,8 @@ def write(design: Design, config_text: str, run: Path) -> Path:
 
 
 def read(run: Path, duration: float | None = None) -> Design:
-    """The design of the run in ``run`` (``duration`` overrides the config's).
-    Raises ``HobsError`` naming the file that is unreadable."""
+    """The design of the run in ``run``, lasting ``duration`` (default: as long as the
+    launcher's run). Raises ``HobsError`` naming the file that is unreadable."""
     from hobs import config as config_module
 
     cfg = config_module.load(run / CONFIG)
@@ -60,7 +61,7 @@ def read(run: Path, duration: float | None = None) -> Design:
                 for i in range(1, m + 1)
             )
             computed = Computed(agents, *(f[name] for name in _MATRICES))
+            launched = float(f["duration"])
     except (OSError, KeyError, ValueError, zipfile.BadZipFile) as exc:
         raise HobsError(f"{path}: not a readable design ({type(exc).__name__}: {exc})") from None
-    design = build(cfg, computed)
-    return design if duration is None else design.replace(duration=duration)
+    return build(cfg, computed).replace(duration=launched if duration is None else duration)

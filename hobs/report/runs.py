@@ -137,14 +137,13 @@ def from_recording(design: Design, rec: Recording) -> Trajectory:
 
 
 def load_run_design(run: Path) -> Design:
-    """The design a run used: the launcher's cache, else the config it recorded."""
+    """The design a run used: the launcher's design file, else the config it recorded."""
     from hobs import config as config_module
     from hobs.core.design import build
-    from hobs.deploy.runtime import cached_design
+    from hobs.deploy import designs
 
-    cached = run / "design.pkl"
-    if cached.exists():
-        return cached_design(cached)
+    if (run / designs.DESIGN).exists():
+        return designs.read(run)
     return build(config_module.load(run / "config.toml"))
 
 
