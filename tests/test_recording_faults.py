@@ -19,9 +19,12 @@ import numpy as np
 import pytest
 
 from hobs import cli
+from hobs.node.memory import MemoryBus
+from hobs.node.port import Port
 from hobs.node.session import endpoint, free_ports
+from hobs.protocol.control import RecorderStatus
 from hobs.protocol.keys import Keys
-from hobs.protocol.messages import Wire
+from hobs.protocol.messages import Truth, Wire
 from hobs.recorder import process as recorder
 from hobs.recorder.store import Recording, Store, recent_faults, vector
 
@@ -31,60 +34,27 @@ N = 4
 REASON = "database or disk is full"
 
 
-# -- a recorder in this process, without Zenoh -------------------------------------------
+# -- a recorder in this process, on the in-memory bus -----------------------------------
 
 
-class FakeLink:
-    def __init__(self) -> None:
-        self.tasks: list[asyncio.Task] = []
-
-    def subscribe(self, key, callback) -> None:
-        pass
-
-    def watch_liveliness(self, key, callback) -> None:
-        pass
-
-    def token(self, key) -> None:
-        pass
-
-    def spawn(self, coro) -> None:
-        self.tasks.append(asyncio.ensure_future(coro))
-
-    async def get(self, key, timeout: float = 1.0) -> list:
-        return []
+def status_of(shell: recorder.Recorder) -> RecorderStatus:
+    return shell.status(shell.port.common_status())
 
 
-def fake_process() -> SimpleNamespace:
-    return SimpleNamespace(
-        link=FakeLink(),
-        keys=Keys(SWARM),
-        wire=Wire(SWARM, N, [1, 1, 1], q=5, events=10),
-        design=SimpleNamespace(name=SWARM, m=3, n=N),
-        swarm=SWARM,
-        mode="lockstep",
-        speed=1.0,
-        reject=lambda key, exc: pytest.fail(f"rejected {key}: {exc}"),
-        stop=asyncio.Event(),
-        status_extra=None,
-    )
-
-
-def truth(proc: SimpleNamespace, k: int) -> SimpleNamespace:
-    data = proc.wire.truth(k, k * 0.01, np.full(N, float(k)))
-    return SimpleNamespace(key_expr=proc.keys.truth, payload=SimpleNamespace(to_bytes=lambda: data))
-
-
-async def started(out: Path) -> tuple[SimpleNamespace, recorder.RecorderShell, asyncio.Task]:
-    proc = fake_process()
-    shell = recorder.RecorderShell(proc, out, "name = 'demo'\n")
+async def started(out: Path) -> tuple[Port, recorder.Recorder, asyncio.Task]:
+    port = MemoryBus().port(Wire(SWARM, N, [1, 1, 1], q=5, events=10), "recorder", 0)
+    design = SimpleNamespace(name=SWARM, m=3, n=N)
+    shell = recorder.Recorder(port, design, recorder.RecorderSettings(out, "name = 'demo'\n"))
     task = asyncio.create_task(shell.run())
-    await asyncio.sleep(0.05)
-    return proc, shell, task
+    async with asyncio.timeout(5):
+        while status_of(shell).written < 7:  # the meta rows and its own arrival (membership)
+            await asyncio.sleep(0.01)
+    return port, shell, task
 
 
-def feed(shell: recorder.RecorderShell, ks: range) -> None:
+def feed(shell: recorder.Recorder, ks: range) -> None:
     for k in ks:
-        shell.on_truth(truth(shell.proc, k))
+        shell.on_truth(Truth(k, k * 0.01, np.full(N, float(k))))
 
 
 def recorded_truth(db: Path) -> list[tuple[int, float, list[float]]]:
@@ -131,12 +101,12 @@ def test_the_recorder_holds_rows_while_the_disk_is_full_says_so_and_catches_up(
     db = disk.path / "run" / "recording.db"
 
     async def scenario() -> None:
-        proc, shell, task = await started(disk.path / "run")
+        port, shell, task = await started(disk.path / "run")
         feed(shell, range(20))
         await asyncio.sleep(0.3)
-        status = proc.status_extra()
-        assert status["written"] == 6 + 20 and not status["degraded"]
-        assert (status["write_errors"], status["last_write_error"], status["unwritten"]) == (
+        status = status_of(shell)
+        assert status.written == 7 + 20 and not status.degraded
+        assert (status.write_errors, status.last_write_error, status.unwritten) == (
             0,
             None,
             0,
@@ -144,19 +114,19 @@ def test_the_recorder_holds_rows_while_the_disk_is_full_says_so_and_catches_up(
         disk.fill()
         feed(shell, range(20, 2520))
         await asyncio.sleep(1.2)  # at least two retries
-        status = proc.status_extra()
-        assert status["degraded"] and status["write_errors"] >= 2
-        assert status["last_write_error"] == REASON
-        assert status["unwritten"] == status["pending"] == 2500 and status["lost"] == 0
-        assert status["written"] == 26 and status["path"] == str(db)
+        status = status_of(shell)
+        assert status.degraded and status.write_errors >= 2
+        assert status.last_write_error == REASON
+        assert status.unwritten == status.pending == 2500 and status.lost == 0
+        assert status.written == 27 and status.path == str(db)
         disk.free()
         await asyncio.sleep(2.0)
-        status = proc.status_extra()
-        assert not status["degraded"] and status["unwritten"] == 0 and status["lost"] == 0
-        assert status["written"] == 26 + 2500
-        proc.stop.set()
+        status = status_of(shell)
+        assert not status.degraded and status.unwritten == 0 and status.lost == 0
+        assert status.written == 27 + 2500
+        port.stop()
         await task
-        assert proc.status_extra()["after_close"] == 0
+        assert status_of(shell).after_close == 0
 
     asyncio.run(scenario())
     assert [k for k, _, _ in recorded_truth(db)] == list(range(2520))
@@ -176,13 +146,13 @@ def test_writes_failing_for_too_long_end_the_recorder_with_exit_status_74(
     db = disk.path / "run" / "recording.db"
 
     async def scenario() -> None:
-        proc, shell, task = await started(disk.path / "run")
+        _, shell, task = await started(disk.path / "run")
         disk.fill()
         feed(shell, range(2500))
         with pytest.raises(recorder.CannotWrite) as failure:
             await asyncio.wait_for(task, timeout=5)
         assert str(failure.value) == f"cannot write {db}: {REASON}; 2500 rows not written"
-        assert proc.status_extra()["unwritten"] == 2500
+        assert status_of(shell).unwritten == 2500
 
     asyncio.run(scenario())
     assert recorder.EXIT_CANNOT_WRITE == 74
@@ -193,11 +163,11 @@ def test_more_rows_than_the_bound_end_the_recorder_and_count_the_lost(disk, monk
     db = disk.path / "run" / "recording.db"
 
     async def scenario() -> None:
-        proc, shell, task = await started(disk.path / "run")
+        _, shell, task = await started(disk.path / "run")
         disk.fill()
         feed(shell, range(2300))
-        status = proc.status_extra()
-        assert (status["unwritten"], status["lost"]) == (2200, 100)
+        status = status_of(shell)
+        assert (status.unwritten, status.lost) == (2200, 100)
         with pytest.raises(recorder.CannotWrite) as failure:
             await asyncio.wait_for(task, timeout=5)
         assert str(failure.value) == f"cannot write {db}: {REASON}; 2300 rows not written"
@@ -209,13 +179,13 @@ def test_on_stop_the_last_flush_writes_what_was_held(disk) -> None:
     db = disk.path / "run" / "recording.db"
 
     async def scenario() -> None:
-        proc, shell, task = await started(disk.path / "run")
+        port, shell, task = await started(disk.path / "run")
         disk.fill()
         feed(shell, range(2500))
         await asyncio.sleep(0.1)
-        assert proc.status_extra()["degraded"]
+        assert status_of(shell).degraded
         disk.free()
-        proc.stop.set()
+        port.stop()
         await task
 
     asyncio.run(scenario())
@@ -226,11 +196,11 @@ def test_on_stop_with_the_disk_still_full_the_unwritten_rows_are_counted(disk) -
     db = disk.path / "run" / "recording.db"
 
     async def scenario() -> None:
-        proc, shell, task = await started(disk.path / "run")
+        port, shell, task = await started(disk.path / "run")
         disk.fill()
         feed(shell, range(2500))
         await asyncio.sleep(0.1)
-        proc.stop.set()
+        port.stop()
         with pytest.raises(recorder.CannotWrite) as failure:
             await task
         assert str(failure.value) == f"cannot write {db}: {REASON}; 2500 rows not written"
@@ -243,14 +213,14 @@ def test_messages_after_close_are_ignored_and_counted(tmp_path) -> None:
 
     async def scenario() -> None:
         asyncio.get_running_loop().set_exception_handler(lambda loop, ctx: errors.append(ctx))
-        proc, shell, task = await started(tmp_path / "run")
+        port, shell, task = await started(tmp_path / "run")
         feed(shell, range(3))
-        proc.stop.set()
+        port.stop()
         await task
         feed(shell, range(3, 5))
-        shell.on_alive(proc.keys.alive("agent", 1), True)
+        shell.on_alive("agent", 1, True)
         await asyncio.sleep(0.3)
-        assert proc.status_extra()["after_close"] == 3
+        assert status_of(shell).after_close == 3
 
     asyncio.run(scenario())
     assert errors == []

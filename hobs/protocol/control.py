@@ -266,34 +266,52 @@ class PlantStatus(ProcessStatus):
 
 @dataclass(frozen=True)
 class TopologyStatus(ProcessStatus):
+    """``status/topology/0``: the graph published so far and the changes taken."""
+
     KIND: ClassVar[str] = "status.topology"
     SENDERS: ClassVar[tuple[str, ...]] = ("topology/0",)
     t: float
+    """The plant's clock as last heard (simulated seconds)."""
     horizon: float
+    """No version taking effect at or before it is still to come."""
     versions: int
     graph_version: int | None
+    """The latest version published, its ``neighbors`` and ``absent`` agents."""
     neighbors: list[list[int]] | None
     absent: list[int]
     changes: list[str]
+    """Every accepted change (commands, agents that died or came back), in words."""
     refused: int
+    """Commands refused (a malformed or replayed one is counted in ``rejected``)."""
     alive: list[int]
+    """The agents whose liveliness token is alive."""
 
 
 @dataclass(frozen=True)
 class RecorderStatus(ProcessStatus):
+    """``status/recorder/0``: what is written to the recording, and whether writes fail."""
+
     KIND: ClassVar[str] = "status.recorder"
     SENDERS: ClassVar[tuple[str, ...]] = ("recorder/0",)
     t: float
+    """The latest simulated time heard (truth or clock)."""
     written: int
+    """Rows written to ``path``."""
     pending: int
+    """Rows queued for the next write."""
     path: str
     estimates: dict[str, int]
+    """The last event recorded per agent label."""
     degraded: bool
+    """The last write failed and rows wait (held in memory, retried)."""
     write_errors: int
     last_write_error: str | None
     unwritten: int
+    """Rows waiting while writes fail (0 when not ``degraded``)."""
     lost: int
+    """Rows refused because too many waited."""
     after_close: int
+    """Messages that came after the recording was closed."""
 
 
 @dataclass(frozen=True)

@@ -16,20 +16,18 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
-import math
 import sqlite3
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import zenoh
-
-from hobs.deploy.runtime import Process
+from hobs.core.design import Design
 from hobs.errors import HobsError
-from hobs.protocol import codec
-from hobs.protocol.codec import Rejected
-from hobs.protocol.keys import member
+from hobs.node.port import Port
 from hobs.node.session import LEASE_MS
+from hobs.protocol.control import FaultRecord, RecorderStatus
+from hobs.protocol.messages import Clock, Estimate, GraphUpdate, Truth
 from hobs.recorder.store import FILENAME, Store, describe, vector
 
 log = logging.getLogger("hobs")
@@ -57,9 +55,27 @@ class CannotWrite(HobsError):
     """The recording cannot be written; ``hobs record`` ends with ``EXIT_CANNOT_WRITE``."""
 
 
-class RecorderShell:
-    def __init__(self, proc: Process, out: Path, config_text: str) -> None:
-        self.proc = proc
+@dataclass(frozen=True)
+class RecorderSettings:
+    """What ``hobs record`` is told besides the design: where the run directory is, the
+    config's text (kept in the recording) and the realtime speed."""
+
+    out: Path
+    config_text: str
+    speed: float = 1.0
+
+
+class Recorder:
+    """The recorder of one swarm on ``port``, writing to ``settings.out / FILENAME``.
+
+    Raises ``CannotWrite`` if the database cannot be created or opened.
+    """
+
+    def __init__(self, port: Port, design: Design, settings: RecorderSettings) -> None:
+        self.port = port
+        self.design = design
+        self.settings = settings
+        out = Path(settings.out)
         path = out / FILENAME
         existed = path.exists()
         try:
@@ -69,7 +85,7 @@ class RecorderShell:
             verb = "open" if existed else "create"
             raise CannotWrite(f"cannot {verb} {path}: {describe(exc)}") from None
         self.now = 0.0
-        self.clock = None
+        self.clock: Clock | None = None
         self.timer: asyncio.TimerHandle | None = None
         self.failing_since: float | None = None
         self.failed_attempts = 0
@@ -78,16 +94,14 @@ class RecorderShell:
         self.given_up = asyncio.Event()
         self.last_estimate: dict[int, int] = {}
         for key, value in {
-            "config": config_text,
-            "swarm": proc.swarm,
-            "mode": proc.mode,
-            "speed": repr(proc.speed),
-            "name": proc.design.name,
+            "config": settings.config_text,
+            "swarm": port.keys.swarm,
+            "mode": port.mode,
+            "speed": repr(settings.speed),
+            "name": design.name,
             "started": repr(time.time()),
         }.items():
             self.store.add("meta", (key, value))
-        proc.status_extra = self.status
-        proc.on_resumed = self.on_resumed
         self.blind_until = 0.0
         """Monotonic time until which membership changes are this recorder's own links
         going and coming back after it was paused, not the members'."""
@@ -100,7 +114,7 @@ class RecorderShell:
         buffered.)"""
         if paused < SURELY_DROPPED * LEASE_MS / 1000:
             return
-        with self.proc.link.lock:
+        with self.port.lock:
             now = time.time()
             rows = self.store.pending.get("membership", [])
             keep = [r for r in rows if r[0] < now - RESUME_WINDOW]
@@ -108,31 +122,33 @@ class RecorderShell:
             self.store.queued -= len(rows) - len(keep)
             self.blind_until = time.monotonic() + CUT_OFF_AFTER
             t = self.sim_time()
-            if self.proc.mode == "realtime":
-                t -= paused * self.proc.speed
+            if self.port.mode == "realtime":
+                t -= paused * self.settings.speed
             detail = (
                 f"the recorder did not run for {paused:.3g} s: what was sent meanwhile is missing"
             )
             self._add("faults", (now - paused, t, "paused", detail))
             self._queued()
 
-    def status(self) -> dict[str, Any]:
-        """The recorder's part of its status (``status/recorder/0``)."""
+    def status(self, common: dict[str, Any]) -> RecorderStatus:
+        """``status/recorder/0``: what was written, what waits, and whether writes fail."""
         store = self.store
-        return {
-            "t": self.now,
-            "written": store.written,
-            "pending": len(store),
-            "path": str(store.path),
-            "estimates": {str(a): j for a, j in self.last_estimate.items()},
-            "degraded": store.degraded,
-            "write_errors": store.write_errors,
-            "last_write_error": store.last_error,
-            "unwritten": len(store) if store.degraded else 0,
-            "lost": store.lost,
-            "after_close": store.after_close,
-        }
+        return RecorderStatus(
+            **common,
+            t=self.now,
+            written=store.written,
+            pending=len(store),
+            path=str(store.path),
+            estimates={str(a): j for a, j in self.last_estimate.items()},
+            degraded=store.degraded,
+            write_errors=store.write_errors,
+            last_write_error=store.last_error,
+            unwritten=len(store) if store.degraded else 0,
+            lost=store.lost,
+            after_close=store.after_close,
+        )
 
+    # -- writing -------------------------------------------------------------------------
     def _add(self, table: str, row: tuple) -> None:
         if not self.store.add(table, row) and not self.store.closed:
             self._give_up()
@@ -143,7 +159,11 @@ class RecorderShell:
         if len(self.store) >= FLUSH_ROWS:
             self.flush()
         elif self.timer is None:
-            self.timer = asyncio.get_running_loop().call_later(FLUSH_EVERY, self.flush)
+            self.timer = asyncio.get_running_loop().call_later(FLUSH_EVERY, self._timed_flush)
+
+    def _timed_flush(self) -> None:
+        with self.port.lock:
+            self.flush()
 
     def flush(self) -> None:
         """Write what is queued; if the disk refuses, keep it and retry after a backoff."""
@@ -184,7 +204,7 @@ class RecorderShell:
         elif now - self.failing_since >= GIVE_UP_AFTER:
             self._give_up()
             return
-        self.timer = asyncio.get_running_loop().call_later(self.backoff, self.flush)
+        self.timer = asyncio.get_running_loop().call_later(self.backoff, self._timed_flush)
         self.backoff = min(2 * self.backoff, RETRY_MAX)
 
     def _give_up(self) -> None:
@@ -212,39 +232,18 @@ class RecorderShell:
             f"{unwritten} rows not written"
         )
 
-    def on_truth(self, sample: zenoh.Sample) -> None:
-        try:
-            truth = self.proc.wire.read_truth(sample.payload.to_bytes())
-        except Rejected as exc:
-            self.proc.reject(str(sample.key_expr), exc)
-            return
+    # -- what is recorded ----------------------------------------------------------------
+    def on_truth(self, truth: Truth) -> None:
         self.now = max(self.now, truth.t)
         self._add("truth", (truth.k, truth.t, vector(truth.x)))
         self._queued()
 
-    def on_estimate(self, sample: zenoh.Sample) -> None:
-        chunks = self.proc.keys.parse(str(sample.key_expr)) or ()
-        try:
-            if (
-                len(chunks) != 3
-                or not chunks[1].isdigit()
-                or not 1 <= int(chunks[1]) <= self.proc.design.m
-            ):
-                raise Rejected("sender", str(sample.key_expr))
-            est = self.proc.wire.read_estimate(int(chunks[1]), sample.payload.to_bytes())
-        except Rejected as exc:
-            self.proc.reject(str(sample.key_expr), exc)
-            return
+    def on_estimate(self, est: Estimate) -> None:
         self.last_estimate[est.agent] = est.j
         self._add("estimates", (est.j, est.agent, est.t, vector(est.x), time.time()))
         self._queued()
 
-    def on_graph(self, sample: zenoh.Sample) -> None:
-        try:
-            update = self.proc.wire.read_graph(sample.payload.to_bytes())
-        except Rejected as exc:
-            self.proc.reject(str(sample.key_expr), exc)
-            return
+    def on_graph(self, update: GraphUpdate) -> None:
         for v in update.versions:
             self._add(
                 "graph", (v.version, v.at, json.dumps(v.neighbors), json.dumps(v.absent), v.reason)
@@ -253,13 +252,9 @@ class RecorderShell:
                 self._add("faults", (time.time(), v.at, "graph", v.reason))
         self._queued()
 
-    def on_clock(self, sample: zenoh.Sample) -> None:
-        try:
-            self.clock = self.proc.wire.read_clock(sample.payload.to_bytes())
-        except Rejected as exc:
-            self.proc.reject(str(sample.key_expr), exc)
-            return
-        self.now = max(self.now, self.clock.t)
+    def on_clock(self, clock: Clock) -> None:
+        self.clock = clock
+        self.now = max(self.now, clock.t)
 
     def sim_time(self) -> float:
         """Now in simulated seconds: by the wall clock in realtime (the plant may be down)."""
@@ -268,50 +263,46 @@ class RecorderShell:
             return max(self.now, (time.time() - c.wall0) * c.speed)
         return self.now
 
-    def on_fault(self, sample: zenoh.Sample) -> None:
-        try:
-            body = codec.decode(sample.payload.to_bytes(), "fault", self.proc.swarm, "launcher/0")
-            detail = body.get("detail")
-            if not isinstance(detail, str) or not isinstance(body.get("action"), str):
-                raise Rejected("malformed", "fault")
-        except Rejected as exc:
-            self.proc.reject(str(sample.key_expr), exc)
-            return
-        wall = body.get("wall")  # when the launcher acted (same host)
-        if not isinstance(wall, float) or not math.isfinite(wall):
-            wall = time.time()
-        self._add("faults", (wall, body["t"], body["action"], detail))
+    def on_fault(self, fault: FaultRecord) -> None:
+        """A fault the launcher injected: when it acted (``wall``, same host) and, in
+        simulated time, when it was heard."""
+        self._add("faults", (fault.wall, self.sim_time(), fault.action, fault.detail))
         self._queued()
 
-    def on_alive(self, key: str, alive: bool) -> None:
-        who = member(self.proc.keys.parse(key) or ())
-        if who is None or who[0] in ("cli", "launcher"):
+    def on_alive(self, role: str, ident: int, alive: bool) -> None:
+        if role in ("cli", "launcher"):
             return
         if time.monotonic() < self.blind_until:
             return
-        self._add("membership", (time.time(), self.sim_time(), who[0], who[1], int(alive)))
+        self._add("membership", (time.time(), self.sim_time(), role, ident, int(alive)))
         self._queued()
-        if who[0] == "topology" and alive and not self.store.closed:
-            # what it published before we could hear it
-            self.proc.link.spawn(self._query_graph())
+        if role == "topology" and alive and not self.store.closed:
+            self.port.spawn(self._query_graph())  # what it published before we could hear it
 
     async def _query_graph(self) -> None:
-        for sample in await self.proc.link.get(self.proc.keys.graph, timeout=1.0):
-            self.on_graph(sample)
+        for update in await self.port.query(self.port.keys.graph, GraphUpdate, timeout=1.0):
+            with self.port.lock:
+                self.on_graph(update)
 
+    # -- lifetime ------------------------------------------------------------------------
     async def run(self) -> None:
-        link, keys = self.proc.link, self.proc.keys
-        link.subscribe(keys.truth, self.on_truth)
-        link.subscribe(keys.estimates, self.on_estimate)
-        link.subscribe(keys.graph, self.on_graph)
-        link.subscribe(keys.fault, self.on_fault)
-        link.subscribe(keys.clock, self.on_clock)
-        link.watch_liveliness(keys.all_alive, self.on_alive)
+        """Subscribe, take the graph published so far, say it is ready, and record until
+        stopped or until writes fail for good (``CannotWrite``)."""
+        port, keys = self.port, self.port.keys
+        port.subscribe(keys.truth, Truth, self.on_truth)
+        port.subscribe(keys.estimates, Estimate, self.on_estimate)
+        port.subscribe(keys.graph, GraphUpdate, self.on_graph)
+        port.subscribe(keys.fault, FaultRecord, self.on_fault)
+        port.subscribe(keys.clock, Clock, self.on_clock)
+        port.watch(self.on_alive)
+        port.on_pause(self.on_resumed)
+        port.serve_status(self.status)
         await self._query_graph()
-        self.flush()
-        link.token(keys.alive("recorder"))
+        with port.lock:
+            self.flush()
+        port.ready()
         waits = {
-            asyncio.ensure_future(self.proc.stop.wait()),
+            asyncio.ensure_future(port.stopped.wait()),
             asyncio.ensure_future(self.given_up.wait()),
         }
         try:
@@ -319,8 +310,11 @@ class RecorderShell:
         finally:
             for wait in waits:
                 wait.cancel()
-            self.close()
+            with port.lock:
+                self.close()
 
 
-async def main(proc: Process, out: Path, config_text: str) -> None:
-    await RecorderShell(proc, out, config_text).run()
+async def run(port: Port, design: Design, settings: RecorderSettings) -> None:
+    """The recorder process (``recorder/0``) on ``port`` until it is stopped; raises
+    ``CannotWrite`` when the recording cannot be written."""
+    await Recorder(port, design, settings).run()

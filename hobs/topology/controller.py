@@ -21,7 +21,8 @@ import numpy as np
 
 from hobs.core import graph as graphs
 from hobs.core.design import Design
-from hobs.protocol.messages import Command, GraphUpdate, GraphVersion
+from hobs.protocol.control import Command
+from hobs.protocol.messages import GraphUpdate, GraphVersion
 
 CHECK_LIMIT = 20_000
 """Most future config versions a change is checked against."""
