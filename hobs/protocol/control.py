@@ -145,7 +145,7 @@ class Release:
 @dataclass(frozen=True)
 class FaultRecord:
     """``fault``: a fault the launcher injected (for the recording and the live view);
-    ``wall`` is when it acted (Unix seconds)."""
+    ``wall`` is when it acted (Unix seconds), ``t`` at what simulated time."""
 
     KIND: ClassVar[str] = "fault"
     SENDERS: ClassVar[tuple[str, ...]] = ("launcher/0",)
@@ -154,6 +154,8 @@ class FaultRecord:
     target: str
     detail: str
     wall: float
+    t: float | None = None
+    """The simulated time it happened at (None: the receiver's own time)."""
 
 
 @dataclass(frozen=True)

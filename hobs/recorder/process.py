@@ -266,7 +266,8 @@ class Recorder:
     def on_fault(self, fault: FaultRecord) -> None:
         """A fault the launcher injected: when it acted (``wall``, same host) and, in
         simulated time, when it was heard."""
-        self._add("faults", (fault.wall, self.sim_time(), fault.action, fault.detail))
+        t = self.sim_time() if fault.t is None else fault.t
+        self._add("faults", (fault.wall, t, fault.action, fault.detail))
         self._queued()
 
     def on_alive(self, role: str, ident: int, alive: bool) -> None:

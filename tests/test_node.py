@@ -1,0 +1,174 @@
+"""The node runtime without processes: the in-memory bus keeps Zenoh's semantics that hobs
+relies on, and ``supervise`` runs a process to its exit status."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+
+import numpy as np
+import pytest
+
+from hobs.node import runtime
+from hobs.node.memory import MemoryBus, intersects
+from hobs.node.port import Port
+from hobs.protocol.control import Partition, PlantStatus
+from hobs.protocol.messages import Estimate, Wire
+
+WIRE = Wire("demo", n=2, outputs=[1, 1, 1], q=3, events=5)
+KEYS = WIRE.keys
+
+
+async def until(condition, timeout: float = 1.0) -> None:
+    async with asyncio.timeout(timeout):
+        while not condition():
+            await asyncio.sleep(0)
+
+
+@pytest.mark.parametrize(
+    ("a", "b", "meet"),
+    [
+        ("hobs/s/agent/2/z/*/*", "hobs/s/agent/2/z/7/3", True),
+        ("hobs/s/agent/*/z/7/0", "hobs/s/agent/2/z/*/*", True),
+        ("hobs/s/agent/*/z/7/0", "hobs/s/agent/2/z/6/*", False),
+        ("hobs/s/**", "hobs/s/status/plant/0", True),
+        ("hobs/s/status/*/*", "hobs/s/status/plant", False),
+        ("hobs/s/**", "hobs/t/status/plant/0", False),
+    ],
+)
+def test_key_expressions_meet_chunk_by_chunk(a: str, b: str, meet: bool) -> None:
+    assert intersects(a, b) is meet and intersects(b, a) is meet
+
+
+async def test_messages_arrive_in_the_order_each_sender_sent_them() -> None:
+    bus = MemoryBus()
+    one, two, reader = (bus.port(WIRE, "agent", i) for i in (1, 2, 3))
+    got: list[tuple[int, int]] = []
+    reader.subscribe(KEYS.estimates, Estimate, lambda e: got.append((e.agent, e.j)))
+    for j in range(1, 6):
+        one.publish(KEYS.estimate(1), Estimate(1, j, 0.0, np.zeros(2)))
+        two.publish(KEYS.estimate(2), Estimate(2, j, 0.0, np.zeros(2)))
+    await until(lambda: len(got) == 10)
+    assert [j for a, j in got if a == 1] == [1, 2, 3, 4, 5]
+    assert [j for a, j in got if a == 2] == [1, 2, 3, 4, 5]
+
+
+async def test_tokens_appear_for_late_watchers_and_disappear_when_a_process_is_killed() -> None:
+    bus = MemoryBus()
+    agent, plant = bus.port(WIRE, "agent", 2), bus.port(WIRE, "plant", 0)
+    agent.ready()
+    seen: list[tuple[str, int, bool]] = []
+    plant.watch(lambda role, ident, alive: seen.append((role, ident, alive)))
+    await until(lambda: seen == [("agent", 2, True)])
+    assert await plant.alive_now() == {"agent/2"}
+    bus.kill(agent)
+    await until(lambda: len(seen) == 2)
+    assert seen[-1] == ("agent", 2, False) and await plant.alive_now() == set()
+
+
+async def test_a_query_ends_when_every_queryable_has_answered_not_at_its_timeout() -> None:
+    bus = MemoryBus()
+    plant, asker = bus.port(WIRE, "plant", 0), bus.port(WIRE, "cli", 9)
+    plant.serve_status(
+        lambda common: PlantStatus(
+            **common, sample=7, t=0.07, total=100, waiting_for=[], held_at=None
+        )
+    )
+    started = time.monotonic()
+    status = await asker.status_of("plant/0", timeout=5.0)
+    assert time.monotonic() - started < 1.0
+    assert isinstance(status, PlantStatus) and status.sample == 7 and status.role == "plant"
+
+
+async def test_a_status_from_another_member_than_its_key_names_is_rejected() -> None:
+    bus = MemoryBus()
+    liar, asker = bus.port(WIRE, "agent", 3), bus.port(WIRE, "cli", 9)
+
+    def answer(request) -> None:
+        common = {**liar.common_status(), "role": "plant", "id": 0}
+        request.reply(
+            KEYS.status("agent", 3),
+            PlantStatus(**common, sample=1, t=0.0, total=1, waiting_for=[], held_at=None),
+        )
+
+    liar.queryable(KEYS.status("agent", 3), answer)
+    assert await asker.statuses(timeout=0.5) == {}
+    assert dict(asker.rejected) == {"kind": 1}
+
+
+async def test_supervise_returns_the_exit_status_a_process_asked_for() -> None:
+    bus = MemoryBus()
+    port = bus.port(WIRE, "agent", 1)
+
+    async def body() -> None:
+        port.ready()
+        port.stop(runtime.EXIT_REJOIN, "cut off")
+        await asyncio.sleep(10)
+
+    async with asyncio.timeout(2):
+        assert await runtime.supervise(port, body(), beat=False) == runtime.EXIT_REJOIN
+
+
+async def test_supervise_lets_a_process_failure_through_and_ends_on_return() -> None:
+    bus = MemoryBus()
+
+    async def broken() -> None:
+        raise OSError("disk gone")
+
+    with pytest.raises(OSError, match="disk gone"):
+        await runtime.supervise(bus.port(WIRE, "recorder", 0), broken(), beat=False)
+
+    async def done() -> None:
+        return None
+
+    async with asyncio.timeout(2):
+        assert await runtime.supervise(bus.port(WIRE, "plant", 0), done()) == 0
+
+
+async def test_a_failed_process_exits_1_and_says_why() -> None:
+    port = MemoryBus().port(WIRE, "agent", 1)
+
+    async def body() -> None:
+        port.fail("z not finite")
+        await asyncio.sleep(10)
+
+    async with asyncio.timeout(2):
+        assert await runtime.supervise(port, body(), beat=False) == 1
+    assert port.failure == "z not finite"
+
+
+async def test_the_heartbeat_reports_a_pause_to_the_process(monkeypatch) -> None:
+    port = MemoryBus().port(WIRE, "agent", 1)
+    pauses: list[float] = []
+    port.on_pause(pauses.append)
+
+    async def body() -> None:
+        await asyncio.sleep(0.15)
+        time.sleep(runtime.FREEZE_NOTICE + 0.1)  # the loop does not run: as under SIGSTOP
+        await until(lambda: bool(pauses), timeout=1.0)
+
+    async with asyncio.timeout(3):
+        await runtime.supervise(port, body())
+    assert len(pauses) == 1 and pauses[0] >= runtime.FREEZE_NOTICE
+    assert port.pauses == pauses
+
+
+async def test_a_subscription_through_injected_faults_loses_a_partitioned_sender() -> None:
+    from hobs.node.netfaults import NetFaults
+
+    bus = MemoryBus()
+    receiver = bus.port(WIRE, "agent", 1, faults=NetFaults({}, 1))
+    sender = bus.port(WIRE, "agent", 3)
+    got: list[Estimate] = []
+    receiver.subscribe(KEYS.estimate(3), Estimate, got.append, sender=3)
+    receiver.faults.partition(Partition([[1, 2], [3]]).groups)
+    sender.publish(KEYS.estimate(3), Estimate(3, 1, 0.0, np.zeros(2)))
+    await until(lambda: receiver.faults.counts["partitioned"] == 1)
+    receiver.faults.partition(None)
+    sender.publish(KEYS.estimate(3), Estimate(3, 2, 0.0, np.zeros(2)))
+    await until(lambda: len(got) == 1)
+    assert got[0].j == 2
+
+
+def test_a_port_needs_no_zenoh() -> None:
+    assert Port.__module__ == "hobs.node.port"
