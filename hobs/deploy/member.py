@@ -31,6 +31,7 @@ from hobs.protocol.messages import Wire
 
 log = logging.getLogger("hobs")
 
+
 def add_process_arguments(p: argparse.ArgumentParser) -> None:
     """The options every swarm process takes."""
     p.add_argument("config", metavar="CONFIG", help="the TOML config file")
@@ -164,4 +165,10 @@ def start(
         lambda port: body(port, design),
         mode=args.mode,
         faults=faults,
+        final_status=final_status_file(Path(args.run), role, ident) if args.run else None,
     )
+
+
+def final_status_file(run: Path, role: str, ident: int) -> Path:
+    """Where a member of the run in ``run`` leaves its last status (``runtime.serve``)."""
+    return run / "logs" / f"{role}-{ident}.status.json"

@@ -215,7 +215,10 @@ class MemoryTransport:
                 k
                 for k in keys
                 if not any(
-                    intersects(p, k) for t in self.bus.transports if t is not self for p, _ in t._subs
+                    intersects(p, k)
+                    for t in self.bus.transports
+                    if t is not self
+                    for p, _ in t._subs
                 )
             ]
             left = deadline - self.loop.time()

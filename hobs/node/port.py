@@ -61,7 +61,9 @@ class Transport(Protocol):
 
     def unsubscribe(self, key: str) -> None: ...
 
-    def put(self, key: str, payload: bytes, *, block: bool = True, express: bool = False) -> None: ...
+    def put(
+        self, key: str, payload: bytes, *, block: bool = True, express: bool = False
+    ) -> None: ...
 
     def queryable(self, key: str, handler: Callable[[TransportQuery], None]) -> None: ...
 
@@ -138,6 +140,7 @@ class Port:
         self.lock = transport.lock
         self.rejected: Counter[str] = Counter()
         self._subscribed: set[tuple[str, Callable[[Any], None]]] = set()
+        self._status_provider: Callable[[dict[str, Any]], ProcessStatus] | None = None
         self.sequences = Sequences()
         self._numbering = Numbering()
         self.started_wall = time.time()
@@ -368,7 +371,15 @@ class Port:
         """Answer ``status/<role>/<id>`` with ``provider(common)``, where ``common`` holds the
         fields every process status has (``ProcessStatus``)."""
         key = self.keys.status(self.role, self.ident)
+        self._status_provider = provider
         self.queryable(key, lambda request: request.reply(key, provider(self.common_status())))
+
+    def status(self) -> ProcessStatus | None:
+        """This process's status now (None before it serves one)."""
+        if self._status_provider is None:
+            return None
+        with self.lock:
+            return self._status_provider(self.common_status())
 
     def common_status(self) -> dict[str, Any]:
         now = time.time()

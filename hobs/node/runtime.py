@@ -2,7 +2,8 @@
 
 ``supervise`` runs the process's coroutine and the heartbeat in one ``asyncio.TaskGroup``
 until the coroutine returns, fails, or ``port.stop`` is called (by a signal, or by the
-process itself); ``serve`` does that inside a Zenoh ``Link`` and returns the exit status.
+process itself); ``serve`` does that inside a Zenoh ``Link`` and returns the exit status,
+leaving the process's last status in a file when asked (its counters outlive it).
 
 The heartbeat ticks every ``HEARTBEAT`` seconds; a late tick means the process did not run
 meanwhile (SIGSTOP, or a starved machine), and a pause of ``FREEZE_NOTICE`` or more goes to
@@ -12,17 +13,22 @@ meanwhile (SIGSTOP, or a starved machine), and a pause of ``FREEZE_NOTICE`` or m
 from __future__ import annotations
 
 import asyncio
+import json
 import logging
 import os
 import signal
 import time
 from collections.abc import Callable, Coroutine
+from pathlib import Path
 from typing import Any
 
+from hobs.files import write_atomic
 from hobs.node import session
 from hobs.node.bridge import UNFINISHED_CLOSES, Link
 from hobs.node.netfaults import NetFaults
 from hobs.node.port import Port
+from hobs.protocol import schema
+from hobs.protocol.control import STATUS_OF_ROLE, ProcessStatus
 from hobs.protocol.messages import ControlWire
 
 log = logging.getLogger("hobs")
@@ -74,6 +80,24 @@ async def supervise(port: Port, body: Coroutine[Any, Any, Any], beat: bool = Tru
     return port.exit_status
 
 
+def write_final_status(port: Port, path: Path) -> None:
+    """The process's status as it leaves, for whoever reads the run afterwards."""
+    status = port.status()
+    if status is None:
+        return
+    try:
+        write_atomic(path, json.dumps(schema.pack(status), indent=1) + "\n")
+    except OSError as exc:
+        log.warning("could not write the final status to %s: %s", path, exc)
+
+
+def read_final_status(path: Path) -> ProcessStatus:
+    """A status ``write_final_status`` wrote, in its role's schema. Raises ``Rejected``
+    (or ``OSError``, ``ValueError``)."""
+    body = json.loads(path.read_text())
+    return schema.unpack(STATUS_OF_ROLE[body["role"]], body)
+
+
 def serve(
     role: str,
     ident: int,
@@ -84,9 +108,11 @@ def serve(
     *,
     mode: str = "",
     faults: NetFaults | None = None,
+    final_status: Path | None = None,
 ) -> int:
     """Process ``role/ident``: ``body(port)`` on a Zenoh peer session listening on
-    ``listen`` and connecting to ``connect``, stopped by SIGTERM, SIGINT or SIGHUP."""
+    ``listen`` and connecting to ``connect``, stopped by SIGTERM, SIGINT or SIGHUP. Its last
+    status goes to ``final_status`` (JSON) on the way out, whatever ended it."""
 
     async def main() -> int:
         async with Link(session.config(listen, connect)) as link:
@@ -95,7 +121,11 @@ def serve(
             for sig in STOP_SIGNALS:
                 loop.add_signal_handler(sig, port.stop)
             log.info("listening on %s, connecting to %s", ", ".join(listen), ", ".join(connect))
-            code = await supervise(port, body(port))
+            try:
+                code = await supervise(port, body(port))
+            finally:
+                if final_status is not None:
+                    write_final_status(port, final_status)
             log.info("stopping")
             return code
 
