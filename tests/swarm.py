@@ -70,6 +70,25 @@ class SwarmRun:
     def log(self, member: str) -> str:
         return (self.out / "logs" / f"{member.replace('/', '-')}.log").read_text()
 
+    def final_status(self, member: str):
+        """The typed status ``member`` (``role/id``) left as it exited."""
+        from hobs.deploy.member import final_status_file
+        from hobs.node.runtime import read_final_status
+
+        role, _, ident = member.partition("/")
+        return read_final_status(final_status_file(self.out, role, int(ident)))
+
+
+def wait_gone(pids: dict[str, int], within: float) -> list[str]:
+    """The members still alive after ``within`` seconds (looking every 20 ms)."""
+    deadline = time.monotonic() + within
+    while time.monotonic() < deadline:
+        left = [name for name, pid in pids.items() if alive(pid)]
+        if not left:
+            return []
+        time.sleep(0.02)
+    return [name for name, pid in pids.items() if alive(pid)]
+
 
 def alive(pid: int) -> bool:
     try:

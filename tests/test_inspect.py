@@ -97,10 +97,11 @@ def test_echo_decodes_z_to_the_numbers_the_agent_reports(live) -> None:
     )
     try:
         reported = []
-        time.sleep(0.5)
+        first = echo.stdout.readline()  # echo is subscribed: what agent 1 sends now, it sees
         for _ in range(4):
             reported.append(json_of(hobs(live, "get", "agent/1", "--json"))["last_z"])
         out, err = echo.communicate(timeout=30)
+        out = first + out
     finally:
         echo.kill()
     assert echo.returncode == 0, err
@@ -255,7 +256,6 @@ def test_swarm_up_in_a_terminal_shows_its_view_and_carries_out_scripted_faults(t
             ).stdout
             seen_view = seen_view or "rel. error" in screen
             time.sleep(0.3)
-        time.sleep(0.5)
         summary = json.loads((out / "summary.json").read_text())
     finally:
         subprocess.run(["tmux", "kill-session", "-t", session], capture_output=True)

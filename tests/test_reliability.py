@@ -15,21 +15,10 @@ import numpy as np
 import pytest
 
 from tests.conftest import EXAMPLES
-from tests.swarm import alive, swarm_up
+from tests.swarm import swarm_up, wait_gone
 from tests.test_resilience import relative
 
 pytestmark = pytest.mark.timeout(120)
-
-
-def wait_gone(pids: dict[str, int], within: float) -> list[str]:
-    """The members still alive after ``within`` seconds (looking every 20 ms)."""
-    deadline = time.monotonic() + within
-    while time.monotonic() < deadline:
-        left = [name for name, pid in pids.items() if alive(pid)]
-        if not left:
-            return []
-        time.sleep(0.02)
-    return [name for name, pid in pids.items() if alive(pid)]
 
 
 def wait_stopped(pid: int, within: float = 20.0) -> None:

@@ -7,6 +7,7 @@ import os
 import re
 import signal
 import time
+from collections import Counter
 
 import numpy as np
 import pytest
@@ -17,7 +18,7 @@ from hobs.recorder.store import Recording
 from hobs.report.runs import from_recording, load_run_design
 from hobs.sim.simulator import simulate
 from tests.conftest import EXAMPLES
-from tests.swarm import alive, swarm_up
+from tests.swarm import alive, swarm_up, wait_gone
 
 pytestmark = pytest.mark.timeout(90)
 
@@ -33,9 +34,9 @@ def recorded_vs_simulated(run, design=None) -> float:
 
 
 def agent_counts(run, agent: int) -> dict[str, int]:
-    line = re.search(r"finished \d+ events: .*", run.log(f"agent/{agent}")).group(0)
-    late, missing = re.search(r"(\d+) late and (\d+) missing z", line).groups()
-    return {"late": int(late), "missing": int(missing), "line": line}
+    """An agent's counters, from the typed status it left as it exited."""
+    status = run.final_status(f"agent/{agent}")
+    return {"late": status.late, "missing": status.missing, "status": status}
 
 
 @pytest.mark.parametrize("name", ["paper", "switching"])
@@ -125,18 +126,18 @@ def test_runtime_topology_change_is_applied_at_its_time(tmp_path, monkeypatch, c
 
 
 def test_ctrl_c_stops_every_process_within_two_seconds(tmp_path) -> None:
+    """Every member is gone within 2 s of Ctrl-C; the launcher then reports what was
+    recorded and exits 130."""
     with swarm_up(EXAMPLES / "paper.toml", tmp_path, "--duration", "60") as run:
         run.wait_ready()
         pids = run.entry()["pids"]
         assert len(pids) == 6 and all(alive(p) for p in pids.values())
-        started = time.monotonic()
         run.process.send_signal(signal.SIGINT)
+        left = wait_gone(pids, within=2.0)
         code = run.wait(timeout=30)
-        stopped = time.monotonic() - started
+    assert left == [], left
     assert code == 130
-    assert not [name for name, pid in pids.items() if alive(pid)]
     assert "interrupted" in "".join(run.stderr)
-    assert stopped < 2.0 + 3.0  # 2 s to stop the processes, then the report of what was recorded
     assert (run.out / "summary.json").exists()
 
 
@@ -241,13 +242,14 @@ def test_malformed_messages_are_rejected_and_change_nothing(tmp_path, monkeypatc
         monkeypatch.setenv("HOBS_RUNTIME_DIR", run.env["HOBS_RUNTIME_DIR"])
         cases = bad_payloads(run.name, 4)
 
-        async def attack() -> int:
+        async def attack() -> Counter:
             swarm, endpoints, _ = resolve(run.name, [])
-            sent = 0
-            async with joined(swarm, endpoints) as (link, keys):
-                await wait_for(link, keys, {"agent/1", "agent/2"}, 5.0)
+            sent: Counter = Counter()
+            async with joined(swarm, endpoints) as port:
+                keys = port.keys
+                await wait_for(port, {"agent/1", "agent/2"}, 5.0)
                 for _ in range(20):
-                    for items in cases.values():
+                    for reason, items in cases.items():
                         for where, payload in items:
                             chunks = where.split("/")
                             key = (
@@ -255,19 +257,20 @@ def test_malformed_messages_are_rejected_and_change_nothing(tmp_path, monkeypatc
                                 if chunks[0] == "y"
                                 else keys.z(*map(int, chunks[1:]))
                             )
-                            link.put(key, payload)
-                            sent += 1
+                            port.publish_payload(key, payload)
+                            sent[reason] += 1
                     await asyncio.sleep(0.02)
             return sent
 
         sent = asyncio.run(attack())
         assert run.wait(timeout=60) == 0, "".join(run.stderr)
-    assert sent > 0
     assert recorded_vs_simulated(run.out) < 1e-9  # the estimates are those of an undisturbed run
+    # agent 1 hears every one of them (its y, and the z of its neighbour 2): each is counted
+    # under its own reason, none more, none less
+    rejected = agent_counts(run, 1)["status"].rejected
+    assert {r: rejected.get(r, 0) for r in cases} == dict(sent), (rejected, sent)
     log = run.log("agent/1")
-    rejected = re.search(r"rejected (\{.*\})", agent_counts(run, 1)["line"]).group(1)
     for reason in cases:
-        assert f"'{reason}'" in rejected, (reason, rejected)
         assert re.search(rf"rejected a message on \S+: {reason}\b", log), reason
     # each kind of reject is logged once, then only counted
     assert log.count("rejected a message") == len(cases)
