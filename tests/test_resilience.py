@@ -243,9 +243,7 @@ def test_a_rogue_peer_flooding_every_key_changes_no_estimate(tmp_path, monkeypat
     are not the key's, replays, far-future indices and duplicates, on every key an agent
     reads, thousands a second through a lockstep run: the agents' estimates are those of an
     undisturbed run, and each agent counts what it turned away by reason."""
-    import ast
     import asyncio
-    import re
 
     from hobs.cli.client import joined, resolve, wait_for
     from tests.rogue import Rogue
@@ -258,9 +256,9 @@ def test_a_rogue_peer_flooding_every_key_changes_no_estimate(tmp_path, monkeypat
 
         async def attack() -> Rogue:
             swarm, endpoints, _ = resolve(run.name, [])
-            async with joined(swarm, endpoints) as (link, keys):
-                await wait_for(link, keys, {"agent/1", "agent/2", "agent/3"}, 5.0)
-                rogue = Rogue(link, keys, 3)
+            async with joined(swarm, endpoints) as port:
+                await wait_for(port, {"agent/1", "agent/2", "agent/3"}, 5.0)
+                rogue = Rogue(port.transport, port.keys, 3)
                 await rogue.flood(lambda: run.process.poll() is not None, seconds=60.0)
                 return rogue
 
@@ -269,10 +267,15 @@ def test_a_rogue_peer_flooding_every_key_changes_no_estimate(tmp_path, monkeypat
     assert sum(rogue.sent.values()) > 5000, rogue.sent
     assert recorded_vs_simulated(run.out) < 1e-9  # the estimates are those of an undisturbed run
     for agent in (1, 2, 3):
-        line = re.search(r"finished 60 events: .*", run.log(f"agent/{agent}")).group(0)
-        rejected = ast.literal_eval(re.search(r"rejected (\{.*?\})", line).group(1))
-        assert set(rogue.sent) <= set(rejected), (agent, rogue.sent, rejected)
-        assert " 0 samples missing" in line  # a copy that overtook a block waited for it
+        status = run.final_status(f"agent/{agent}")
+        assert status.finished and status.event == 60
+        # every agent reads y, z, graph and clock: each attack reached it, and was turned away
+        assert {r for r, n in status.rejected.items() if n} >= set(rogue.sent), (
+            agent,
+            rogue.sent,
+            status.rejected,
+        )
+        assert status.counts.get("samples_missing", 0) == 0  # an overtaken block waited
 
 
 def test_a_rejoining_agent_that_listens_first_leaves_the_others_undisturbed(tmp_path) -> None:
