@@ -371,7 +371,7 @@ class AgentShell:
         """The state a cut-off predecessor left (validated: a bad file is ignored)."""
         a = self.design.agents[self.id - 1]
         try:
-            with np.load(path, allow_pickle=False) as f:
+            with np.load(path) as f:  # plain arrays only: numpy refuses objects by default
                 estimate, w, at = f["estimate"], f["w"], f["resume_from"]
             if (
                 estimate.shape != (self.design.n,)

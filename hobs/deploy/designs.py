@@ -1,9 +1,10 @@
 """A run's design as its processes read it: the config it came from and the computed
 matrices, in formats that execute nothing.
 
-The launcher copies the config into the run directory (``config.toml``) and writes the slow part of the design (gains, samplings, exponentials) to
-``design.npz`` (``numpy.savez``; read with ``allow_pickle=False``). A process rebuilds the
-design from the two: the same numbers to the bit, without importing scipy.
+The launcher copies the config into the run directory (``config.toml``) and writes the
+slow part of the design (gains, samplings, exponentials) to ``design.npz`` (``numpy.savez``
+of plain arrays; ``numpy.load`` refuses object arrays). A process rebuilds the design from
+the two: the same numbers to the bit, without importing scipy.
 """
 
 from __future__ import annotations
@@ -50,7 +51,7 @@ def read(run: Path, duration: float | None = None) -> Design:
     cfg = config_module.load(run / CONFIG)
     path = run / DESIGN
     try:
-        with np.load(path, allow_pickle=False) as f:
+        with np.load(path) as f:  # plain arrays only: numpy refuses objects by default
             m = int(f["m"])
             agents = tuple(
                 AgentDesign(
