@@ -1,8 +1,9 @@
 """The straightforward reference: one ``AgentEstimator`` per agent, one sample at a time.
 
 This is the loop a user would write first, and it is exactly what each agent process
-runs. It serves as the baseline of the simulator benchmark and as a cross-check of the
-vectorised simulator (both go through ``hobs.core.estimator``).
+runs, fed sample by sample by the plant model the plant process steps
+(``hobs.core.plant.Plant``). It serves as the baseline of the simulator benchmark and as a
+cross-check of the vectorised simulator (both go through ``hobs.core.estimator``).
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ import numpy as np
 from hobs.core.design import Design
 from hobs.core.estimator import AgentEstimator, iteration_time
 from hobs.core.graph import neighbor_lists
+from hobs.core.plant import Plant
 
 
 def simulate_per_agent(
@@ -23,11 +25,10 @@ def simulate_per_agent(
     E, Wn = design.event_samples, design.window_samples
     agents = [AgentEstimator(a, design.expA_tau, design.expA_rest) for a in design.agents]
     outputs = np.cumsum([0] + [a.s_i for a in design.agents])
-    x = design.x0.copy()
+    columns = [slice(outputs[i], outputs[i + 1]) for i in range(design.m)]
+    plant = Plant(design)
     ev_t, ev_x, ev_xhat = [], [], []
     for k in range(total):
-        nu = float(design.disturbance(k * design.h)) if design.disturbance.active else 0.0
-        v = design.noise.samples(k, 1)[0] if design.noise is not None else None
         if k % E == E - Wn:
             j = k // E + 1
             for est in agents:
@@ -42,14 +43,12 @@ def simulate_per_agent(
             for est in agents:
                 est.close_window()
             ev_t.append(k * design.h)
-            ev_x.append(x.copy())
+            ev_x.append(plant.x.copy())
             ev_xhat.append(np.stack([est.estimate for est in agents]))
-        for i, (a, est) in enumerate(zip(design.agents, agents, strict=True)):
-            y = a.C @ x
-            if v is not None:
-                y = y + v[outputs[i] : outputs[i + 1]]
-            est.observe(y)
-        x = design.Ad @ x + design.bd * nu
+        _, ys = plant.advance(1)  # y(t_k), and the plant goes on to x(t_{k+1})
+        for est, rows in zip(agents, columns, strict=True):
+            est.observe(ys[0, rows])
+    x = plant.x
     if total % E == 0 and total > 0:
         for est in agents:
             est.close_window()

@@ -3,7 +3,8 @@
 The plant, the ``m`` sampled local observers and the estimates between events form one
 linear system driven by the disturbance and the noise. Between two *marks* (record
 instants, window openings ``t_j - tau`` and events ``t_j``) it is advanced in one step by
-its exact lifted map over those ``N`` samples, built once per distinct ``N``; at window
+its exact lifted map over those ``N`` samples, built once per distinct ``N`` along the
+plant's own (``hobs.core.plant.transitions``, the recursion the plant process steps); at window
 openings the parameter estimators iterate ``q`` times through ``hobs.core.estimator``
 for all agents at once. Agents of different ``n_i`` share zero-padded arrays.
 
@@ -15,22 +16,21 @@ are stored (and at most ``MAX_RECORDS`` instants); every event is kept exactly.
 from __future__ import annotations
 
 import heapq
-import math
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from hobs.core import estimator
+from hobs.core import estimator, plant
 from hobs.core.design import MAX_MAGNITUDE, TOO_LARGE, Design, safe_norm
 from hobs.core.estimator import iteration_time
 from hobs.core.graph import flocking_matrix
 from hobs.core.linalg import block_diag_padded
+from hobs.core.plant import MAX_RECORDS as MAX_RECORDS  # the recording's bounds, re-exported
+from hobs.core.plant import RECORD_BUDGET as RECORD_BUDGET
+from hobs.core.plant import record_stride
 from hobs.errors import HobsError
-
-MAX_RECORDS = 10_000
-RECORD_BUDGET = 5_000_000
 
 
 @dataclass
@@ -89,35 +89,34 @@ class Stacked:
 
 
 class _Lift:
-    """The exact map of plant, observers and estimates over ``N`` samples."""
+    """The exact map of plant, observers and estimates over ``N`` samples: the observers'
+    part built along the plant's own maps (``hobs.core.plant.transitions``)."""
 
     def __init__(self, design: Design, st: Stacked, N: int) -> None:
-        Ad, bd = design.Ad, design.bd
         n = design.n
         m = design.m
         GC = st.Gamma @ st.C
         with_nu = design.disturbance.active
         with_v = design.noise is not None
-        Adl = np.eye(n)
         S = np.zeros((m, st.p, n))
-        Xnu = np.zeros((n, N))
         Vnu = np.zeros((m, st.p, N))
         Phil = np.broadcast_to(np.eye(st.p), (m, st.p, st.p)).copy()
         Vv = np.zeros((m, st.p, N, st.s)) if with_v else None
+        maps = plant.transitions(design.Ad, design.bd, N, with_nu)
         for l in range(N):
+            Adl, Xnu = next(maps)  # x(t_{k+l}) = Adl x(t_k) + Xnu nu
             S = st.Phi @ S - GC @ Adl
             if with_nu:
                 Vnu = st.Phi @ Vnu - GC @ Xnu
-                Xnu = Ad @ Xnu
-                Xnu[:, l] += bd
             if with_v:
                 Vv[:, :, N - 1 - l, :] = -(Phil @ st.Gamma)
-            Adl = Ad @ Adl
             Phil = st.Phi @ Phil
-        self.AdN = Adl
+        self.plant = plant.Lift(*next(maps))
+        self.AdN = self.plant.AdN
+        self.forced = with_nu
+        """Whether the disturbance drives the plant (the inputs ``nu`` are needed)."""
         self.PhiN = Phil
         self.Wx = S
-        self.Xnu = Xnu if with_nu else None
         self.Wnu = Vnu if with_nu else None
         self.Wv = Vv
 
@@ -125,22 +124,12 @@ class _Lift:
         self, x: np.ndarray, W: np.ndarray, nu: np.ndarray | None, v: np.ndarray | None
     ) -> tuple[np.ndarray, np.ndarray]:
         W_new = (self.PhiN @ W[..., None])[..., 0] + self.Wx @ x
-        x_new = self.AdN @ x
-        if self.Xnu is not None:
-            x_new = x_new + self.Xnu @ nu
+        x_new = self.plant.advance(x, nu)
+        if self.Wnu is not None:
             W_new = W_new + self.Wnu @ nu
         if self.Wv is not None:
             W_new = W_new + np.einsum("mpls,lms->mp", self.Wv, v)
         return x_new, W_new
-
-
-def record_stride(design: Design, samples: int, record_every: float | None = None) -> int:
-    """Samples between recorded instants (see the module docstring)."""
-    if record_every is not None:
-        return max(1, round(record_every / design.h))
-    per_record = design.n + design.m * design.n + sum(a.n_i for a in design.agents)
-    cap = max(100, min(MAX_RECORDS, RECORD_BUDGET // per_record))
-    return max(1, math.ceil(samples / cap))
 
 
 def simulate(
@@ -180,7 +169,7 @@ def simulate(
             lift = lifts.get(N)
             if lift is None:
                 lift = lifts[N] = _Lift(design, st, N)
-            nu = design.disturbance(h * np.arange(k, mark)) if lift.Xnu is not None else None
+            nu = design.disturbance(h * np.arange(k, mark)) if lift.forced else None
             v = _noise(design, st, k, N) if lift.Wv is not None else None
             x, W = lift.advance(x, W, nu, v)
             Xhat = estimator.predict(lift.AdN, Xhat)
