@@ -120,35 +120,24 @@ def test_a_node_with_no_outputs_is_not_at_rest_before_it_starts_only_after() -> 
     assert node.quiescent_at() == 0  # not started: it waits for its first samples
 
 
-def test_an_agent_whose_numbers_overflow_stops_instead_of_sending_them() -> None:
+async def test_an_agent_whose_numbers_overflow_stops_instead_of_sending_them() -> None:
     """A non-finite z would be rejected by every neighbour, which would then wait for it:
-    the agent stops (status 1) and its neighbours see it leave."""
-    from types import SimpleNamespace
-
-    from hobs.agent.process import AgentShell
-    from hobs.protocol.keys import Keys
+    the agent stops (status 1, saying why) and sends nothing of it."""
+    from hobs.agent.process import AgentSettings, AgentShell
+    from hobs.node.memory import MemoryBus
     from hobs.protocol.messages import Wire
 
     design = example("paper", run={"duration": 3.0})
-    failures, sent = [], []
-    proc = SimpleNamespace(
-        design=design,
-        keys=Keys("demo"),
-        wire=Wire("demo", design.n, [a.s_i for a in design.agents], design.q, design.events),
-        mode="lockstep",
-        link=SimpleNamespace(put=lambda *a, **k: sent.append(a)),
-        fail=failures.append,
-    )
-    shell = AgentShell(proc, 1)
+    bus = MemoryBus()
+    port = bus.port(Wire.of("demo", design), "agent", 1, mode="lockstep")
+    shell = AgentShell(port, design, AgentSettings(1))
     shell.publish_z(1, 3, 0.5, np.array([1.0, np.inf, 0.0, 0.0]))
+    assert port.failure == "agent 1: z of event 1, iteration 3 is not finite"
+    assert port.exit_status == 1 and bus.puts == []
     shell.publish_estimate(1, 1.0, np.array([np.nan, 0.0, 0.0, 0.0]))
-    assert failures == [
-        "agent 1: z of event 1, iteration 3 is not finite",
-        "agent 1: its estimate of event 1 is not finite",
-    ]
-    assert sent == []
+    assert bus.puts == []
     shell.publish_z(1, 4, 0.5, np.zeros(4))
-    assert len(sent) == 1
+    assert [key for _, key, _ in bus.puts] == ["hobs/demo/agent/1/z/1/4"]
 
 
 def test_in_realtime_a_node_cut_off_goes_on_from_its_own_estimate() -> None:
