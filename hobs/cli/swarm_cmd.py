@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import dataclasses
 import json
 import signal
 import sys
@@ -20,9 +21,15 @@ from hobs.errors import HobsError
 from hobs.protocol.keys import check_swarm
 
 if TYPE_CHECKING:
-    from hobs.deploy.swarm import Swarm
+    from hobs.core.design import Design
+    from hobs.core.theory import Constants
+    from hobs.deploy.faults import Fault
+    from hobs.deploy.launcher import Outcome
+    from hobs.deploy.monitor import Monitor
+    from hobs.deploy.swarm import Plan
 
-READY_TIMEOUT = 30.0
+VIEW_REFRESH = 0.25
+"""Seconds between two redraws of the live view."""
 FAULT_FLAGS = ("kill", "restart", "stop", "cont")
 NETWORK_FLAGS = ("drop", "delay", "jitter", "duplicate", "reorder")
 
@@ -139,180 +146,102 @@ def run_up(args: argparse.Namespace) -> int:
 
 async def up(
     args: argparse.Namespace,
-    design,
-    constants,
+    design: Design,
+    constants: Constants,
     name: str,
     out: Path,
-    scripted: list,
+    scripted: list[Fault],
     network: dict[str, Any],
 ) -> int:
-    from hobs.deploy.swarm import FaultClock, Swarm
+    """Lay out the run, launch it (``hobs.deploy.launcher``) with the live view, and print
+    its summary."""
+    from hobs.deploy import launcher
+    from hobs.deploy.monitor import Monitor
+    from hobs.deploy.swarm import Plan, ProcessSpawner, Swarm
+    from hobs.protocol.messages import Wire
 
     loop = asyncio.get_running_loop()
     interrupted = asyncio.Event()
     for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
         loop.add_signal_handler(sig, interrupted.set)
-    swarm = Swarm(Path(args.config), design, name, args.mode, args.speed, out, network)
-    swarm.scripted = list(scripted)
+    plan = Plan(Path(args.config), design, name, args.mode, args.speed, out, network, scripted)
     try:
-        swarm.prepare()
+        plan.prepare()
     except OSError as exc:
         raise HobsError(f"--out: cannot write the run directory {out}: {exc.strerror}") from None
-    swarm.clock = FaultClock(args.mode, args.speed)
-    started = time.monotonic()
-    outcome: dict[str, Any] = {"code": 0, "ended": None, "timing": {}, "recorder": None}
-    try:
-        await swarm.start()
-        await _run(args, swarm, name, out, scripted, interrupted, started, outcome)
-    finally:
-        await swarm.stop()  # also when joining failed; a no-op after the stop in _run
+    live_view = stdout.is_terminal and not args.quiet
+    is_up = asyncio.Event()
+
+    def on_up(seconds: float) -> None:
+        is_up.set()
+        if not args.quiet:
+            speed = "" if args.mode == "lockstep" else f", speed {args.speed:g}"
+            stderr.print(
+                f"swarm {name!r}: {len(plan.members)} processes up in {seconds:.2f} s "
+                f"({args.mode}{speed}); run directory {out}"
+            )
+
+    async with joined(
+        name,
+        plan.endpoints,
+        listen=[plan.launcher_endpoint],
+        wire=Wire.of(name, design),
+        role="launcher",
+        ident=0,
+    ) as port:
+        swarm = Swarm(plan, port, ProcessSpawner())
+        monitor = Monitor(port, design) if live_view else None
+        task = asyncio.ensure_future(
+            launcher.run(port, swarm, interrupted=interrupted, monitor=monitor, on_up=on_up)
+        )
         try:
-            swarm.write_manifest()
-        except OSError as exc:
-            swarm.warn("not_written", f"could not write {out / 'processes.json'}: {exc.strerror}")
-    if outcome["code"] == 130:
+            if monitor is not None:
+                await _live(task, is_up, monitor, f"swarm {name} ({args.mode})")
+            outcome = await task
+        finally:
+            if not task.done():  # the view failed: the launcher still stops every member
+                task.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await task
+    if outcome.code == 130:
         stderr.print("interrupted: every process stopped")
-    return _finish(swarm, design, constants, out, outcome)
+    return _finish(plan, design, constants, out, outcome)
 
 
-async def _run(
-    args: argparse.Namespace,
-    swarm: Swarm,
-    name: str,
-    out: Path,
-    scripted: list,
-    interrupted: asyncio.Event,
-    started: float,
-    outcome: dict[str, Any],
-) -> None:
-    """Join the swarm, wait for every member, run until the end, an interrupt or a failure,
-    then stop the members before leaving the session (closing it can block on a frozen one)."""
+async def _live(task: asyncio.Future, is_up: asyncio.Event, monitor: Monitor, title: str) -> None:
+    """The live view from the monitor's data, from the swarm being up until the launcher
+    is done."""
     from rich.live import Live
 
-    from hobs.deploy.monitor import Monitor, refresh
-    from hobs.protocol.messages import Wire
-
-    design, clock = swarm.design, swarm.clock
-    wire = Wire(name, design.n, [a.s_i for a in design.agents], design.q, design.events)
-    async with joined(name, swarm.endpoints, listen=[swarm.launcher_endpoint]) as (link, keys):
-        swarm.link = link
-        try:
-            live_view = stdout.is_terminal and not args.quiet
-            monitor = Monitor(link, keys, design, wire)
-            if live_view:
-                monitor.attach()
-            link.subscribe(keys.clock, lambda s: _on_clock(wire, clock, monitor, s))
-            link.queryable(keys.launcher, lambda q: _on_control(swarm, design.m, q))
-            link.queryable(
-                keys.status("launcher"), lambda q: _launcher_status(swarm, link, started, q)
-            )
-            link.token(keys.alive("launcher"))
-            wanted, seen = set(swarm.members), set()
-            ready = asyncio.ensure_future(wait_for(link, keys, wanted, READY_TIMEOUT, seen))
-
-            def up() -> bool:  # a short lockstep run can be over before we saw every token
-                done = {m.name for m in swarm.members.values() if m.exit_code == 0}
-                return wanted <= seen | done
-
-            while not ready.done() and not interrupted.is_set() and not swarm.failed_early():
-                swarm.exited.clear()
-                await _first(
-                    ready, interrupted, swarm.exited, asyncio.ensure_future(asyncio.sleep(0.1))
-                )
-                if up() or (not swarm.running() and not swarm.failed_early()):
-                    break
-            ready.cancel()
-            if interrupted.is_set():
-                outcome["code"] = 130
-                return
-            if swarm.failed_early() or (not up() and swarm.running()):
-                _report_startup_failure(swarm, seen)
-                outcome["code"] = 1
-                outcome["startup_failed"] = True
-                return
-            monitor.settled = True
-            up_after = time.monotonic() - started
-            if not args.quiet:
-                stderr.print(
-                    f"swarm {name!r}: {len(wanted)} processes up in {up_after:.2f} s "
-                    f"({args.mode}{'' if args.mode == 'lockstep' else f', speed {args.speed:g}'}); "
-                    f"run directory {out}"
-                )
-            faults = asyncio.ensure_future(swarm.run_faults(scripted))
-            stop_view = asyncio.Event()
-            poller = asyncio.ensure_future(
-                refresh(monitor, 0.25, stop_view) if live_view else stop_view.wait()
-            )
-            finished = asyncio.ensure_future(swarm.wait_finished())
-            title = f"swarm {name} ({args.mode})"
-            if live_view:
-                with Live(monitor.render(title), console=stdout, refresh_per_second=4) as live:
-                    while not finished.done() and not interrupted.is_set():
-                        await _first(
-                            finished, interrupted, asyncio.ensure_future(asyncio.sleep(0.25))
-                        )
-                        live.update(monitor.render(title))
-            else:
-                await _first(finished, interrupted)
-            stop_view.set()
-            faults.cancel()
-            with contextlib.suppress(Exception, asyncio.CancelledError):
-                await poller
-                await faults
-            if interrupted.is_set():
-                outcome["code"] = 130
-                finished.cancel()
-            else:
-                outcome["ended"] = finished.result()
-            outcome["timing"] = {
-                "startup_s": up_after,
-                "run_wall_s": time.monotonic() - started - up_after,
-            }
-            outcome["recorder"] = await _recorder_status(link, keys)
-        finally:
-            swarm.link = None
-            await swarm.stop()
+    waiting = asyncio.ensure_future(is_up.wait())
+    await asyncio.wait([task, waiting], return_when=asyncio.FIRST_COMPLETED)
+    waiting.cancel()
+    if task.done():
+        return
+    with Live(monitor.render(title), console=stdout, refresh_per_second=4) as live:
+        while not task.done():
+            await asyncio.wait([task], timeout=VIEW_REFRESH)
+            live.update(monitor.render(title))
 
 
-async def _recorder_status(link: Any, keys: Any) -> dict[str, Any] | None:
-    """The recorder's last word on what it wrote (None if it does not answer)."""
-    from hobs.deploy.monitor import statuses
-
-    with contextlib.suppress(Exception):
-        return (await statuses(link, keys, 0.5, key=keys.status("recorder"))).get("recorder/0")
-    return None
-
-
-def _finish(swarm: Swarm, design, constants, out: Path, outcome: dict[str, Any]) -> int:
+def _finish(plan: Plan, design: Design, constants: Constants, out: Path, outcome: Outcome) -> int:
     """The summary of the run, with what makes its numbers mean less than they seem."""
     from hobs.files import write_atomic
     from hobs.report.runs import report_run
 
-    code, ended = outcome["code"], outcome["ended"]
-    if outcome.get("startup_failed"):
+    code = outcome.code
+    if outcome.ended == "startup_failed":
+        _report_startup_failure(plan, outcome.missing)
         return code
-    if ended == "cannot_write":
-        recorder = swarm.members["recorder/0"]
-        why = _last_line_with(recorder.log, "cannot write") or (
-            f"cannot write {out / 'recording.db'} (the recorder exited with status 74)"
-        )
-        t = swarm.clock.t if swarm.clock is not None else 0.0
-        swarm.warn(
-            "recorder_failed",
-            f"the recorder stopped: {why}; the run was stopped at t = {t:.6g} s",
-            t,
-        )
-        print(f"hobs: error: {why}; the run was stopped at t = {t:.6g} s", file=sys.stderr)
-        code = 1
-    elif ended == "stalled":
-        code = 1
-    extra = {
-        "wall": outcome["timing"],
-        "faults_injected": swarm.faults_done,
-        "warnings": swarm.warnings,
+    if outcome.error is not None:
+        print(f"hobs: error: {outcome.error}", file=sys.stderr)
+    extra: dict[str, Any] = {
+        "wall": outcome.wall,
+        "faults_injected": outcome.faults_done,
+        "warnings": outcome.warnings,
     }
-    if outcome["recorder"] is not None:
-        extra["recorder"] = outcome["recorder"]
+    if outcome.recorder is not None:
+        extra["recorder"] = dataclasses.asdict(outcome.recorder)
     try:
         try:
             summary, written = report_run(out, design, constants, plot=True, extra=extra)
@@ -324,7 +253,7 @@ def _finish(swarm: Swarm, design, constants, out: Path, outcome: dict[str, Any])
             code = code or 1
     except (HobsError, OSError) as exc:
         print(f"hobs: error: no summary of the run: {exc}", file=sys.stderr)
-        for warning in swarm.warnings:
+        for warning in outcome.warnings:
             print(f"warning: {warning['message']}", file=sys.stderr)
         return code or 1
     try:
@@ -336,102 +265,20 @@ def _finish(swarm: Swarm, design, constants, out: Path, outcome: dict[str, Any])
         code = code or 1
     else:
         written = [out / "summary.json", *written]
-    _show(summary, out, written, outcome["timing"])
+    _show(summary, out, written, outcome.wall)
     return code
 
 
-def _last_line_with(path: Path, text: str) -> str | None:
-    """The end of the last line of the log at ``path`` that contains ``text``, from it on."""
-    try:
-        lines = path.read_text(errors="replace").splitlines()
-    except OSError:
-        return None
-    for line in reversed(lines):
-        if text in line:
-            return line[line.index(text) :]
-    return None
-
-
-def _on_clock(wire, clock, monitor, sample) -> None:
-    from hobs.protocol.codec import Rejected
-
-    with contextlib.suppress(Rejected):
-        c = wire.read_clock(sample.payload.to_bytes())
-        clock.on_clock(c.t, c.wall0, c.k)
-
-
-def _launcher_status(swarm: Swarm, link: Any, started: float, query) -> None:
-    import os
-    import socket
-
-    import msgpack
-
-    status = {
-        "role": "launcher",
-        "id": 0,
-        "swarm": swarm.swarm,
-        "pid": os.getpid(),
-        "host": socket.gethostname(),
-        "uptime_s": time.monotonic() - started,
-        "mode": swarm.mode,
-        "t": swarm.clock.t if swarm.clock is not None else 0.0,
-        "members": {m.name: {"pid": m.pid, "running": m.running} for m in swarm.members.values()},
-        "faults_done": list(swarm.faults_done),
-        "released": list(swarm.released),
-        "queryables": list(link.queryables),
-    }
-    query.reply(swarm.keys.status("launcher"), msgpack.packb(status, use_bin_type=True))
-
-
-def _on_control(swarm: Swarm, m: int, query) -> None:
-    """``control/launcher``: ``{"op": "kill" | "restart" | "stop" | "cont", "who": ...}``."""
-    import msgpack
-
-    from hobs.deploy.faults import Fault, member
-
-    def reply(ok: bool, message: str) -> None:
-        query.reply(
-            swarm.keys.launcher, msgpack.packb({"ok": ok, "message": message}, use_bin_type=True)
-        )
-
-    try:
-        body = msgpack.unpackb(
-            query.payload.to_bytes() if query.payload is not None else b"", raw=False
-        )
-        op = body["op"]
-        if op not in FAULT_FLAGS:
-            raise ValueError(f"unknown operation {op!r}")
-        target = member(str(body["who"]), m, "who")
-    except Exception as exc:  # any malformed request gets an answer, never a crash
-        reply(False, f"bad request: {exc}")
-        return
-
-    async def carry_out() -> None:
-        result = await swarm.act(Fault(swarm.sim_time, op, target))
-        reply(not result.startswith(("no member", f"{target} is not")), result)
-
-    swarm.link.spawn(carry_out())
-
-
-async def _first(*aws: asyncio.Future | asyncio.Event) -> None:
-    futures = [asyncio.ensure_future(a.wait()) if isinstance(a, asyncio.Event) else a for a in aws]
-    await asyncio.wait(futures, return_when=asyncio.FIRST_COMPLETED)
-    for f, a in zip(futures, aws, strict=True):
-        if f is not a:
-            f.cancel()
-
-
-def _report_startup_failure(swarm: Swarm, seen: set[str]) -> None:
-    missing = sorted(set(swarm.members) - seen)
+def _report_startup_failure(plan: Plan, missing: list[str]) -> None:
     print(
         f"hobs: error: the swarm did not come up: no sign of {', '.join(missing)}", file=sys.stderr
     )
-    for member in swarm.failed_early():
+    for member in plan.failed_early():
         print(
             f"--- {member.name} exited with status {member.exit_code}; {member.log}:",
             file=sys.stderr,
         )
-        print(swarm.tail(member), file=sys.stderr)
+        print(plan.tail(member), file=sys.stderr)
 
 
 def _show(summary: dict, out: Path, written: list[Path], timing: dict) -> None:
@@ -455,29 +302,29 @@ async def run_watch(args: argparse.Namespace) -> int:
     """The view of ``swarm up``, from another terminal, until the run ends or Ctrl-C."""
     from rich.live import Live
 
+    from hobs.deploy import designs
     from hobs.deploy.monitor import Monitor
-    from hobs.deploy.runtime import cached_design
+    from hobs.deploy.swarm import wait_event
     from hobs.protocol.messages import Wire
 
     swarm, endpoints, entry = resolve(args.swarm, args.connect)
     if args.config:
         design = load_design(args.config)
-    elif entry and entry.get("design"):
+    elif entry and entry.get("run"):
         try:
-            design = cached_design(entry["design"])
+            design = designs.read(Path(entry["run"]), entry.get("duration"))
         except (OSError, HobsError) as exc:
             raise HobsError(
                 f"--config: the swarm's design is unreadable ({exc}); give CONFIG"
             ) from None
     else:
         raise HobsError("--config: give the swarm's config for a swarm started elsewhere")
-    wire = Wire(swarm, design.n, [a.s_i for a in design.agents], design.q, design.events)
     loop = asyncio.get_running_loop()
     interrupted = asyncio.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, interrupted.set)
-    async with joined(swarm, endpoints, listen=False) as (link, keys):
-        monitor = Monitor(link, keys, design, wire)
+    async with joined(swarm, endpoints, listen=False, wire=Wire.of(swarm, design)) as port:
+        monitor = Monitor(port, design)
         if entry and entry.get("run"):
             from hobs.recorder.store import recent_faults
 
@@ -486,7 +333,7 @@ async def run_watch(args: argparse.Namespace) -> int:
                 for t, kind, detail in recent_faults(entry["run"])
             ]
         monitor.attach()
-        seen = await wait_for(link, keys, {"plant/0"}, args.timeout)
+        seen = await wait_for(port, {"plant/0"}, args.timeout)
         if not seen:
             raise HobsError(f"swarm {swarm!r}: no process answered within {args.timeout:g} s")
         title = f"swarm {swarm}"
@@ -495,10 +342,10 @@ async def run_watch(args: argparse.Namespace) -> int:
         if args.once:  # long enough for an estimate of every live agent, and a rate
             deadline = time.monotonic() + args.timeout
             while time.monotonic() < deadline and not monitor.ended:
-                await asyncio.sleep(0.25)
+                await wait_event(interrupted, VIEW_REFRESH)
                 await monitor.poll(timeout=0.3)
                 live = [a.id for a in design.agents if monitor.alive.get(f"agent/{a.id}")]
-                if all(
+                if interrupted.is_set() or all(
                     monitor.error(a) is not None and f"agent/{a}" in monitor.rates for a in live
                 ):
                     break
@@ -507,8 +354,7 @@ async def run_watch(args: argparse.Namespace) -> int:
         quiet_since: float | None = None
         with Live(monitor.render(title), console=stdout, refresh_per_second=4) as live:
             while not interrupted.is_set():
-                with contextlib.suppress(TimeoutError):
-                    await asyncio.wait_for(interrupted.wait(), 0.25)
+                await wait_event(interrupted, VIEW_REFRESH)
                 await monitor.poll(timeout=0.3)
                 live.update(monitor.render(title))
                 gone = not any(monitor.alive.get(f"agent/{a.id}") for a in design.agents)
@@ -526,26 +372,30 @@ def run_control(args: argparse.Namespace) -> int:
 
 
 async def control(args: argparse.Namespace) -> int:
-    import msgpack
+    """``hobs swarm kill|restart|stop|cont WHO``: a ``LauncherRequest`` to the launcher."""
+    from hobs.deploy.faults import member
+    from hobs.protocol.control import LauncherReply, LauncherRequest
 
     swarm, endpoints, entry = resolve(args.swarm, args.connect)
-    async with joined(swarm, member_endpoint(entry, "launcher", endpoints), listen=False) as (
-        link,
-        keys,
-    ):
-        if "launcher/0" not in await wait_for(link, keys, {"launcher/0"}, args.timeout):
-            raise HobsError(
-                f"swarm {swarm!r} has no launcher answering (was it started with 'hobs swarm up'?)"
-            )
-        payload = msgpack.packb({"op": args.action, "who": args.who}, use_bin_type=True)
-        replies = await link.get(keys.launcher, payload, timeout=args.timeout)
-    if not replies:
-        raise HobsError(
-            f"swarm {swarm!r} has no launcher answering (was it started with 'hobs swarm up'?)"
+    agents = entry.get("agents") if entry else None
+    who = member(args.who, agents if isinstance(agents, int) else None, "who")
+    no_launcher = (
+        f"swarm {swarm!r} has no launcher answering (was it started with 'hobs swarm up'?)"
+    )
+    async with joined(swarm, member_endpoint(entry, "launcher", endpoints), listen=False) as port:
+        if "launcher/0" not in await wait_for(port, {"launcher/0"}, args.timeout):
+            raise HobsError(no_launcher)
+        replies = await port.query(
+            port.keys.launcher,
+            LauncherReply,
+            LauncherRequest(args.action, who),
+            timeout=args.timeout,
         )
-    reply = msgpack.unpackb(replies[0].payload.to_bytes(), raw=False)
-    if not reply.get("ok"):
-        print(f"hobs: error: {reply.get('message')}", file=sys.stderr)
+    if not replies:
+        raise HobsError(no_launcher)
+    reply = replies[0]
+    if not reply.ok:
+        print(f"hobs: error: {reply.message}", file=sys.stderr)
         return 2
-    print(reply["message"])
+    print(reply.message)
     return 0

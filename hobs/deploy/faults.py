@@ -40,15 +40,21 @@ class Fault:
         return f"{self.action} {self.target}"
 
 
-def member(text: str, m: int, field: str) -> str:
-    """``"2"`` -> ``agent/2``; ``plant``, ``topology``, ``recorder`` -> ``<role>/0``."""
+def member(text: str, m: int | None, field: str) -> str:
+    """``"2"`` -> ``agent/2``; ``plant``, ``topology``, ``recorder`` -> ``<role>/0`` (the
+    ``role/id`` a ``LauncherRequest`` names). ``m`` is the number of agents; None when it
+    is not known here (the launcher then checks the label). Raises ``ConfigError``."""
     text = text.strip().lower()
     if text in ("plant", "topology", "recorder"):
         return f"{text}/0"
+    for role in ("plant", "topology", "recorder"):
+        if text == f"{role}/0":
+            return text
     name = text[len("agent/") :] if text.startswith("agent/") else text
-    if not name.isdigit() or not 1 <= int(name) <= m:
+    if not name.isdigit() or (m is not None and not 1 <= int(name) <= m) or int(name) < 1:
+        agents = f"agents are 1..{m}" if m is not None else "agents are 1, 2, ..."
         raise ConfigError(
-            field, f"{text!r} is not an agent (agents are 1..{m}) nor plant, topology or recorder"
+            field, f"{text!r} is not an agent ({agents}) nor plant, topology or recorder"
         )
     return f"agent/{int(name)}"
 

@@ -1,5 +1,5 @@
-"""``hobs swarm up``: start the recorder, the topology controller, the agents and the plant as
-separate OS processes on this machine, watch them, inject faults, and stop them all.
+"""``hobs swarm up``'s members: laid out (``Plan``), then started, watched, faulted and stopped
+(``Swarm``) as separate OS processes on this machine.
 
 Each process listens on its own free port on 127.0.0.1 and connects to the processes started
 before it (gossip completes the mesh), so two swarms never share a port. Children run in
@@ -11,9 +11,14 @@ and every agent are done, or by the deadlines of ``wait_finished``, whatever is 
 
 The launcher also carries out faults, scripted or asked for over ``control/launcher``:
 kill (SIGKILL), stop and cont (SIGSTOP, SIGCONT), restart (kill if alive, then start again
-on a fresh port), and network partitions; each is published on ``fault`` for the recording.
-In lockstep a scripted fault acts at its sample exactly (``run_faults``). An agent that
-exits with ``EXIT_REJOIN`` (it was cut off) is started again at once.
+on a fresh port), and network partitions (``Partition`` on ``control/network``); each is
+published as a ``FaultRecord`` on ``fault`` for the recording. In lockstep a scripted fault
+acts at its sample exactly (``run_faults``: the plant holds there, ``Release`` lets it go
+on). An agent that exits with ``EXIT_REJOIN`` (it was cut off) is started again at once
+(in lockstep after a ``HoldFor`` it, so that the plant waits for it).
+
+Processes are started through a ``Spawner``: ``ProcessSpawner`` (OS processes and the
+guardian) in ``hobs swarm up``, an in-memory one in the launcher's unit tests.
 """
 
 from __future__ import annotations
@@ -26,21 +31,30 @@ import os
 import signal
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Coroutine
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
-import msgpack
-
+from hobs.agent.process import resume_file
 from hobs.core.design import Design
-from hobs.deploy import registry
+from hobs.deploy import designs, registry
 from hobs.deploy.faults import Fault
 from hobs.deploy.guardian import Guardian
-from hobs.deploy.runtime import EXIT_REJOIN, cache_design, resume_file
 from hobs.files import write_atomic
 from hobs.node import session
-from hobs.protocol import codec
+from hobs.node.port import Port
+from hobs.node.runtime import EXIT_REJOIN
+from hobs.protocol.control import (
+    AgentStatus,
+    FaultRecord,
+    HoldFor,
+    MemberState,
+    Partition,
+    ProcessStatus,
+    Release,
+    TopologyStatus,
+)
 from hobs.protocol.keys import Keys
 
 log = logging.getLogger("hobs")
@@ -54,13 +68,42 @@ STALL = 5.0
 """Lockstep: wall seconds without progress of the plant's clock (and no fault being carried
 out) after which the run is over: something is frozen that the lease did not catch."""
 CHECK_EVERY = 0.5
-"""Wall seconds between looks at the end conditions that are about time (deadlines, stalls)."""
+"""Wall seconds between looks at the end conditions that are about time (deadlines, stalls);
+exits and faults are looked at as they happen."""
 SETTLE_QUERY = 0.3
+"""Seconds a status query waits for its answers (a frozen member never answers)."""
 SETTLE_POLL = 0.01
+"""Seconds between two status queries while waiting for the swarm to come to rest: statuses
+are only asked for, never announced."""
 SETTLE_TIMEOUT = 5.0
 """Lockstep: wall seconds the launcher waits at most for the swarm to come to rest before a
 scripted fault, or to see its effect after it (then it goes on, and logs a warning)."""
+RESTART_WAIT = 2.0
+"""Seconds a restart waits for the killed process to be gone before starting the new one."""
 COMMANDS = {"recorder": "record", "topology": "topology", "agent": "agent", "plant": "plant"}
+
+
+class Running(Protocol):
+    """A started member as the launcher holds it: an OS process, or a unit test's fake."""
+
+    @property
+    def pid(self) -> int | None: ...
+
+    @property
+    def returncode(self) -> int | None: ...
+
+    async def wait(self) -> int: ...
+
+    def send_signal(self, sig: int) -> None: ...
+
+
+class Spawner(Protocol):
+    """How members are started (the seam that lets the launcher run without processes)."""
+
+    async def start(self, member: Member, argv: list[str]) -> Running: ...
+
+    def close(self) -> None:
+        """Every member has been stopped: release what starting them took."""
 
 
 @dataclass
@@ -69,7 +112,7 @@ class Member:
     ident: int
     endpoint: str
     log: Path
-    process: asyncio.subprocess.Process | None = None
+    handle: Running | None = None
     exit_code: int | None = None
     starts: int = 0
     stopped: bool = False
@@ -81,15 +124,73 @@ class Member:
 
     @property
     def pid(self) -> int | None:
-        return self.process.pid if self.process is not None else None
+        return self.handle.pid if self.handle is not None else None
 
     @property
     def running(self) -> bool:
-        return self.process is not None and self.process.returncode is None
+        return self.handle is not None and self.handle.returncode is None
 
 
+# -- the real processes ---------------------------------------------------------------
+class Child:
+    """A member's OS process; the guardian forgets it once it has exited."""
+
+    def __init__(self, process: asyncio.subprocess.Process, guardian: Guardian) -> None:
+        self.process = process
+        self.guardian = guardian
+        self._forgotten = False
+
+    @property
+    def pid(self) -> int | None:
+        return self.process.pid
+
+    @property
+    def returncode(self) -> int | None:
+        return self.process.returncode
+
+    async def wait(self) -> int:
+        code = await self.process.wait()
+        if not self._forgotten:
+            self._forgotten = True
+            self.guardian.remove(self.process.pid)
+        return code
+
+    def send_signal(self, sig: int) -> None:
+        if self.process.returncode is None:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(self.process.pid, sig)
+
+
+class ProcessSpawner:
+    """Members as OS processes in their own session, each known to the guardian, their
+    output in their log file."""
+
+    def __init__(self) -> None:
+        self.guardian = Guardian()
+
+    async def start(self, member: Member, argv: list[str]) -> Child:
+        with open(member.log, "ab" if member.starts else "wb") as logf:
+            process = await asyncio.create_subprocess_exec(
+                *argv,
+                stdout=logf,
+                stderr=asyncio.subprocess.STDOUT,
+                start_new_session=True,
+                stdin=asyncio.subprocess.DEVNULL,
+            )
+        self.guardian.add(process.pid)
+        return Child(process, self.guardian)
+
+    def close(self) -> None:
+        self.guardian.close()
+
+
+# -- the layout -----------------------------------------------------------------------
 @dataclass
-class Swarm:
+class Plan:
+    """What runs where: the run directory, each member's endpoint and command line, the
+    scripted faults. Laid out by ``prepare`` before the launcher joins (it listens on
+    ``launcher_endpoint`` and connects to ``endpoints``)."""
+
     config: Path
     design: Design
     swarm: str
@@ -97,29 +198,9 @@ class Swarm:
     speed: float
     out: Path
     network: dict[str, Any] = field(default_factory=dict)
-    members: dict[str, Member] = field(default_factory=dict)
-    exited: asyncio.Event = field(default_factory=asyncio.Event)
-    reapers: set[asyncio.Task] = field(default_factory=set)
-    launcher_endpoint: str = ""
-    link: Any = None
-    """The launcher's own Zenoh link, once it has joined (to publish faults)."""
-    sim_time: float = 0.0
-    faults_done: list[str] = field(default_factory=list)
-    pending_restart: bool = False
-    """A scripted restart of the plant is due: the run is not over while it is down."""
-    clock: Any = None
-    """The ``FaultClock``: simulated time for scripted faults and for what is recorded of
-    every fault."""
-    guardian: Guardian | None = None
-    acting: int = 0
-    """Faults being carried out right now (the clock may stand still meanwhile)."""
-    warnings: list[dict[str, Any]] = field(default_factory=list)
-    """What the launcher saw that makes the run's numbers mean less than they seem."""
     scripted: list[Fault] = field(default_factory=list)
-    _iterations: dict[str, int] = field(default_factory=dict)
-    stopping: bool = False
-    released: list[int] = field(default_factory=list)
-    """Lockstep: the scripted holds released so far (in the launcher's status)."""
+    members: dict[str, Member] = field(default_factory=dict)
+    launcher_endpoint: str = ""
 
     @property
     def endpoints(self) -> list[str]:
@@ -130,13 +211,13 @@ class Swarm:
         return Keys(self.swarm)
 
     def prepare(self) -> None:
-        """Lay out the run directory and every member."""
+        """Lay out the run directory (the config and the design, ``hobs.deploy.designs``)
+        and every member (raises ``OSError``)."""
         out = self.out
         (out / "logs").mkdir(parents=True, exist_ok=True)
         for stale in ("recording.db", "recording.db-wal", "recording.db-shm", "summary.json"):
             (out / stale).unlink(missing_ok=True)
-        (out / "config.toml").write_text(self.config.read_text())
-        cache_design(self.design, out / "design.pkl")
+        designs.write(self.design, self.config.read_text(), out)
         roles = (
             [("recorder", 0), ("topology", 0)]
             + [("agent", a.id) for a in self.design.agents]
@@ -149,16 +230,16 @@ class Swarm:
                 role, ident, session.endpoint(port), out / "logs" / f"{role}-{ident}.log"
             )
 
-    def argv(self, member: Member) -> list[str]:
+    def argv(self, member: Member, now: float = 0.0) -> list[str]:
         """The command line of ``member``: it connects to every member listed before it (at
-        first start) or to all the others (when it comes back)."""
+        first start) or to all the others (when it comes back, at simulated time ``now``)."""
         out = self.out
         argv = [
             sys.executable,
             "-m",
             "hobs",
             COMMANDS[member.role],
-            str(out / "config.toml"),
+            str(out / designs.CONFIG),
             "--swarm",
             self.swarm,
             "--mode",
@@ -167,8 +248,10 @@ class Swarm:
             repr(self.speed),
             "--listen",
             member.endpoint,
-            "--design",
-            str(out / "design.pkl"),
+            "--run",
+            str(out),
+            "--duration",
+            repr(self.design.duration),
             "--parent",
             str(os.getpid()),
         ]
@@ -182,7 +265,7 @@ class Swarm:
             argv += ["--connect", other]
         if member.role == "agent":
             argv += ["--id", str(member.ident), "--network", json.dumps(self.network)]
-            carried = self.out / resume_file(member.ident)
+            carried = out / resume_file(member.ident)
             if member.starts > 0 and self.mode == "realtime" and carried.exists():
                 argv += ["--resume", str(carried)]
         elif member.role == "recorder":
@@ -190,80 +273,21 @@ class Swarm:
         elif member.role == "plant":
             if member.starts == 0:
                 argv += ["--expect-recorder"]
-            holds = self.holds(None if member.starts == 0 else self.clock.t)
+            holds = self.holds(None if member.starts == 0 else now)
             if holds:
                 argv += ["--hold-at", ",".join(repr(t) for t in holds)]
         return argv
 
-    async def start(self) -> None:
-        self.guardian = Guardian()
-        for member in self.members.values():
-            await self.spawn(member)
-        self.register()
-
-    def warn(self, kind: str, message: str, t: float | None = None) -> None:
-        """Note for the summary (printed with it at the end of the run)."""
-        self.warnings.append({"kind": kind, "t": t, "message": message})
-        log.debug("%s", message)
-
-    async def spawn(self, member: Member) -> None:
-        if member.starts:
-            member.endpoint = session.endpoint(session.free_ports(1)[0])
-        argv = self.argv(member)
-        with open(member.log, "ab" if member.starts else "wb") as logf:
-            member.process = await asyncio.create_subprocess_exec(
-                *argv,
-                stdout=logf,
-                stderr=asyncio.subprocess.STDOUT,
-                start_new_session=True,
-                stdin=asyncio.subprocess.DEVNULL,
-            )
-        member.starts += 1
-        member.exit_code = None
-        member.stopped = False
-        if self.guardian is not None:
-            self.guardian.add(member.process.pid)
-        reaper = asyncio.ensure_future(self._reap(member, member.process))
-        self.reapers.add(reaper)
-        reaper.add_done_callback(self.reapers.discard)
-
-    async def _reap(self, member: Member, process: asyncio.subprocess.Process) -> None:
-        code = await process.wait()
-        if self.guardian is not None:
-            self.guardian.remove(process.pid)
-        if member.process is process:
-            member.exit_code = code
-            if code == EXIT_REJOIN and member.role == "agent" and not self.stopping:
-                task = asyncio.ensure_future(self._start_again(member))
-                self.reapers.add(task)
-                task.add_done_callback(self.reapers.discard)
-        self.exited.set()
-        if self.clock is not None:
-            self.clock.poke()  # a fault may wait for this (a restart of the plant in lockstep)
-
-    def hold_for(self, member: Member) -> None:
-        """Lockstep: the plant holds its stream until ``member``, starting again, is alive."""
-        if self.mode == "lockstep" and self.link is not None:
-            self.link.put(
-                self.keys.hold, msgpack.packb({"hold_for": member.name}, use_bin_type=True)
-            )
-
-    async def _start_again(self, member: Member) -> None:
-        """A member that was cut off exited for this: it joins again as a new process."""
-        self.acting += 1
-        try:
-            self.hold_for(member)
-            await self.spawn(member)
-            self.register()
-            t = self.clock.t if self.clock is not None else 0.0
-            done = f"start {member.name} again: it was cut off (pid {member.pid})"
-            self.publish_fault(Fault(t, "rejoin", member.name), done, time.time())
-            self.faults_done.append(f"t = {t:.6g} s: {done}")
-        finally:
-            self.acting -= 1
-            self.exited.set()
+    def holds(self, after: float | None = None) -> list[float]:
+        """Lockstep: the times the plant stops at for scripted faults (those after
+        ``after`` for a plant that starts again)."""
+        if self.mode != "lockstep":
+            return []
+        times = {f.at for f in self.scripted if f.at <= self.design.duration}
+        return sorted(t for t in times if after is None or t > after)
 
     def register(self) -> None:
+        """The swarm's entry in the local registry (what later commands find it by)."""
         registry.register(
             self.swarm,
             {
@@ -274,25 +298,208 @@ class Swarm:
                 | {"launcher": self.launcher_endpoint},
                 "pids": {name: m.pid for name, m in self.members.items()},
                 "run": str(self.out.resolve()),
-                "config": str((self.out / "config.toml").resolve()),
-                "design": str((self.out / "design.pkl").resolve()),
+                "config": str((self.out / designs.CONFIG).resolve()),
+                "duration": self.design.duration,
+                "agents": self.design.m,
                 "mode": self.mode,
                 "speed": self.speed,
                 "started": time.time(),
             },
         )
 
-    def running(self, role: str | None = None) -> list[Member]:
-        return [m for m in self.members.values() if m.running and (role is None or m.role == role)]
-
     def failed_early(self) -> list[Member]:
+        """Members whose first process exited with an error of its own."""
         return [
             m
             for m in self.members.values()
             if m.starts == 1 and m.exit_code not in (None, 0, -9, EXIT_REJOIN)
         ]
 
-    async def wait_finished(self) -> str | None:
+    def tail(self, member: Member, lines: int = 5) -> str:
+        try:
+            text = member.log.read_text(errors="replace").strip().splitlines()
+        except OSError:
+            return ""
+        return "\n".join(text[-lines:])
+
+    def write_manifest(self) -> None:
+        """``RUN/processes.json``, atomically (raises ``OSError``)."""
+        write_atomic(
+            self.out / "processes.json",
+            json.dumps(
+                {
+                    name: {
+                        "pid": m.pid,
+                        "endpoint": m.endpoint,
+                        "exit": m.exit_code,
+                        "starts": m.starts,
+                        "log": str(m.log),
+                    }
+                    for name, m in self.members.items()
+                },
+                indent=1,
+            ),
+        )
+
+
+# -- the running swarm ----------------------------------------------------------------
+class Changes:
+    """Wakes whoever waits for the swarm to change: a member comes, goes or exits, a fault
+    is done, the run is interrupted. ``next()`` is the event the next change sets; take it
+    before looking, then wait on it (no change between the look and the wait is missed)."""
+
+    def __init__(self) -> None:
+        self._event = asyncio.Event()
+
+    def next(self) -> asyncio.Event:
+        return self._event
+
+    def notify(self) -> None:
+        self._event.set()
+        self._event = asyncio.Event()
+
+
+async def wait_event(event: asyncio.Event, timeout: float | None) -> None:
+    """Until ``event`` is set or ``timeout`` seconds have passed (``asyncio.timeout``, not
+    ``wait_for``: in Python 3.11 ``wait_for`` loses a cancellation that comes as its
+    awaitable finishes)."""
+    with contextlib.suppress(TimeoutError):
+        async with asyncio.timeout(timeout):
+            await event.wait()
+
+
+@dataclass(frozen=True)
+class Acted:
+    """What a fault did (``ok``), or why it did nothing."""
+
+    ok: bool
+    detail: str
+
+
+class Swarm:
+    """The members of a ``Plan`` while they run, seen and steered through the launcher's
+    ``port``: started by ``spawner``, watched, faulted, stopped."""
+
+    def __init__(self, plan: Plan, port: Port, spawner: Spawner) -> None:
+        self.plan = plan
+        self.port = port
+        self.spawner = spawner
+        self.design = plan.design
+        self.mode = plan.mode
+        self.members = plan.members
+        self.keys = port.keys
+        self.clock = FaultClock(plan.mode, plan.speed)
+        """Simulated time for scripted faults and for what is recorded of every fault."""
+        self.changes = Changes()
+        self.seen: set[str] = set()
+        """Members whose liveliness token has been seen (at any time)."""
+        self.alive: dict[str, bool] = {}
+        """Members whose token is alive now."""
+        self.sim_time = 0.0
+        self.faults_done: list[str] = []
+        self.pending_restart = False
+        """A scripted restart of the plant is due: the run is not over while it is down."""
+        self.acting = 0
+        """Faults being carried out right now (the clock may stand still meanwhile)."""
+        self.warnings: list[dict[str, Any]] = []
+        """What the launcher saw that makes the run's numbers mean less than they seem."""
+        self.stopping = False
+        self.phase = "starting"
+        """``starting`` until every member is up (the launcher says), ``running``, ``stopping``."""
+        self.released: list[int] = []
+        """Lockstep: the scripted holds released so far (in the launcher's status)."""
+        self._iterations: dict[str, int] = {}
+        self._tasks: set[asyncio.Task] = set()
+
+    # -- what the port delivers ----------------------------------------------------------
+    def on_member(self, role: str, ident: int, alive: bool) -> None:
+        """A member's liveliness token came or went (``port.watch``)."""
+        name = f"{role}/{ident}"
+        if alive:
+            self.seen.add(name)
+        self.alive[name] = alive
+        self.changes.notify()
+
+    def is_up(self) -> bool:
+        """Every member has been seen (or is done already: a short run can be over before
+        the launcher saw every token)."""
+        done = {m.name for m in self.members.values() if m.exit_code == 0}
+        return set(self.members) <= self.seen | done
+
+    # -- starting ------------------------------------------------------------------------
+    async def start(self) -> None:
+        for member in self.members.values():
+            await self.spawn(member)
+        self.plan.register()
+
+    def warn(self, kind: str, message: str, t: float | None = None) -> None:
+        """Note for the summary (printed with it at the end of the run)."""
+        self.warnings.append({"kind": kind, "t": t, "message": message})
+        log.debug("%s", message)
+
+    async def spawn(self, member: Member) -> None:
+        if member.starts:
+            member.endpoint = session.endpoint(session.free_ports(1)[0])
+        handle = await self.spawner.start(member, self.plan.argv(member, self.clock.t))
+        member.handle = handle
+        member.starts += 1
+        member.exit_code = None
+        member.stopped = False
+        self._keep(self._reap(member, handle))
+
+    def _keep(self, coro: Coroutine[Any, Any, None]) -> None:
+        task = asyncio.ensure_future(coro)
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
+
+    async def _reap(self, member: Member, handle: Running) -> None:
+        code = await handle.wait()
+        if member.handle is handle:
+            member.exit_code = code
+            if code == EXIT_REJOIN and member.role == "agent" and not self.stopping:
+                self._keep(self._start_again(member))
+        self.changes.notify()
+        self.clock.poke()  # a fault may wait for this (a restart of the plant in lockstep)
+
+    def hold_for(self, member: Member) -> None:
+        """Lockstep: the plant holds its stream until ``member``, starting again, is alive."""
+        if self.mode == "lockstep":
+            self.port.publish(self.keys.hold, HoldFor(member.name), t=self.clock.t)
+
+    async def _start_again(self, member: Member) -> None:
+        """A member that was cut off exited for this: it joins again as a new process."""
+        self.acting += 1
+        try:
+            if self.stopping:
+                return
+            self.hold_for(member)
+            await self.spawn(member)
+            self.plan.register()
+            t = self.clock.t
+            done = f"start {member.name} again: it was cut off (pid {member.pid})"
+            self.publish_fault(Fault(t, "rejoin", member.name), done, time.time())
+            self.faults_done.append(f"t = {t:.6g} s: {done}")
+        finally:
+            self.acting -= 1
+            self.changes.notify()
+
+    def running(self, role: str | None = None) -> list[Member]:
+        return [m for m in self.members.values() if m.running and (role is None or m.role == role)]
+
+    def failed_early(self) -> list[Member]:
+        return self.plan.failed_early()
+
+    def member_states(self) -> dict[str, MemberState]:
+        """Each member as the launcher's status shows it."""
+        return {
+            name: MemberState(
+                m.pid, m.running, m.starts, m.exit_code, m.stopped, bool(self.alive.get(name))
+            )
+            for name, m in self.members.items()
+        }
+
+    # -- the end -------------------------------------------------------------------------
+    async def wait_finished(self, interrupted: asyncio.Event | None = None) -> str | None:
         """Until the run is over; returns why it ended before its end (None: it did not).
 
         Once the plant has streamed everything, agents still running get ``END_GRACE``
@@ -300,14 +507,18 @@ class Swarm:
         done, so does the plant. In realtime the run is over ``END_GRACE`` after its end by
         the wall clock whatever is frozen; in lockstep, after ``STALL`` seconds without
         progress. A recorder that cannot write ends the run (it exits with
-        ``EXIT_CANNOT_WRITE``)."""
-        from hobs.recorder.process import EXIT_CANNOT_WRITE
-
+        ``EXIT_CANNOT_WRITE``): ``"cannot_write"``; ``interrupted`` set: ``"interrupted"``."""
         over_since: float | None = None
         while self.running("plant") or self.running("agent") or self.pending_restart:
+            change = self.changes.next()
+            if interrupted is not None and interrupted.is_set():
+                return "interrupted"
             recorder = self.members["recorder/0"]
-            if recorder.exit_code == EXIT_CANNOT_WRITE and not recorder.running:
-                return "cannot_write"
+            if recorder.exit_code not in (None, 0) and not recorder.running:
+                from hobs.recorder.process import EXIT_CANNOT_WRITE
+
+                if recorder.exit_code == EXIT_CANNOT_WRITE:
+                    return "cannot_write"
             plant = self.members["plant/0"]
             streamed = not plant.running and plant.exit_code == 0
             agents_done = not self.running("agent")
@@ -321,7 +532,7 @@ class Swarm:
                             f"{member.name} was still running {END_GRACE:g} s after the "
                             f"{'stream' if streamed else 'last agent'} ended (frozen or "
                             "hung): stopped",
-                            self.clock.t if self.clock else None,
+                            self.clock.t,
                         )
                     return None
             else:
@@ -329,20 +540,18 @@ class Swarm:
             late = await self.overdue()
             if late:
                 return late
-            self.exited.clear()
-            with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self.exited.wait(), CHECK_EVERY)
-        return None
+            await wait_event(change, CHECK_EVERY)
+        return "interrupted" if interrupted is not None and interrupted.is_set() else None
 
     async def overdue(self) -> str | None:
         """Whether the run is past its end by the clock: ``"deadline"`` in realtime,
         ``"stalled"`` in lockstep (neither the clock nor any agent's iterations moved)."""
         clock = self.clock
-        if clock is None or self.acting or self.pending_restart:
+        if self.acting or self.pending_restart:
             return None
         duration = self.design.duration
         if self.mode == "realtime" and clock.wall0 is not None:
-            end = clock.wall0 + duration / self.speed + END_GRACE
+            end = clock.wall0 + duration / self.plan.speed + END_GRACE
             if time.time() > end:
                 names = ", ".join(m.name for m in self.running()) or "nobody"
                 self.warn(
@@ -369,87 +578,77 @@ class Swarm:
         return None
 
     def signal(self, member: Member, sig: int) -> None:
-        if member.running:
-            with contextlib.suppress(ProcessLookupError):
-                os.kill(member.process.pid, sig)
+        if member.running and member.handle is not None:
+            member.handle.send_signal(sig)
 
     # -- faults --------------------------------------------------------------------------
-    async def act(self, fault: Fault) -> str:
-        """Carry out one fault now; returns what was done (or why nothing was)."""
+    async def act(self, fault: Fault) -> Acted:
+        """Carry out one fault now; says what was done (or why nothing was)."""
+        if self.stopping:
+            return Acted(False, "the swarm is stopping")
         self.acting += 1
         try:
             return await self._act(fault)
         finally:
             self.acting -= 1
-            if self.clock is not None:
-                self.clock.moved_at = time.monotonic()  # a fault that took long is no stall
+            self.clock.moved_at = time.monotonic()  # a fault that took long is no stall
+            self.changes.notify()
 
-    async def _act(self, fault: Fault) -> str:
+    async def _act(self, fault: Fault) -> Acted:
         acted = time.time()
-        if self.clock is not None:
-            self.sim_time = max(self.sim_time, self.clock.t)
+        self.sim_time = max(self.sim_time, self.clock.t)
         if fault.action in ("partition", "heal"):
             groups = [list(g) for g in fault.groups] if fault.groups else None
-            if self.link is not None:
-                self.link.put(
-                    self.keys.network, msgpack.packb({"groups": groups}, use_bin_type=True)
-                )
+            self.port.publish(self.keys.network, Partition(groups), t=self.sim_time)
             done = fault.describe()
         else:
             member = self.members.get(fault.target)
             if member is None:
-                return f"no member {fault.target}"
+                return Acted(False, f"no member {fault.target}")
             if fault.action == "kill":
                 if not member.running:
-                    return f"{member.name} is not running"
+                    return Acted(False, f"{member.name} is not running")
                 if member.stopped:
                     self.signal(member, signal.SIGCONT)
                 self.signal(member, signal.SIGKILL)
                 done = f"kill {member.name} (pid {member.pid})"
             elif fault.action in ("stop", "cont"):
                 if not member.running:
-                    return f"{member.name} is not running"
+                    return Acted(False, f"{member.name} is not running")
                 self.signal(member, signal.SIGSTOP if fault.action == "stop" else signal.SIGCONT)
                 member.stopped = fault.action == "stop"
                 done = f"{fault.action} {member.name} (pid {member.pid})"
             else:
                 if member.role == "agent":
                     self.hold_for(member)
-                if member.running:
+                if member.running and member.handle is not None:
                     self.signal(member, signal.SIGCONT)
                     self.signal(member, signal.SIGKILL)
-                    with contextlib.suppress(Exception):
-                        await asyncio.wait_for(member.process.wait(), 2.0)
+                    with contextlib.suppress(TimeoutError):
+                        async with asyncio.timeout(RESTART_WAIT):
+                            await member.handle.wait()
                 await self.spawn(member)
-                self.register()
+                self.plan.register()
                 done = f"restart {member.name} (pid {member.pid})"
         self.publish_fault(fault, done, acted)
         self.faults_done.append(f"t = {self.sim_time:.6g} s: {done}")
         log.warning("fault at t = %.6g s: %s", self.sim_time, done)
-        return done
+        return Acted(True, done)
 
     def publish_fault(self, fault: Fault, detail: str, wall: float) -> None:
-        if self.link is None:
-            return
-        payload = codec.encode(
-            "fault",
-            self.swarm,
-            "launcher/0",
-            self.sim_time,
-            action=fault.action,
-            target=fault.target,
-            detail=detail,
-            wall=wall,
-        )
-        self.link.put(self.keys.fault, payload)
+        """``FaultRecord`` on ``fault`` at the fault's simulated time (for the recording)."""
+        record = FaultRecord(fault.action, fault.target, detail, wall, self.sim_time)
+        self.port.publish(self.keys.fault, record, t=self.sim_time)
+
+    async def statuses(self) -> dict[str, ProcessStatus]:
+        return await self.port.statuses(timeout=SETTLE_QUERY)
 
     async def _iterating(self) -> bool:
         """Whether some agent iterated since the last look (a slow lockstep run is no stall)."""
-        status = await self._statuses()
         done = {
-            n: s.get("counts", {}).get("iterations", 0)
-            for n, s in status.items()
-            if n.startswith("agent/")
+            n: s.counts.get("iterations", 0)
+            for n, s in (await self.statuses()).items()
+            if isinstance(s, AgentStatus)
         }
         moved = bool(self._iterations) and done != self._iterations
         self._iterations = done
@@ -459,14 +658,6 @@ class Swarm:
 
     def sample_of(self, t: float) -> int:
         return round(t / self.design.h)
-
-    def holds(self, after: float | None = None) -> list[float]:
-        """Lockstep: the times the plant stops at for scripted faults (those after
-        ``after`` for a plant that starts again)."""
-        if self.mode != "lockstep":
-            return []
-        times = {f.at for f in self.scripted if f.at <= self.design.duration}
-        return sorted(t for t in times if after is None or t > after)
 
     def plant_streaming(self) -> bool:
         plant = self.members["plant/0"]
@@ -507,35 +698,32 @@ class Swarm:
             if self.mode == "lockstep":
                 self.release(k)  # also a hold not reached yet, for a fault done early
             self.pending_restart = False
-            self.exited.set()
+            self.changes.notify()
 
     def _reached(self, at: float, k: int) -> bool:
         clock = self.clock
         return clock.k >= k if self.mode == "lockstep" else clock.t >= at
 
     def release(self, k: int) -> None:
+        """Lockstep: the plant's hold before sample ``k`` is over."""
         self.released.append(k)
-        if self.link is not None:
-            self.link.put(self.keys.hold, msgpack.packb({"release": k}, use_bin_type=True))
-
-    async def _statuses(self) -> dict[str, dict[str, Any]]:
-        from hobs.deploy.monitor import statuses
-
-        if self.link is None:
-            return {}
-        return await statuses(self.link, self.keys, SETTLE_QUERY)
+        self.port.publish(self.keys.hold, Release(k), t=self.sim_time)
 
     def _live_agents(self, but: str | None = None) -> list[Member]:
         return [m for m in self.running("agent") if not m.stopped and m.name != but]
 
+    def _topology_live(self) -> bool:
+        topo = self.members["topology/0"]
+        return topo.running and not topo.stopped
+
     async def _until(
-        self, what: str, missing: Callable[[dict[str, dict[str, Any]]], str | None]
+        self, what: str, missing: Callable[[dict[str, ProcessStatus]], str | None]
     ) -> None:
         """Ask every status until ``missing`` finds nothing missing (at most
         ``SETTLE_TIMEOUT`` s; then say what still was)."""
         deadline = time.monotonic() + SETTLE_TIMEOUT
         while True:
-            why = missing(await self._statuses())
+            why = missing(await self.statuses())
             if why is None:
                 return
             if time.monotonic() > deadline:
@@ -548,19 +736,16 @@ class Swarm:
         controller has seen the clock there."""
         t = k * self.design.h
 
-        def missing(status: dict[str, dict[str, Any]]) -> str | None:
+        def missing(status: dict[str, ProcessStatus]) -> str | None:
             for m in self._live_agents():
                 s = status.get(m.name)
-                if s is None:
+                if not isinstance(s, AgentStatus):
                     return f"{m.name} does not answer"
-                if not (
-                    s.get("finished") or not s.get("started", True) or s.get("quiescent_at") == k
-                ):
-                    return f"{m.name} is at event {s.get('event')}, iteration {s.get('iteration')}"
-            topo = self.members["topology/0"]
-            if topo.running and not topo.stopped:
+                if not (s.finished or not s.started_run or s.quiescent_at == k):
+                    return f"{m.name} is at event {s.event}, iteration {s.iteration}"
+            if self._topology_live():
                 s = status.get("topology/0")
-                if s is None or s.get("t", -1.0) < t - self.design.h / 2:
+                if not isinstance(s, TopologyStatus) or s.t < t - self.design.h / 2:
                     return "the topology controller has not seen the clock"
             return None
 
@@ -568,42 +753,41 @@ class Swarm:
 
     async def seen_dead(self, name: str) -> bool:
         """Whether every live agent but ``name`` sees ``name`` dead."""
-        status = await self._statuses()
-        others = self._live_agents(but=name)
-        return bool(others) and all(
-            status.get(m.name, {}).get("alive", {}).get(name) is False for m in others
-        )
+        status = await self.statuses()
+        views = [_agent(status, m.name) for m in self._live_agents(but=name)]
+        return bool(views) and all(v is not None and v.alive.get(name) is False for v in views)
 
-    def _seen(self, name: str, alive: bool) -> Callable[[dict[str, dict[str, Any]]], str | None]:
+    def _seen(self, name: str, alive: bool) -> Callable[[dict[str, ProcessStatus]], str | None]:
         """What is still missing before everyone sees ``name`` alive (or dead); a newcomer
         must also wait for its first samples, know where the stream is, see everyone and
         have the current graph."""
-        role = name.split("/")[0]
+        role, _, ident = name.partition("/")
 
-        def missing(status: dict[str, dict[str, Any]]) -> str | None:
+        def missing(status: dict[str, ProcessStatus]) -> str | None:
             for m in self._live_agents(but=name):
-                if status.get(m.name, {}).get("alive", {}).get(name) is not alive:
+                s = _agent(status, m.name)
+                if s is None or s.alive.get(name) is not alive:
                     return f"{m.name} does not see it {'alive' if alive else 'dead'}"
+            topo = status.get("topology/0")
             if role == "agent" and self.members["topology/0"].running:
-                agent = int(name.split("/")[1])
-                if (agent in status.get("topology/0", {}).get("alive", [])) is not alive:
+                seen = isinstance(topo, TopologyStatus) and int(ident) in topo.alive
+                if seen is not alive:
                     return "the topology controller does not see it"
             if not (alive and role == "agent"):
                 return None
-            s = status.get(name)
+            s = _agent(status, name)
             if s is None:
                 return "it does not answer"
-            if s.get("started", True):
+            if s.started_run:
                 return "it has started already"
-            if s.get("awaiting_plant"):
+            if s.awaiting_plant:
                 return "it does not know where the stream is yet"
-            graph = status.get("topology/0", {}).get("graph_version")
-            latest = s.get("graph_latest")
+            graph = topo.graph_version if isinstance(topo, TopologyStatus) else None
+            latest = s.graph_latest
             if graph is not None and (latest is None or latest < graph):
                 return f"it has graph version {latest}, not {graph}"
-            seen_by_it = s.get("alive", {})
             for other in [m.name for m in self._live_agents(but=name)] + ["plant/0"]:
-                if not seen_by_it.get(other):
+                if not s.alive.get(other):
                     return f"it does not see {other}"
             return None
 
@@ -622,9 +806,10 @@ class Swarm:
         elif action in ("partition", "heal"):
             groups = None if fault.groups is None else [sorted(g) for g in fault.groups]
 
-            def missing(status: dict[str, dict[str, Any]]) -> str | None:
+            def missing(status: dict[str, ProcessStatus]) -> str | None:
                 for m in self._live_agents():
-                    if status.get(m.name, {}).get("partition", "?") != groups:
+                    s = _agent(status, m.name)
+                    if s is None or s.partition != groups:
                         return f"{m.name} has not applied it"
                 return None
 
@@ -633,52 +818,35 @@ class Swarm:
     # -- stopping ------------------------------------------------------------------------
     async def stop(self, grace: float = STOP_GRACE) -> None:
         """SIGCONT and SIGTERM everyone (a member may have been stopped from outside too),
-        then SIGKILL whoever is still there after ``grace`` seconds."""
+        then SIGKILL whoever is still there after ``grace`` seconds. Idempotent."""
+        first = not self.stopping
         self.stopping = True
+        self.phase = "stopping"
         for member in self.running():
             self.signal(member, signal.SIGCONT)
             member.stopped = False
             self.signal(member, signal.SIGTERM)
         deadline = time.monotonic() + grace
-        while self.running() and time.monotonic() < deadline:
-            self.exited.clear()
-            with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self.exited.wait(), deadline - time.monotonic())
+        while True:
+            change = self.changes.next()
+            left = deadline - time.monotonic()
+            if not self.running() or left <= 0:
+                break
+            await wait_event(change, left)
         for member in self.running():
             self.signal(member, signal.SIGKILL)
         for member in self.members.values():
-            if member.process is not None:
+            if member.handle is not None:
                 with contextlib.suppress(ProcessLookupError):
-                    await member.process.wait()
-        if self.guardian is not None:
-            self.guardian.close()
-        registry.unregister(self.swarm, os.getpid())
+                    member.exit_code = await member.handle.wait()  # its reaper may come later
+        if first:
+            self.spawner.close()
+            registry.unregister(self.plan.swarm, os.getpid())
 
-    def tail(self, member: Member, lines: int = 5) -> str:
-        try:
-            text = member.log.read_text(errors="replace").strip().splitlines()
-        except OSError:
-            return ""
-        return "\n".join(text[-lines:])
 
-    def write_manifest(self) -> None:
-        """``RUN/processes.json``, atomically (raises ``OSError``)."""
-        write_atomic(
-            self.out / "processes.json",
-            json.dumps(
-                {
-                    name: {
-                        "pid": m.pid,
-                        "endpoint": m.endpoint,
-                        "exit": m.exit_code,
-                        "starts": m.starts,
-                        "log": str(m.log),
-                    }
-                    for name, m in self.members.items()
-                },
-                indent=1,
-            ),
-        )
+def _agent(status: dict[str, ProcessStatus], name: str) -> AgentStatus | None:
+    s = status.get(name)
+    return s if isinstance(s, AgentStatus) else None
 
 
 class FaultClock:
@@ -713,7 +881,6 @@ class FaultClock:
         timeout = None
         if self.wall0 is not None:
             timeout = max(0.0, self.wall0 + at / self.speed - time.time())
-        with contextlib.suppress(TimeoutError):
-            await asyncio.wait_for(self._changed.wait(), timeout)
+        await wait_event(self._changed, timeout)
         if self.wall0 is not None:
             self.t = max(self.t, (time.time() - self.wall0) * self.speed)

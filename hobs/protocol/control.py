@@ -318,8 +318,18 @@ class RecorderStatus(ProcessStatus):
 
 @dataclass(frozen=True)
 class MemberState:
+    """One member as its launcher sees it."""
+
     pid: int | None
     running: bool
+    starts: int = 0
+    """Processes started for it (a restart or a rejoin is one more)."""
+    exit: int | None = None
+    """Exit status of its last process, once it has ended (negative: killed by a signal)."""
+    stopped: bool = False
+    """Frozen (SIGSTOP) by the launcher right now."""
+    alive: bool = False
+    """Its liveliness token is seen now."""
 
 
 @dataclass(frozen=True)
@@ -327,9 +337,13 @@ class LauncherStatus(ProcessStatus):
     KIND: ClassVar[str] = "status.launcher"
     SENDERS: ClassVar[tuple[str, ...]] = ("launcher/0",)
     t: float
+    """Simulated time as the launcher places faults (the plant's clock)."""
     members: dict[str, MemberState]
     faults_done: list[str]
     released: list[int]
+    """Lockstep: the samples whose scripted hold the launcher has released."""
+    phase: str = "starting"
+    """``starting`` (until every member's token is seen), ``running``, ``stopping``."""
 
 
 STATUS_OF_ROLE: dict[str, type[ProcessStatus]] = {
