@@ -485,7 +485,9 @@ async def get(args: argparse.Namespace) -> int:
     try:
         status = schema.pack(port.wire.read_status(*replies[0]))
     except Rejected as exc:
-        raise HobsError(f"{name} of swarm {swarm!r} answered with a malformed status: {exc}") from None
+        raise HobsError(
+            f"{name} of swarm {swarm!r} answered with a malformed status: {exc}"
+        ) from None
     if args.json:
         print(json.dumps(_jsonable(status)))
         return 0

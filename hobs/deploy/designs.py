@@ -27,9 +27,7 @@ _MATRICES = ("Ad", "bd", "expA_tau", "expA_rest")
 
 def write(design: Design, config_text: str, run: Path) -> Path:
     """``RUN/config.toml`` (``config_text``) and ``RUN/design.npz``; returns the latter."""
-    arrays: dict[str, np.ndarray] = {
-        name: getattr(design, name) for name in _MATRICES
-    }
+    arrays: dict[str, np.ndarray] = {name: getattr(design, name) for name in _MATRICES}
     for a in design.agents:
         for name in _AGENT_ARRAYS:
             arrays[f"agent{a.id}.{name}"] = getattr(a, name)

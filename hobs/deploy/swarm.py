@@ -44,7 +44,7 @@ from hobs.deploy.guardian import Guardian
 from hobs.files import write_atomic
 from hobs.node import session
 from hobs.node.port import Port
-from hobs.node.runtime import EXIT_REJOIN
+from hobs.node.runtime import EXIT_CANNOT_WRITE, EXIT_REJOIN
 from hobs.protocol.control import (
     AgentStatus,
     FaultRecord,
@@ -515,8 +515,6 @@ class Swarm:
                 return "interrupted"
             recorder = self.members["recorder/0"]
             if recorder.exit_code not in (None, 0) and not recorder.running:
-                from hobs.recorder.process import EXIT_CANNOT_WRITE
-
                 if recorder.exit_code == EXIT_CANNOT_WRITE:
                     return "cannot_write"
             plant = self.members["plant/0"]

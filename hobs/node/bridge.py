@@ -294,7 +294,8 @@ class Link:
                 if left <= 0:
                     return waiting
                 with contextlib.suppress(TimeoutError):
-                    await asyncio.wait_for(changed.wait(), left)
+                    async with asyncio.timeout(left):
+                        await changed.wait()
             return []
         finally:
             for pub, listener in pending.values():
@@ -330,7 +331,8 @@ class Link:
             consolidation=zenoh.ConsolidationMode.NONE,
         )
         with contextlib.suppress(TimeoutError):
-            await asyncio.wait_for(done, timeout + 0.5)
+            async with asyncio.timeout(timeout + 0.5):
+                await done
         return replies
 
     async def liveliness_get(self, key: str, timeout: float = 1.0) -> list[str]:
@@ -351,7 +353,8 @@ class Link:
         )
         self.session.liveliness().get(key, callback, timeout=timeout)
         with contextlib.suppress(TimeoutError):
-            await asyncio.wait_for(done, timeout + 0.5)
+            async with asyncio.timeout(timeout + 0.5):
+                await done
         return keys
 
 

@@ -185,7 +185,8 @@ class MemoryTransport:
         for t, handler in targets:
             t._later(handler, _Query(key, payload, replies, pending, done))
         with contextlib.suppress(TimeoutError):
-            await asyncio.wait_for(done.wait(), timeout)
+            async with asyncio.timeout(timeout):
+                await done.wait()
         return list(replies)
 
     def watch_liveliness(self, key: str, handler: Callable[[str, bool], None]) -> None:
@@ -225,7 +226,8 @@ class MemoryTransport:
             if not waiting or left <= 0:
                 return waiting
             with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self.bus.changed.wait(), left)
+                async with asyncio.timeout(left):
+                    await self.bus.changed.wait()
 
     def spawn(self, coro: Coroutine[Any, Any, Any]) -> asyncio.Task:
         task = asyncio.ensure_future(coro)

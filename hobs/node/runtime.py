@@ -42,6 +42,9 @@ STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)
 EXIT_REJOIN = 75
 """Exit status of a member that was cut off from the swarm: its launcher starts it again,
 connected to every member (EX_TEMPFAIL: try again)."""
+EXIT_CANNOT_WRITE = 74
+"""Exit status of a member that cannot write what it must keep (the recorder's recording;
+EX_IOERR): the launcher ends the run with the reason."""
 
 Body = Callable[[Port], Coroutine[Any, Any, Any]]
 

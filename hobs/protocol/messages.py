@@ -136,9 +136,7 @@ class ControlWire:
             msg.check_sender(source)
         return Envelope(msg, source, seq, body["t"])
 
-    def encode(
-        self, msg: Any, sender: str, next_seq: Callable[[], int], t: float = 0.0
-    ) -> bytes:
+    def encode(self, msg: Any, sender: str, next_seq: Callable[[], int], t: float = 0.0) -> bytes:
         """Any message of this wire's plane from ``sender`` (``next_seq``: its numbering)."""
         if not hasattr(msg, "KIND"):
             raise TypeError(f"{type(msg).__name__} is not a control-plane message")
@@ -188,8 +186,6 @@ class ControlWire:
         ).message
 
 
-
-
 class Wire(ControlWire):
     """Encoder and checking decoder for one swarm, data plane and control plane."""
 
@@ -205,9 +201,7 @@ class Wire(ControlWire):
         """The wire of a swarm running ``design``."""
         return cls(swarm, design.n, [a.s_i for a in design.agents], design.q, design.events)
 
-    def encode(
-        self, msg: Any, sender: str, next_seq: Callable[[], int], t: float = 0.0
-    ) -> bytes:
+    def encode(self, msg: Any, sender: str, next_seq: Callable[[], int], t: float = 0.0) -> bytes:
         kind = type(msg)
         if kind is Z:
             return self.z(msg.agent, msg.j, msg.k, msg.t, msg.z)
@@ -354,7 +348,6 @@ class Wire(ControlWire):
             versions=versions,
             horizon=update.horizon,
         )
-
 
 
 @dataclass(frozen=True)

@@ -47,8 +47,6 @@ GIVE_UP_AFTER = 5.0
 """Seconds of failing writes after which the recorder ends (a full disk rarely frees itself)."""
 MAX_UNWRITTEN = 100_000
 """Rows held in memory while writes fail; see ``hobs.recorder.store.MAX_ROWS``."""
-EXIT_CANNOT_WRITE = 74
-"""The recorder's exit status when it cannot write its recording (``EX_IOERR``)."""
 
 
 class CannotWrite(HobsError):
