@@ -21,6 +21,7 @@ import pytest
 from hobs import cli
 from hobs.node.memory import MemoryBus
 from hobs.node.port import Port
+from hobs.node.runtime import EXIT_CANNOT_WRITE
 from hobs.node.session import endpoint, free_ports
 from hobs.protocol.control import RecorderStatus
 from hobs.protocol.keys import Keys
@@ -155,7 +156,7 @@ def test_writes_failing_for_too_long_end_the_recorder_with_exit_status_74(
         assert status_of(shell).unwritten == 2500
 
     asyncio.run(scenario())
-    assert recorder.EXIT_CANNOT_WRITE == 74
+    assert EXIT_CANNOT_WRITE == 74
 
 
 def test_more_rows_than_the_bound_end_the_recorder_and_count_the_lost(disk, monkeypatch) -> None:
@@ -271,7 +272,7 @@ def test_a_recorder_started_on_a_full_disk_exits_74_with_one_line(disk, tmp_path
     disk.fill()
     out = disk.path / "run"
     code, errors = ended(hobs_record(out, tmp_path / "registry", free_ports(1)[0]))
-    assert code == recorder.EXIT_CANNOT_WRITE == 74
+    assert code == EXIT_CANNOT_WRITE == 74
     assert errors == [f"cannot create {out / 'recording.db'}: {REASON}"]
 
 

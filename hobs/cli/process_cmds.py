@@ -104,7 +104,8 @@ def run_topology(args: argparse.Namespace) -> int:
 
 def run_record(args: argparse.Namespace) -> int:
     """Exit status 74 (``EXIT_CANNOT_WRITE``) when the recording cannot be written."""
-    from hobs.recorder.process import EXIT_CANNOT_WRITE, CannotWrite, RecorderSettings, run
+    from hobs.node.runtime import EXIT_CANNOT_WRITE
+    from hobs.recorder.process import CannotWrite, RecorderSettings, run
 
     text = Path(args.config).read_text()
     try:
