@@ -103,8 +103,11 @@ def alive(pid: int) -> bool:
 
 
 @contextlib.contextmanager
-def swarm_up(config: Path, tmp_path: Path, *args: str) -> Iterator[SwarmRun]:
-    """``hobs swarm up CONFIG`` in the background; stopped and every child reaped afterwards."""
+def swarm_up(
+    config: Path, tmp_path: Path, *args: str, figures: bool = False
+) -> Iterator[SwarmRun]:
+    """``hobs swarm up CONFIG`` in the background; stopped and every child reaped afterwards.
+    Without ``figures`` it draws none (2 s a run that a test checking numbers does not need)."""
     name = f"t{uuid.uuid4().hex[:10]}"
     env = {**os.environ, "HOBS_RUNTIME_DIR": str(tmp_path / "registry"), "PYTHONUNBUFFERED": "1"}
     out = tmp_path / "run"
@@ -120,6 +123,7 @@ def swarm_up(config: Path, tmp_path: Path, *args: str) -> Iterator[SwarmRun]:
             name,
             "--out",
             str(out),
+            *(() if figures else ("--no-figures",)),
             *args,
         ],
         stdout=subprocess.PIPE,

@@ -41,7 +41,7 @@ def agent_counts(run, agent: int) -> dict[str, int]:
 
 @pytest.mark.parametrize("name", ["paper", "switching"])
 def test_lockstep_swarm_equals_the_simulator(name: str, tmp_path) -> None:
-    with swarm_up(EXAMPLES / f"{name}.toml", tmp_path, "--mode", "lockstep") as run:
+    with swarm_up(EXAMPLES / f"{name}.toml", tmp_path, "--mode", "lockstep", figures=True) as run:
         assert run.wait(timeout=60) == 0, "".join(run.stderr)
     assert recorded_vs_simulated(run.out) < 1e-9
     summary = json.loads((run.out / "summary.json").read_text())
@@ -52,13 +52,18 @@ def test_lockstep_swarm_equals_the_simulator(name: str, tmp_path) -> None:
 
 
 def test_report_json_is_the_simulate_summary(tmp_path, capsys) -> None:
-    """``hobs report --json`` and ``hobs simulate --json`` build the same object."""
+    """``hobs report --json`` and ``hobs simulate --json`` build the same object; a run
+    with ``--no-figures`` has its figures drawn later by ``hobs report --plot``."""
     from hobs.cli import main
 
     with swarm_up(
         EXAMPLES / "paper.toml", tmp_path, "--mode", "lockstep", "--duration", "8"
     ) as run:
         assert run.wait(timeout=60) == 0
+    assert not (run.out / "figure.png").exists() and "figure.png" not in run.stdout
+    assert main(["report", str(run.out), "--plot"]) == 0
+    assert (run.out / "figure.png").stat().st_size > 10_000
+    capsys.readouterr()
     assert main(["report", str(run.out), "--json"]) == 0
     recorded = json.loads(capsys.readouterr().out)
     assert main(["simulate", str(EXAMPLES / "paper.toml"), "--duration", "8", "--json"]) == 0

@@ -64,6 +64,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     up.add_argument("--out", metavar="RUN", help="run directory (default: runs/NAME)")
     up.add_argument("--swarm", metavar="NAME", help="swarm name (default: the config's name)")
     up.add_argument("--quiet", action="store_true", help="no live view, only the final summary")
+    up.add_argument(
+        "--no-figures",
+        action="store_true",
+        help="skip figure.png and agents.png (about 2 s); 'hobs report RUN --plot' draws them",
+    )
     faults = up.add_argument_group(
         "scripted faults (WHO is an agent label, plant, topology or recorder; "
         "T in simulated seconds; repeatable; added to the config's [[faults]])"
@@ -205,7 +210,7 @@ async def up(
                     await task
     if outcome.code == 130:
         stderr.print("interrupted: every process stopped")
-    return _finish(plan, design, constants, out, outcome)
+    return _finish(plan, design, constants, out, outcome, figures=not args.no_figures)
 
 
 async def _live(task: asyncio.Future, is_up: asyncio.Event, monitor: Monitor, title: str) -> None:
@@ -224,7 +229,14 @@ async def _live(task: asyncio.Future, is_up: asyncio.Event, monitor: Monitor, ti
             live.update(monitor.render(title))
 
 
-def _finish(plan: Plan, design: Design, constants: Constants, out: Path, outcome: Outcome) -> int:
+def _finish(
+    plan: Plan,
+    design: Design,
+    constants: Constants,
+    out: Path,
+    outcome: Outcome,
+    figures: bool = True,
+) -> int:
     """The summary of the run, with what makes its numbers mean less than they seem."""
     from hobs.files import write_atomic
     from hobs.report.runs import report_run
@@ -244,7 +256,7 @@ def _finish(plan: Plan, design: Design, constants: Constants, out: Path, outcome
         extra["recorder"] = dataclasses.asdict(outcome.recorder)
     try:
         try:
-            summary, written = report_run(out, design, constants, plot=True, extra=extra)
+            summary, written = report_run(out, design, constants, plot=figures, extra=extra)
         except OSError as exc:  # the figures, on a full disk: the numbers still count
             summary, written = report_run(out, design, constants, extra=extra)
             print(
