@@ -1,38 +1,35 @@
-"""The ``hobs`` command: one sub-command per module of this package."""
+"""The ``hobs`` command: one sub-command per module of this package.
+
+A swarm member (``hobs agent``, ``plant``, ``record``, ``topology``) imports only its own
+command's module: a process of the swarm loads neither the live view nor the figures.
+"""
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import importlib
 import os
 import sys
 
 from hobs import __version__
-from hobs.cli import (
-    check_cmd,
-    design_cmd,
-    inspect_cmds,
-    process_cmds,
-    report_cmd,
-    simulate_cmd,
-    swarm_cmd,
-    topology_cmd,
-)
 from hobs.errors import HobsError
 
 COMMANDS = (
-    design_cmd,
-    check_cmd,
-    simulate_cmd,
-    swarm_cmd,
-    inspect_cmds,
-    process_cmds,
-    topology_cmd,
-    report_cmd,
+    "design_cmd",
+    "check_cmd",
+    "simulate_cmd",
+    "swarm_cmd",
+    "inspect_cmds",
+    "process_cmds",
+    "topology_cmd",
+    "report_cmd",
 )
+MEMBERS = {"plant": "process_cmds", "agent": "process_cmds", "record": "process_cmds"}
+MEMBERS["topology"] = "topology_cmd"
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="hobs",
         description="Hybrid distributed observer (Wang, Morse, Fullmer, Liu): design, simulate, run.",
@@ -40,8 +37,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"hobs {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for module in COMMANDS:
-        module.add_parser(sub)
+    for name in COMMANDS if only is None else (only,):
+        importlib.import_module(f"hobs.cli.{name}").add_parser(sub)
     return parser
 
 
@@ -59,7 +56,9 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _main(argv: list[str] | None) -> int:
-    args = build_parser().parse_args(argv)
+    words = sys.argv[1:] if argv is None else argv
+    first = words[0] if words else None
+    args = build_parser(MEMBERS.get(first)).parse_args(argv)
     try:
         return int(args.func(args) or 0)
     except HobsError as exc:
