@@ -219,8 +219,9 @@ def build(config: Config, computed: Computed | None = None) -> Design:
                 f"= {value:g} is not a whole multiple of observer.h = {obs.h:g} ({ratio:.6g} samples)",
             )
 
-    check_magnitudes(config, A, x0, b, obs.T, config.run.duration)
-    schedule = build_graph(config.graph, m, obs)
+    if computed is None:  # a precomputed design was checked when it was made
+        check_magnitudes(config, A, x0, b, obs.T, config.run.duration)
+    schedule = build_graph(config.graph, m, obs, checked=computed is not None)
 
     bases = [linalg.observable_basis(C, A) for C in Cs]
     check_joint_observability(bases, n)
@@ -403,11 +404,14 @@ def _entries(count: int) -> str:
     return f"{count} entr{'y' if count == 1 else 'ies'}"
 
 
-def build_graph(cfg: GraphConfig, m: int, obs: object) -> graphs.GraphSchedule:
-    """The neighbour-graph schedule, each graph checked for strong connectivity."""
+def build_graph(
+    cfg: GraphConfig, m: int, obs: object, checked: bool = False
+) -> graphs.GraphSchedule:
+    """The neighbour-graph schedule, each graph checked for strong connectivity (unless it
+    was ``checked`` when the design was made)."""
     if cfg.neighbors is not None:
         adj = neighbor_graph(cfg.neighbors, m, "graph.neighbors")
-        if not graphs.is_strongly_connected(adj):
+        if not checked and not graphs.is_strongly_connected(adj):
             raise ConfigError(
                 "graph.neighbors", "is not strongly connected: " + graphs.describe_unreachable(adj)
             )
@@ -428,7 +432,7 @@ def build_graph(cfg: GraphConfig, m: int, obs: object) -> graphs.GraphSchedule:
                     f"= {entry.at:g} must be later than the entry before ({starts[-1]:g})",
                 )
             adj = neighbor_graph(entry.neighbors, m, f"{field}.neighbors")
-            if not graphs.is_strongly_connected(adj):
+            if not checked and not graphs.is_strongly_connected(adj):
                 raise ConfigError(
                     f"{field}.neighbors",
                     f"the graph from t = {entry.at:g} s is not strongly connected: "
