@@ -16,6 +16,7 @@ from hobs.node.memory import MemoryBus
 from hobs.node.port import Port
 from hobs.node.runtime import supervise
 from hobs.plant import process as plant_process
+from hobs.protocol.control import HoldFor
 from hobs.protocol.messages import Estimate, Wire
 from hobs.topology import process as topology_process
 
@@ -31,6 +32,7 @@ class MemorySwarm:
     """``(agent, j) -> x_i(t_j)`` as published (the last one, if sent again)."""
 
     def __post_init__(self) -> None:
+        self.launcher: Port | None = None
         self.wire = Wire.of("mem", self.design)
         self.watcher = self.bus.port(self.wire, "cli", 1, mode=self.mode)
         self.watcher.subscribe(self.wire.keys.estimates, Estimate, self._on_estimate)
@@ -55,6 +57,15 @@ class MemorySwarm:
             self.start_agent(a.id)
         settings = plant_process.PlantSettings()
         self._start("plant", 0, lambda p: plant_process.run(p, self.design, settings))
+
+    def restart(self, agent: int) -> Port:
+        """Agent ``agent`` again, as a new process: in lockstep the launcher first holds the
+        stream until it is alive (``HoldFor``), so that it joins where the others are."""
+        if self.mode == "lockstep":
+            if self.launcher is None:
+                self.launcher = self.bus.port(self.wire, "launcher", 0, mode=self.mode)
+            self.launcher.publish(self.wire.keys.hold, HoldFor(f"agent/{agent}"))
+        return self.start_agent(agent)
 
     def kill(self, name: str) -> None:
         """The member vanishes, as on SIGKILL."""

@@ -103,9 +103,7 @@ def alive(pid: int) -> bool:
 
 
 @contextlib.contextmanager
-def swarm_up(
-    config: Path, tmp_path: Path, *args: str, figures: bool = False
-) -> Iterator[SwarmRun]:
+def swarm_up(config: Path, tmp_path: Path, *args: str, figures: bool = False) -> Iterator[SwarmRun]:
     """``hobs swarm up CONFIG`` in the background; stopped and every child reaped afterwards.
     Without ``figures`` it draws none (2 s a run that a test checking numbers does not need)."""
     name = f"t{uuid.uuid4().hex[:10]}"

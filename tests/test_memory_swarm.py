@@ -68,3 +68,75 @@ async def test_a_killed_agent_is_taken_out_and_converges_again_when_it_comes_bac
     assert survivors[-10:].max() < 1e-6, survivors[-10:].max()
     assert np.isnan(error[12, 1])  # agent 2 published nothing while it was gone
     assert error[-1, 1] < 1e-6, error[-1]
+
+
+async def restarted_agent_2(listen: float | str) -> tuple[np.ndarray, object, MemorySwarm]:
+    """resilient4 in lockstep, agent 2 gone after event 10 and back (a new process) after
+    event 16: every agent's error against the truth at every event, and the newcomer's
+    status at the end."""
+    design = example("resilient4", observer={"rejoin_listen": listen}, run={"duration": 40.0})
+    swarm = MemorySwarm(design)
+    swarm.start()
+    try:
+        await until(lambda: (1, 10) in swarm.estimates)
+        swarm.kill("agent/2")
+        await until(lambda: (1, 16) in swarm.estimates)
+        swarm.restart(2)
+        await swarm.until_agents_done()
+        newcomer = swarm.ports["agent/2"].status()
+    finally:
+        await swarm.close()
+    sim = simulate(design)
+    scale = np.linalg.norm(sim.event_x, axis=1)[:, None]
+    error = np.linalg.norm(swarm.event_estimates() - sim.event_x[:, None, :], axis=2) / scale
+    return error, newcomer, swarm
+
+
+async def test_a_restarted_agent_listens_first_by_default_and_leaves_the_survivors_alone() -> None:
+    """``rejoin_listen = "auto"`` (the default): the newcomer only listens while its local
+    observer converges, so the survivors, converged to ~1e-13 when it comes back, stay there;
+    it converges too."""
+    error, newcomer, swarm = await restarted_agent_2("auto")
+    survivors = error[16:, [0, 2, 3]]
+    assert float(np.nanmax(survivors)) < 1e-8, float(np.nanmax(survivors))
+    assert np.all(error[-1] < 1e-6), error[-1]
+    joined = newcomer.counts["joined_at_sample"] // swarm.design.event_samples + 1
+    assert newcomer.sends_from_event >= joined + 10  # ln(1e9) / 2/s = 10.4 s of listening
+
+
+async def test_a_restarted_agent_that_speaks_at_once_pulls_the_survivors_up() -> None:
+    """``rejoin_listen = 0``, the paper's literal rule: the newcomer's fresh error enters its
+    neighbours' averages (and decays with its local observer), so the survivors are pulled
+    far up before everyone converges again."""
+    error, newcomer, swarm = await restarted_agent_2(0.0)
+    joined = newcomer.counts["joined_at_sample"] // swarm.design.event_samples + 1
+    assert newcomer.sends_from_event == joined  # it speaks from its first event
+    assert float(np.nanmax(error[16:, [0, 2, 3]])) > 1e-4
+    assert np.all(error[-1] < 1e-6), error[-1]
+
+
+async def test_lockstep_survives_each_agent_killed_and_restarted() -> None:
+    """resilient4: each agent in turn gone for 6 events and back; the others stay below
+    1e-6 while it is gone, and everyone, the newcomers too, ends below 1e-6."""
+    from tests.test_resilience import KILLS
+
+    design = example("resilient4", run={"duration": 70.0})
+    swarm = MemorySwarm(design)
+    swarm.start()
+    try:
+        for agent, at, back in KILLS:
+            witness = 1 if agent != 1 else 2
+            await until(lambda w=witness, j=int(at): (w, j) in swarm.estimates)
+            swarm.kill(f"agent/{agent}")
+            await until(lambda w=witness, j=int(back): (w, j) in swarm.estimates)
+            swarm.restart(agent)
+        await swarm.until_agents_done(timeout=60)
+    finally:
+        await swarm.close()
+    sim = simulate(design)
+    scale = np.linalg.norm(sim.event_x, axis=1)[:, None]
+    error = np.linalg.norm(swarm.event_estimates() - sim.event_x[:, None, :], axis=2) / scale
+    for agent, _at, back in KILLS:
+        others = [a for a in range(design.m) if a != agent - 1]
+        assert np.all(error[int(back) - 2, others] < 1e-6), (agent, error[int(back) - 2])
+    assert np.all(error[-1] < 1e-6), error[-1]

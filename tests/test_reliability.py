@@ -238,26 +238,6 @@ def test_a_disk_that_fills_during_the_run_ends_it_cleanly_with_the_reason(big_di
     assert len(Recording(run.out).estimates) >= 3
 
 
-def test_by_default_a_restarted_agent_leaves_the_converged_survivors_undisturbed(
-    tmp_path,
-) -> None:
-    """``observer.rejoin_listen = "auto"`` is the default: the restarted agent listens while
-    its local observer converges, so the survivors of resilient4, converged to ~1e-13 when it
-    comes back, stay far below the 1e-2 to 0.3 its fresh error used to pull them to; it
-    converges too."""
-    faults = "[[faults]]\nat = 10.0\nkill = 2\n\n[[faults]]\nat = 16.0\nrestart = 2\n"
-    config = tmp_path / "restart.toml"
-    config.write_text((EXAMPLES / "resilient4.toml").read_text() + "\n" + faults)
-    assert "rejoin_listen" not in config.read_text()
-    with swarm_up(config, tmp_path, "--mode", "lockstep", "--duration", "40") as run:
-        assert run.wait(timeout=100) == 0, "".join(run.stderr)
-    t, rel = relative(run.out)
-    survivors = rel[t >= 16][:, [0, 2, 3]]
-    assert float(np.nanmax(survivors)) < 1e-8, float(np.nanmax(survivors))
-    assert np.all(rel[-1] < 1e-6), rel[-1]
-    assert "listens until event 28 before it sends" in run.log("agent/2")
-
-
 def test_a_recorder_frozen_past_the_lease_records_its_gap_not_everyone_leaving(tmp_path) -> None:
     """When the recorder comes back, the tokens it sees go and come back are its own links:
     the recording says that it paused, and the summary that events are missing, not that

@@ -57,18 +57,6 @@ def assert_survivors_and_rejoined(run, kills: list[tuple[int, float, float]]) ->
     assert np.all(rel[-1] < 1e-6), rel[-1]
 
 
-def test_lockstep_survives_each_agent_killed_and_restarted(tmp_path) -> None:
-    config = write_config(tmp_path, "resilient4", KILL_EACH, 70.0)
-    with swarm_up(config, tmp_path, "--mode", "lockstep") as run:
-        assert run.wait(timeout=100) == 0, "".join(run.stderr)
-    assert_survivors_and_rejoined(run.out, KILLS)
-    for i in (1, 2, 3, 4):
-        assert "joined the running swarm" in run.log(f"agent/{i}")
-    faults = [(kind, detail) for _, _, kind, detail in Recording(run.out).faults]
-    assert [k for k, _ in faults if k in ("kill", "restart")] == ["kill", "restart"] * 4
-    assert any(k == "graph" and d == "remove agent 3" for k, d in faults)
-
-
 def test_realtime_survives_each_agent_killed_and_restarted(tmp_path) -> None:
     config = write_config(tmp_path, "resilient4", KILL_EACH, 70.0)
     with swarm_up(config, tmp_path, "--speed", "4") as run:
@@ -276,28 +264,3 @@ def test_a_rogue_peer_flooding_every_key_changes_no_estimate(tmp_path, monkeypat
             status.rejected,
         )
         assert status.counts.get("samples_missing", 0) == 0  # an overtaken block waited
-
-
-def test_a_rejoining_agent_that_listens_first_leaves_the_others_undisturbed(tmp_path) -> None:
-    """By default a restarted agent's fresh error enters its neighbours' averages (the
-    paper's algorithm), and pulls them up; with ``observer.rejoin_listen`` it only listens
-    that long, converging meanwhile on what its neighbours send, and then speaks: 12 s
-    at its local observer's rate of 2/s leaves an error of e^-24 ~ 4e-11 to send."""
-    faults = "[[faults]]\nat = 10.0\nkill = 2\n\n[[faults]]\nat = 16.0\nrestart = 2\n"
-    worst = {}
-    for listen in (0.0, 12.0):
-        config = write_config(tmp_path, "resilient4", faults, 40.0)
-        text = config.read_text().replace(
-            "omega = 2.0\n", f"omega = 2.0\nrejoin_listen = {listen}\n"
-        )
-        config.write_text(text)
-        out = tmp_path / f"listen{listen:g}"
-        out.mkdir()
-        with swarm_up(config, out, "--mode", "lockstep") as run:
-            assert run.wait(timeout=100) == 0, "".join(run.stderr)
-        t, rel = relative(run.out)
-        worst[listen] = float(np.nanmax(rel[t >= 16][:, [0, 2, 3]]))
-        assert np.all(rel[-1] < 1e-6), (listen, rel[-1])
-    assert worst[0.0] > 1e-4  # the newcomer's error reached the others
-    assert worst[12.0] < 1e-8, worst  # it did not
-    assert "listens until event 29 before it sends" in run.log("agent/2")
