@@ -243,7 +243,7 @@ def test_swarm_up_in_a_terminal_shows_its_view_and_carries_out_scripted_faults(t
     out = tmp_path / "run"
     command = (
         f"env HOBS_RUNTIME_DIR={tmp_path / 'registry'} {sys.executable} -m hobs swarm up "
-        f"{CONFIG} --duration 8 --kill 2@3 --swarm up{int(time.time())} --out {out}; sleep 60"
+        f"{CONFIG} --duration 8 --speed 2 --kill 2@3 --swarm up{int(time.time())} --out {out}; sleep 60"
     )
     subprocess.run(
         ["tmux", "new-session", "-d", "-s", session, "-x", "110", "-y", "32", command], check=True

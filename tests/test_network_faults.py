@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import re
-
 import numpy as np
 import pytest
 
@@ -58,10 +56,6 @@ def test_a_partition_cuts_agents_but_never_the_plant() -> None:
     assert faults.decide(3) == [0.0]
 
 
-def agent_line(run, agent: int) -> str:
-    return re.search(r"finished \d+ events: .*", run.log(f"agent/{agent}")).group(0)
-
-
 @pytest.mark.timeout(90)
 @pytest.mark.parametrize("name", ["paper", "switching"])
 def test_realtime_converges_with_ten_percent_drop_and_half_a_slot_of_delay(name, tmp_path):
@@ -70,13 +64,13 @@ def test_realtime_converges_with_ten_percent_drop_and_half_a_slot_of_delay(name,
     with swarm_up(
         EXAMPLES / f"{name}.toml",
         tmp_path,
-        *("--speed", "2", "--duration", "20"),
+        *("--speed", "2", "--duration", "14"),
         *("--drop", "0.1", "--delay", "0.0015", "--jitter", "0.0012"),
     ) as run:
         assert run.wait(timeout=80) == 0, "".join(run.stderr)
     _t, rel = relative(run.out)
     assert np.all(rel[-1] < 1e-6), rel[-1]
-    missing = [int(re.search(r"(\d+) missing z", agent_line(run, i)).group(1)) for i in (1, 2, 3)]
+    missing = [run.final_status(f"agent/{i}").missing for i in (1, 2, 3)]
     assert sum(missing) > 100  # the drops did happen, and the averages went on without them
 
 
@@ -94,6 +88,7 @@ def test_duplicated_and_reordered_messages_never_enter_an_average(tmp_path) -> N
         assert run.wait(timeout=80) == 0, "".join(run.stderr)
     assert recorded_vs_simulated(run.out) < 1e-9
     for agent in (1, 2, 3):
-        line = agent_line(run, agent)
-        assert re.search(r"'duplicate': \d{2,}", line), line
-        assert " 0 samples missing" in line  # overtaken blocks of samples were waited for
+        status = run.final_status(f"agent/{agent}")
+        assert status.rejected.get("duplicate", 0) >= 10, status.rejected
+        assert status.network_faults["duplicated"] >= 10
+        assert status.counts.get("samples_missing", 0) == 0  # overtaken blocks were waited for

@@ -40,10 +40,14 @@ KILLS = [(1, 10.0, 16.0), (2, 24.0, 30.0), (3, 38.0, 44.0), (4, 52.0, 58.0)]
 """Each agent in turn: dead for 6 s, then 8 s for everyone to converge again after it rejoins
 (a restarted agent starts from its initial estimates, and its fresh local observer error
 reaches the others through the parameter estimator until it has decayed)."""
-KILL_EACH = "".join(
-    f"[[faults]]\nat = {at}\nkill = {i}\n\n[[faults]]\nat = {back}\nrestart = {i}\n\n"
-    for i, at, back in KILLS
-)
+
+
+def kill_faults(kills: list[tuple[int, float, float]]) -> str:
+    """``[[faults]]`` tables that kill agent i at ``at`` and start it again at ``back``."""
+    return "".join(
+        f"[[faults]]\nat = {at}\nkill = {i}\n\n[[faults]]\nat = {back}\nrestart = {i}\n\n"
+        for i, at, back in kills
+    )
 
 
 def assert_survivors_and_rejoined(run, kills: list[tuple[int, float, float]]) -> None:
@@ -57,11 +61,16 @@ def assert_survivors_and_rejoined(run, kills: list[tuple[int, float, float]]) ->
     assert np.all(rel[-1] < 1e-6), rel[-1]
 
 
-def test_realtime_survives_each_agent_killed_and_restarted(tmp_path) -> None:
-    config = write_config(tmp_path, "resilient4", KILL_EACH, 70.0)
+REALTIME_KILLS = [(2, 8.0, 14.0), (3, 22.0, 28.0)]
+
+
+def test_realtime_survives_two_agents_killed_and_restarted_in_turn(tmp_path) -> None:
+    """Realtime, real processes: two agents killed in turn and started again (every agent
+    in turn, in lockstep, is ``test_memory_swarm``'s)."""
+    config = write_config(tmp_path, "resilient4", kill_faults(REALTIME_KILLS), 42.0)
     with swarm_up(config, tmp_path, "--speed", "4") as run:
         assert run.wait(timeout=100) == 0, "".join(run.stderr)
-    assert_survivors_and_rejoined(run.out, KILLS)
+    assert_survivors_and_rejoined(run.out, REALTIME_KILLS)
 
 
 def test_a_frozen_agent_is_dropped_within_a_second_and_rejoins(tmp_path) -> None:
@@ -69,7 +78,7 @@ def test_a_frozen_agent_is_dropped_within_a_second_and_rejoins(tmp_path) -> None
         EXAMPLES / "resilient4.toml",
         tmp_path,
         "--duration",
-        "26",
+        "20",
         "--speed",
         "2",
         "--stop",

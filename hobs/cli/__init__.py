@@ -1,7 +1,7 @@
 """The ``hobs`` command: one sub-command per module of this package.
 
-A swarm member (``hobs agent``, ``plant``, ``record``, ``topology``) imports only its own
-command's module: a process of the swarm loads neither the live view nor the figures.
+A command imports only its own module (``hobs --help`` imports them all): a process of the
+swarm loads neither the live view nor the figures, and a quick ``hobs get`` starts quickly.
 """
 
 from __future__ import annotations
@@ -25,8 +25,16 @@ COMMANDS = (
     "topology_cmd",
     "report_cmd",
 )
-MEMBERS = {"plant": "process_cmds", "agent": "process_cmds", "record": "process_cmds"}
-MEMBERS["topology"] = "topology_cmd"
+MODULE_OF = {
+    "design": "design_cmd",
+    "check": "check_cmd",
+    "simulate": "simulate_cmd",
+    "swarm": "swarm_cmd",
+    **dict.fromkeys(("ls", "keys", "echo", "get", "graph"), "inspect_cmds"),
+    **dict.fromkeys(("plant", "agent", "record"), "process_cmds"),
+    "topology": "topology_cmd",
+    "report": "report_cmd",
+}
 
 
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
@@ -58,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
 def _main(argv: list[str] | None) -> int:
     words = sys.argv[1:] if argv is None else argv
     first = words[0] if words else None
-    args = build_parser(MEMBERS.get(first)).parse_args(argv)
+    args = build_parser(MODULE_OF.get(first)).parse_args(argv)
     try:
         return int(args.func(args) or 0)
     except HobsError as exc:

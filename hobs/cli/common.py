@@ -6,18 +6,30 @@ import argparse
 import math
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING
-
-from rich.console import Console
+from typing import TYPE_CHECKING, Any
 
 from hobs.errors import ConfigError
 
 if TYPE_CHECKING:
+    from rich.console import Console
+
     from hobs.core.design import Design
     from hobs.core.theory import Constants
 
-stdout = Console(highlight=False)
-stderr = Console(stderr=True, highlight=False)
+    stdout: Console
+    stderr: Console
+
+
+def __getattr__(name: str) -> Any:
+    """``stdout`` and ``stderr``: rich consoles, made when a command first needs one (a
+    swarm member never does)."""
+    if name in ("stdout", "stderr"):
+        from rich.console import Console
+
+        globals()["stdout"] = Console(highlight=False)
+        globals()["stderr"] = Console(stderr=True, highlight=False)
+        return globals()[name]
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 class Formatter(argparse.RawDescriptionHelpFormatter):
