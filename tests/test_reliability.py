@@ -248,13 +248,13 @@ def test_a_recorder_frozen_past_the_lease_records_its_gap_not_everyone_leaving(t
         EXAMPLES / "resilient4.toml",
         tmp_path,
         "--duration",
-        "16",
+        "14",
         "--speed",
-        "2",
+        "4",
         "--stop",
-        "recorder@5",
+        "recorder@4",
         "--cont",
-        "recorder@9",
+        "recorder@10",  # 1.5 s of wall time: past the lease
     ) as run:
         assert run.wait(timeout=60) == 0, "".join(run.stderr)
     rec = Recording(run.out)
