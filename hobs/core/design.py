@@ -140,30 +140,15 @@ class Design:
     def outputs(self) -> int:
         return sum(a.s_i for a in self.agents)
 
-    def computed(self) -> Computed:
-        return Computed(self.agents, self.Ad, self.bd, self.expA_tau, self.expA_rest)
-
     def replace(self, **changes: object) -> Design:
         from dataclasses import replace
 
         return replace(self, **changes)
 
 
-@dataclass(frozen=True, eq=False)
-class Computed:
-    """The part of a design that takes time to compute (gains, samplings, exponentials):
-    a process that is given it (``hobs.deploy.designs``) does not import scipy."""
-
-    agents: tuple[AgentDesign, ...]
-    Ad: np.ndarray
-    bd: np.ndarray
-    expA_tau: np.ndarray
-    expA_rest: np.ndarray
-
-
-def build(config: Config, computed: Computed | None = None) -> Design:
-    """Check ``config`` and compute every agent's design (or take ``computed``, made from
-    the same config). Raises ``ConfigError``."""
+def build(config: Config) -> Design:
+    """Check ``config`` and compute every agent's design. Raises ``ConfigError``."""
+    from scipy.linalg import expm  # scipy is imported where designs are built, not where they run
 
     A = matrix(config.system.A, "system.A")
     n = A.shape[0]
@@ -219,9 +204,8 @@ def build(config: Config, computed: Computed | None = None) -> Design:
                 f"= {value:g} is not a whole multiple of observer.h = {obs.h:g} ({ratio:.6g} samples)",
             )
 
-    if computed is None:  # a precomputed design was checked when it was made
-        check_magnitudes(config, A, x0, b, obs.T, config.run.duration)
-    schedule = build_graph(config.graph, m, obs, checked=computed is not None)
+    check_magnitudes(config, A, x0, b, obs.T, config.run.duration)
+    schedule = build_graph(config.graph, m, obs)
 
     bases = [linalg.observable_basis(C, A) for C in Cs]
     check_joint_observability(bases, n)
@@ -232,13 +216,11 @@ def build(config: Config, computed: Computed | None = None) -> Design:
             config.system.noise.std, config.system.noise.seed, sum(C.shape[0] for C in Cs)
         )
 
-    if computed is None:
-        computed = compute(config, A, b, Cs, bases)
-    elif len(computed.agents) != m or not all(
-        np.array_equal(a.C, C) for a, C in zip(computed.agents, Cs, strict=True)
-    ):
-        raise ConfigError("agents", "differ from the ones the precomputed design was made for")
-    agents = computed.agents
+    agents = tuple(
+        design_agent(i, A, Cs[i - 1], bases[i - 1], config.agents[i - 1], obs.omega, obs.h)
+        for i in range(1, m + 1)
+    )
+    Ad, bd = discretize(A, b, obs.h)
     return Design(
         name=config.name,
         A=A,
@@ -254,26 +236,12 @@ def build(config: Config, computed: Computed | None = None) -> Design:
         omega=obs.omega,
         graph=schedule,
         duration=config.run.duration,
-        Ad=computed.Ad,
-        bd=computed.bd,
-        expA_tau=computed.expA_tau,
-        expA_rest=computed.expA_rest,
+        Ad=Ad,
+        bd=bd,
+        expA_tau=expm(A * obs.tau),
+        expA_rest=expm(A * (obs.T - obs.tau)),
         rejoin_listen=rejoin_listen(obs.rejoin_listen, agents),
     )
-
-
-def compute(
-    config: Config, A: np.ndarray, b: np.ndarray, Cs: list[np.ndarray], bases: list[np.ndarray]
-) -> Computed:
-    from scipy.linalg import expm  # scipy is imported where designs are built, not where they run
-
-    obs = config.observer
-    agents = tuple(
-        design_agent(i, A, Cs[i - 1], bases[i - 1], config.agents[i - 1], obs.omega, obs.h)
-        for i in range(1, len(Cs) + 1)
-    )
-    Ad, bd = discretize(A, b, obs.h)
-    return Computed(agents, Ad, bd, expm(A * obs.tau), expm(A * (obs.T - obs.tau)))
 
 
 def too_many_states(n: int) -> str:
@@ -404,14 +372,11 @@ def _entries(count: int) -> str:
     return f"{count} entr{'y' if count == 1 else 'ies'}"
 
 
-def build_graph(
-    cfg: GraphConfig, m: int, obs: object, checked: bool = False
-) -> graphs.GraphSchedule:
-    """The neighbour-graph schedule, each graph checked for strong connectivity (unless it
-    was ``checked`` when the design was made)."""
+def build_graph(cfg: GraphConfig, m: int, obs: object) -> graphs.GraphSchedule:
+    """The neighbour-graph schedule, each graph checked for strong connectivity."""
     if cfg.neighbors is not None:
         adj = neighbor_graph(cfg.neighbors, m, "graph.neighbors")
-        if not checked and not graphs.is_strongly_connected(adj):
+        if not graphs.is_strongly_connected(adj):
             raise ConfigError(
                 "graph.neighbors", "is not strongly connected: " + graphs.describe_unreachable(adj)
             )
@@ -432,7 +397,7 @@ def build_graph(
                     f"= {entry.at:g} must be later than the entry before ({starts[-1]:g})",
                 )
             adj = neighbor_graph(entry.neighbors, m, f"{field}.neighbors")
-            if not checked and not graphs.is_strongly_connected(adj):
+            if not graphs.is_strongly_connected(adj):
                 raise ConfigError(
                     f"{field}.neighbors",
                     f"the graph from t = {entry.at:g} s is not strongly connected: "
