@@ -21,6 +21,25 @@ if os.environ.get("HOBS_CI"):
     settings.load_profile("ci")  # the landing gate draws the same examples every time
 
 
+SWARM_MODULES = {
+    "test_swarm",
+    "test_reliability",
+    "test_resilience",
+    "test_inspect",
+    "test_network_faults",
+    "test_recording_faults",
+    "test_warnings",
+}
+"""Modules whose tests start real processes: they run one at a time, on one worker, since
+realtime runs are timed against the wall clock and two swarms at once starve each other."""
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    for item in items:
+        if item.module is not None and item.module.__name__.split(".")[-1] in SWARM_MODULES:
+            item.add_marker(pytest.mark.xdist_group("swarm"))
+
+
 def example(name: str, **overrides: object) -> Design:
     return build(config.load(EXAMPLES / f"{name}.toml", **overrides))
 
