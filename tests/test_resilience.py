@@ -61,13 +61,13 @@ def assert_survivors_and_rejoined(run, kills: list[tuple[int, float, float]]) ->
     assert np.all(rel[-1] < 1e-6), rel[-1]
 
 
-REALTIME_KILLS = [(2, 8.0, 14.0), (3, 22.0, 28.0)]
+REALTIME_KILLS = [(2, 8.0, 14.0), (3, 20.0, 26.0)]
 
 
 def test_realtime_survives_two_agents_killed_and_restarted_in_turn(tmp_path) -> None:
     """Realtime, real processes: two agents killed in turn and started again (every agent
     in turn, in lockstep, is ``test_memory_swarm``'s)."""
-    config = write_config(tmp_path, "resilient4", kill_faults(REALTIME_KILLS), 42.0)
+    config = write_config(tmp_path, "resilient4", kill_faults(REALTIME_KILLS), 38.0)
     with swarm_up(config, tmp_path, "--speed", "4") as run:
         assert run.wait(timeout=100) == 0, "".join(run.stderr)
     assert_survivors_and_rejoined(run.out, REALTIME_KILLS)
@@ -78,13 +78,13 @@ def test_a_frozen_agent_is_dropped_within_a_second_and_rejoins(tmp_path) -> None
         EXAMPLES / "resilient4.toml",
         tmp_path,
         "--duration",
-        "20",
+        "18",
         "--speed",
-        "2",
+        "3",
         "--stop",
-        "2@10",
+        "2@9",
         "--cont",
-        "2@14",
+        "2@13",  # 1.33 s of wall time: past the lease
     ) as run:
         assert run.wait(timeout=100) == 0, "".join(run.stderr)
     rec = Recording(run.out)
@@ -96,7 +96,7 @@ def test_a_frozen_agent_is_dropped_within_a_second_and_rejoins(tmp_path) -> None
     )
     assert 0.5 < dropped - stopped < 1.5  # the lease (1 s, keep-alive every 250 ms) noticed it
     t, rel = relative(run.out)
-    assert np.all(rel[(t >= 12) & (t <= 14)][:, [0, 2, 3]] < 1e-6)  # the others go on
+    assert np.all(rel[(t >= 11) & (t <= 13)][:, [0, 2, 3]] < 1e-6)  # the others go on
     assert np.all(rel[-1] < 1e-6)  # and after SIGCONT agent 2 converges again too
 
 
@@ -119,7 +119,7 @@ at = 13.0
 restart_recorder = true
 """
     config = write_config(tmp_path, "resilient4", faults, 24.0)
-    with swarm_up(config, tmp_path, "--speed", "3") as run:
+    with swarm_up(config, tmp_path, "--speed", "4") as run:
         assert run.wait(timeout=100) == 0, "".join(run.stderr)
     assert "resumed the running swarm" in run.log("plant/0")
     for i in (1, 2, 3, 4):
