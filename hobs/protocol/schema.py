@@ -3,7 +3,7 @@
 A control message (status, partition, hold, command, request, reply, fault) is a frozen
 dataclass whose fields are annotated with one of: ``int``, ``float``, ``str``, ``bool``,
 ``np.ndarray``, another such dataclass, ``list[T]``, ``dict[str, T]`` or ``T | None`` of
-these. ``pack`` turns one into plain msgpack-able values; ``unpack`` rebuilds it and
+these. ``pack`` turns one into plain values for the codec; ``unpack`` rebuilds it and
 raises ``Rejected`` naming the field on the first value of the wrong type, a missing
 field, or a float that is NaN or infinite (a ``float`` field takes an ``int`` too).
 Unknown fields are ignored, so a newer sender may add fields.
@@ -29,7 +29,7 @@ Check = Callable[[Any, str], Any]
 
 
 def pack(obj: Any) -> Any:
-    """Plain values for msgpack: dataclasses as maps, arrays as typed byte blobs."""
+    """Plain values for the codec: dataclasses as maps, arrays as typed byte blobs."""
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
         return {f.name: pack(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
     if isinstance(obj, np.ndarray):
