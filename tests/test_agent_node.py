@@ -3,6 +3,8 @@ quiescence, partitions, a fresh start after being cut off, the roll call of a jo
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 
 from hobs.agent.node import AgentNode
@@ -190,3 +192,27 @@ async def test_a_realtime_agent_started_again_goes_on_from_the_state_its_predece
     fresh = AgentShell(*proc(path))
     assert fresh.node.resume_from is None
     assert fresh.node.est.estimate.tolist() == design.agents[1].xhat0.tolist()
+
+
+async def test_a_thawed_agent_sends_nothing_before_its_heartbeat_notices_the_pause() -> None:
+    """SIGCONT after more than the lease: a neighbour's z can run an iteration on Zenoh's
+    thread before the loop's heartbeat has ticked; the agent sees from the heartbeat's age
+    that it was frozen, so what it computed of a past it missed is not sent, and it exits
+    for its launcher to start it again."""
+    from hobs.agent.process import AgentSettings, AgentShell
+    from hobs.node.memory import MemoryBus
+    from hobs.node.runtime import EXIT_REJOIN
+    from hobs.protocol.messages import Wire
+
+    design = example("paper", run={"duration": 3.0})
+    bus = MemoryBus()
+    port = bus.port(Wire.of("demo", design), "agent", 1, mode="lockstep")
+    shell = AgentShell(port, design, AgentSettings(1, supervised=True))
+    port.last_beat = time.monotonic()
+    shell.publish_z(1, 3, 0.5, np.zeros(4))
+    assert len(bus.puts) == 1  # a fresh heartbeat: sent
+    port.last_beat = time.monotonic() - 1.5  # the loop has not run for 1.5 s
+    shell.publish_z(1, 4, 0.5, np.zeros(4))
+    shell.publish_estimate(1, 1.0, np.zeros(4))
+    assert len(bus.puts) == 1 and shell.silent
+    assert port.exit_status == EXIT_REJOIN

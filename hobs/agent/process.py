@@ -30,7 +30,7 @@ from hobs.core.design import Design
 from hobs.core.estimator import iteration_time
 from hobs.files import write_atomic
 from hobs.node.port import Port, Request
-from hobs.node.runtime import EXIT_REJOIN
+from hobs.node.runtime import EXIT_REJOIN, HEARTBEAT
 from hobs.node.session import LEASE_MS
 from hobs.protocol.codec import Rejected
 from hobs.protocol.control import AgentStatus, ClockSeen, LastZ, Partition, PlantStatus, RollCall
@@ -121,7 +121,7 @@ class AgentShell:
 
     # -- Outputs of the node -------------------------------------------------------------
     def publish_z(self, j: int, k: int, t: float, z: np.ndarray) -> None:
-        if self.silent:
+        if self.silent or self._thawed():
             return
         if not np.isfinite(z).all():
             self.port.fail(f"agent {self.id}: z of event {j}, iteration {k} is not finite")
@@ -139,7 +139,7 @@ class AgentShell:
         self._last_iteration = now
 
     def publish_estimate(self, j: int, t: float, x: np.ndarray) -> None:
-        if self.silent:
+        if self.silent or self._thawed():
             return
         if not np.isfinite(x).all():
             self.port.fail(f"agent {self.id}: its estimate of event {j} is not finite")
@@ -273,6 +273,20 @@ class AgentShell:
                 self.port.spawn(self._query_graph())
 
     # -- cut off and back ---------------------------------------------------------------
+    def _thawed(self) -> bool:
+        """Supervised: whether this process is only now running again after a pause long
+        enough for the others to have dropped it, before its heartbeat has said so (a
+        neighbour's z can arrive, and an iteration run, on Zenoh's thread first): then it
+        is cut off at once, and what it was about to send is not sent."""
+        beat = self.port.last_beat
+        if not self.settings.supervised or beat is None:
+            return False
+        paused = time.monotonic() - beat - HEARTBEAT
+        if paused < SURELY_CUT_OFF * LEASE_MS / 1000:
+            return False
+        self.on_resumed(paused)
+        return self.silent
+
     def on_resumed(self, paused: float) -> None:
         """The process did not run for ``paused`` seconds (see ``runtime.heartbeat``): past
         most of the lease the others have counted it dead; a shorter pause is a cut-off only
@@ -318,6 +332,8 @@ class AgentShell:
         log.info("the plant is at sample %s: joining there", at)
 
     def rejoin(self) -> None:
+        if self.silent:
+            return  # already leaving
         old = self.node
         where = f"event {old.event}, iteration {old.done}"
         if self.settings.supervised:

@@ -145,6 +145,8 @@ class Port:
         self._numbering = Numbering()
         self.started_wall = time.time()
         self.pauses: list[float] = []
+        self.last_beat: float | None = None
+        """``time.monotonic()`` of the runtime's last heartbeat (None: no heartbeat)."""
         self._pause_handlers: list[Callable[[float], None]] = []
         self.stopped = asyncio.Event()
         self.exit_status = 0

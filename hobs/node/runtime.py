@@ -50,11 +50,12 @@ Body = Callable[[Port], Coroutine[Any, Any, Any]]
 
 
 async def heartbeat(port: Port) -> None:
-    last = time.monotonic()
+    last = port.last_beat = time.monotonic()
     while True:
         await asyncio.sleep(HEARTBEAT)
         now = time.monotonic()
         paused, last = now - last - HEARTBEAT, now
+        port.last_beat = now
         if paused >= FREEZE_NOTICE:
             log.warning(
                 "this process did not run for %.2f s (stopped, or the machine is starved); "
