@@ -70,6 +70,8 @@ class Fake:
         self.partition: list[list[int]] | None = None
         self.control: list[HoldFor | Release] = []
         self.asked = 0
+        self.recorded: dict[str, int] = {}
+        """A recorder's last event recorded per agent (its status's ``estimates``)."""
         self.port = bus.port(wire, member.role, member.ident, mode=mode)
         keys = self.port.keys
         self.port.watch(self._on_member)
@@ -146,7 +148,7 @@ class Fake:
             written=12,
             pending=0,
             path="recording.db",
-            estimates={},
+            estimates=dict(self.recorded),
             degraded=False,
             write_errors=0,
             last_write_error=None,
@@ -341,6 +343,8 @@ async def test_a_run_whose_plant_and_agents_finish_ends_with_the_recorders_statu
     launch,
 ) -> None:
     rig = await launch()
+    events = rig.plan.design.events
+    rig.fake("recorder/0").recorded = {str(a.ident): events for a in rig.agents}
     for fake in [rig.fake("plant/0"), *rig.agents]:
         fake.exit(0)
     outcome = await rig.end()
@@ -349,6 +353,23 @@ async def test_a_run_whose_plant_and_agents_finish_ends_with_the_recorders_statu
     assert outcome.startup_s is not None and outcome.run_wall_s is not None
     assert set(outcome.wall) == {"startup_s", "run_wall_s"} and outcome.warnings == []
     assert rig.fake("recorder/0").returncode == 0 and rig.fake("topology/0").returncode == 0
+
+
+async def test_a_recorder_behind_at_the_end_is_given_time_and_then_a_warning(
+    launch, monkeypatch
+) -> None:
+    """Under load the recorder lags behind a lockstep run: it is not stopped while it still
+    records (here it never catches up, so after the grace the summary says so)."""
+    from hobs.deploy import swarm as swarm_module
+
+    monkeypatch.setattr(swarm_module, "END_GRACE", 0.3)
+    rig = await launch()
+    for fake in [rig.fake("plant/0"), *rig.agents]:
+        fake.exit(0)
+    outcome = await rig.end()
+    assert outcome.code == 0
+    assert [w["kind"] for w in outcome.warnings] == ["recorder_behind"]
+    assert rig.fake("recorder/0").asked >= 2  # it was asked again while it was behind
 
 
 async def test_a_member_that_fails_at_start_is_a_failed_start_up(launch) -> None:

@@ -127,6 +127,12 @@ async def run(
         except BaseExceptionGroup as group:
             raise group.exceptions[0] from None
         over_at = time.monotonic()
+        if ended is None and up_at is not None and not await swarm.recorder_caught_up():
+            swarm.warn(
+                "recorder_behind",
+                "the recorder had not recorded the end of the run when it was stopped",
+                swarm.clock.t,
+            )
         if up_at is not None:
             found = await port.status_of("recorder/0", RECORDER_QUERY)
             recorder = found if isinstance(found, RecorderStatus) else None

@@ -52,6 +52,7 @@ from hobs.protocol.control import (
     MemberState,
     Partition,
     ProcessStatus,
+    RecorderStatus,
     Release,
     TopologyStatus,
 )
@@ -63,7 +64,10 @@ STOP_GRACE = 1.5
 """Seconds between SIGTERM and SIGKILL when stopping (the whole stop stays within 2 s)."""
 END_GRACE = 5.0
 """Seconds agents may go on after the plant's stream has ended, and the plant after every
-agent has (a plant that has not ended by then is frozen or hung)."""
+agent has (a plant that has not ended by then is frozen or hung); also the most the
+recorder is given to catch up at the end."""
+CATCH_UP_POLL = 0.05
+"""Seconds between two looks at the recorder's status while it catches up at the end."""
 STALL = 5.0
 """Lockstep: wall seconds without progress of the plant's clock (and no fault being carried
 out) after which the run is over: something is frozen that the lease did not catch."""
@@ -540,6 +544,28 @@ class Swarm:
                 return late
             await wait_event(change, CHECK_EVERY)
         return "interrupted" if interrupted is not None and interrupted.is_set() else None
+
+    async def recorder_caught_up(self, timeout: float | None = None) -> bool:
+        """At a normal end: until the recorder has taken everything the run sent (the
+        plant's last clock, every finished agent's last estimate, nothing pending), at most
+        ``timeout`` seconds (``END_GRACE``). A recorder still working through its backlog is
+        not stopped in the middle of it (under load it lags behind a lockstep run)."""
+        recorder = self.members["recorder/0"]
+        finished = [
+            m.ident for m in self.members.values() if m.role == "agent" and m.exit_code == 0
+        ]
+        deadline = time.monotonic() + (END_GRACE if timeout is None else timeout)
+        while recorder.running and time.monotonic() < deadline:
+            status = await self.port.status_of("recorder/0", SETTLE_QUERY)
+            if (
+                isinstance(status, RecorderStatus)
+                and status.t >= self.clock.t
+                and status.pending == 0
+                and all(status.estimates.get(str(i)) == self.design.events for i in finished)
+            ):
+                return True
+            await asyncio.sleep(CATCH_UP_POLL)  # a status is asked for, never announced
+        return not recorder.running
 
     async def overdue(self) -> str | None:
         """Whether the run is past its end by the clock: ``"deadline"`` in realtime,
