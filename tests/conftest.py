@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import inspect
 import os
 import subprocess
 from pathlib import Path
@@ -21,22 +22,28 @@ if os.environ.get("HOBS_CI"):
     settings.load_profile("ci")  # the landing gate draws the same examples every time
 
 
-SWARM_MODULES = {
-    "test_swarm",
-    "test_reliability",
-    "test_resilience",
-    "test_inspect",
-    "test_network_faults",
-    "test_recording_faults",
-    "test_warnings",
-}
-"""Modules whose tests start real processes: they run one at a time, on one worker, since
-realtime runs are timed against the wall clock and two swarms at once starve each other."""
+STARTS_PROCESSES = ("swarm_up", "hobs_record", "Popen", "subprocess.run")
+"""What a test that starts real processes calls: such tests run one at a time, on one
+worker, since realtime runs are timed against the wall clock and two swarms at once starve
+each other; the rest run on the other worker."""
+
+
+def _starts_processes(item: pytest.Item) -> bool:
+    function = getattr(item, "function", None)
+    if function is None:
+        return False
+    if "live" in getattr(item, "fixturenames", ()):
+        return True
+    try:
+        source = inspect.getsource(function)
+    except (OSError, TypeError):
+        return True
+    return any(name in source for name in STARTS_PROCESSES)
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     for item in items:
-        if item.module is not None and item.module.__name__.split(".")[-1] in SWARM_MODULES:
+        if _starts_processes(item):
             item.add_marker(pytest.mark.xdist_group("swarm"))
 
 
