@@ -29,7 +29,7 @@ from hobs.node.netfaults import NetFaults
 from hobs.protocol.codec import Rejected
 from hobs.protocol.control import InboxStats, ProcessStatus
 from hobs.protocol.keys import Keys, member
-from hobs.protocol.messages import ControlWire, Numbering, Sequences, Wire
+from hobs.protocol.messages import ControlWire, Numbering, Sequences
 
 log = logging.getLogger("hobs")
 
@@ -425,8 +425,3 @@ class Port:
     async def routed(self, keys: list[str], timeout: float) -> list[str]:
         """Wait until each of ``keys`` has a subscriber; returns those still without one."""
         return await self.transport.routed(keys, timeout)
-
-
-def wire_for(swarm: str, design: Any | None) -> ControlWire:
-    """The full wire of a design's swarm, or the control plane only without one."""
-    return ControlWire(swarm) if design is None else Wire.of(swarm, design)

@@ -38,8 +38,6 @@ from hobs.node.port import Port
 from hobs.protocol.control import AgentStatus, HoldFor, LauncherStatus, PlantStatus, Release
 from hobs.protocol.messages import Clock, Estimate, Samples, Truth
 
-__all__ = ["Plant", "PlantSettings", "PlantShell", "run"]
-
 log = logging.getLogger("hobs")
 
 LOOKAHEAD = 2

@@ -353,19 +353,4 @@ STATUS_OF_ROLE: dict[str, type[ProcessStatus]] = {
     "recorder": RecorderStatus,
     "launcher": LauncherStatus,
 }
-KINDS: dict[str, type] = {
-    cls.KIND: cls
-    for cls in (
-        Command,
-        CommandReply,
-        LauncherRequest,
-        LauncherReply,
-        Partition,
-        HoldFor,
-        Release,
-        FaultRecord,
-        RollCall,
-        *STATUS_OF_ROLE.values(),
-    )
-}
-"""Every control-plane kind by its wire name."""
+

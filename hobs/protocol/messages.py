@@ -15,7 +15,7 @@ import numpy as np
 
 from hobs.protocol import codec, schema
 from hobs.protocol.codec import Rejected
-from hobs.protocol.control import KINDS, STATUS_OF_ROLE, ProcessStatus
+from hobs.protocol.control import STATUS_OF_ROLE, ProcessStatus
 from hobs.protocol.keys import Keys
 
 MAX_BLOCK = 100_000
@@ -369,11 +369,6 @@ def allowed(cls: type, sender: str) -> bool:
 
 
 STATUS_CLASSES = frozenset(STATUS_OF_ROLE.values())
-
-
-def kind_of(name: str) -> type | None:
-    """The control-plane class of wire kind ``name``."""
-    return KINDS.get(name)
 
 
 class Sequences:
