@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -18,7 +19,15 @@ from hobs.node.runtime import supervise
 from hobs.plant import process as plant_process
 from hobs.protocol.control import HoldFor
 from hobs.protocol.messages import Estimate, Wire
+from hobs.sim.simulator import simulate
 from hobs.topology import process as topology_process
+
+
+async def until(condition: Callable[[], bool], timeout: float = 30.0) -> None:
+    """Until ``condition()`` holds, looking every millisecond (at most ``timeout`` s)."""
+    async with asyncio.timeout(timeout):
+        while not condition():
+            await asyncio.sleep(0.001)
 
 
 @dataclass
@@ -84,6 +93,33 @@ class MemorySwarm:
         for task in self.tasks.values():
             with contextlib.suppress(BaseException):
                 await task
+
+    async def run(
+        self, kills: list[tuple[int, float, float]] = (), hold: bool = True, timeout: float = 60
+    ) -> MemorySwarm:
+        """Start, kill agent ``i`` after event ``at`` and start it again (a new process)
+        after event ``back`` for each of ``kills`` (as another agent sees the events go by),
+        with the launcher's hold when ``hold``, until every agent is done; closed after."""
+        self.start()
+        try:
+            for agent, at, back in kills:
+                witness = 1 if agent != 1 else 2
+                await until(lambda w=witness, j=int(at): (w, j) in self.estimates)
+                self.kill(f"agent/{agent}")
+                await until(lambda w=witness, j=int(back): (w, j) in self.estimates)
+                (self.restart if hold else self.start_agent)(agent)
+            await self.until_agents_done(timeout)
+        finally:
+            await self.close()
+        return self
+
+    def errors(self, against: str = "truth") -> np.ndarray:
+        """``(events, m)``: each agent's published estimate at each event relative to
+        ``|x(t_j)|``, against the true state or the simulator's estimate (NaN: none)."""
+        sim = simulate(self.design)
+        reference = sim.event_x[:, None, :] if against == "truth" else sim.event_xhat
+        scale = np.linalg.norm(sim.event_x, axis=1)[:, None]
+        return np.linalg.norm(self.event_estimates() - reference, axis=2) / scale
 
     def event_estimates(self) -> np.ndarray:
         """``(events, m, n)``: every agent's published estimate at every event (NaN: none)."""

@@ -1,68 +1,36 @@
 """The real processes' logic, together, on the in-memory bus: a lockstep swarm equals the
-simulator, and survives a killed agent that comes back."""
+simulator, and survives killed agents that come back."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from hobs.sim.simulator import simulate
 from tests.conftest import example
 from tests.memswarm import MemorySwarm
 
 
-def relative_to_simulator(swarm: MemorySwarm) -> np.ndarray:
-    sim = simulate(swarm.design)
-    got = swarm.event_estimates()
-    scale = np.linalg.norm(sim.event_x, axis=1)[:, None]
-    return np.linalg.norm(got - sim.event_xhat, axis=2) / scale
-
-
 @pytest.mark.parametrize("name", ["paper", "switching"])
 async def test_a_lockstep_swarm_in_memory_equals_the_simulator(name: str) -> None:
-    swarm = MemorySwarm(example(name, run={"duration": 10.0}))
-    swarm.start()
-    try:
-        await swarm.until_agents_done()
-    finally:
-        await swarm.close()
-    error = relative_to_simulator(swarm)
+    swarm = await MemorySwarm(example(name, run={"duration": 10.0})).run()
+    error = swarm.errors(against="simulator")
     assert not np.isnan(error).any()  # every agent published every event
     assert error.max() < 1e-9, error.max()
     assert all(swarm.tasks[f"agent/{a.id}"].result() == 0 for a in swarm.design.agents)
 
 
-async def until(condition, timeout: float = 30.0) -> None:
-    import asyncio
-
-    async with asyncio.timeout(timeout):
-        while not condition():
-            await asyncio.sleep(0.001)
-
-
 async def test_a_killed_agent_is_taken_out_and_converges_again_when_it_comes_back() -> None:
-    """resilient4 in lockstep: agent 2 vanishes after event 8 and comes back after event 16;
-    the others keep estimating the whole state meanwhile (any three observe it), and the
-    newcomer converges after it joins."""
-    swarm = MemorySwarm(example("resilient4", run={"duration": 40.0}))
-    swarm.start()
-    try:
-        await until(lambda: (1, 8) in swarm.estimates)
-        swarm.kill("agent/2")
-        await until(lambda: (1, 16) in swarm.estimates)
-        swarm.start_agent(2)
-        await swarm.until_agents_done()
-        topology = await swarm.watcher.status_of("topology/0")
-    finally:
-        await swarm.close()
+    """resilient4 in lockstep: agent 2 vanishes after event 8 and comes back after event 16
+    (with no hold: it joins wherever the stream is); the others keep estimating the whole
+    state meanwhile (any three observe it), and the newcomer converges after it joins."""
+    design = example("resilient4", run={"duration": 40.0})
+    swarm = await MemorySwarm(design).run([(2, 8.0, 16.0)], hold=False)
+    topology = swarm.ports["topology/0"].status()
     assert [c for c in topology.changes if "agent 2" in c] == [
         c for c in topology.changes if "died" in c or "came back" in c
     ]
     assert len(topology.changes) == 2, topology.changes
-    sim = simulate(swarm.design)
-    got = swarm.event_estimates()
-    scale = np.linalg.norm(sim.event_x, axis=1)[:, None]
-    error = np.linalg.norm(got - sim.event_x[:, None, :], axis=2) / scale
+    error = swarm.errors()
     survivors = error[9:, [0, 2, 3]]
     assert not np.isnan(survivors).any()
     assert survivors[-10:].max() < 1e-6, survivors[-10:].max()
@@ -75,21 +43,8 @@ async def restarted_agent_2(listen: float | str) -> tuple[np.ndarray, object, Me
     event 16: every agent's error against the truth at every event, and the newcomer's
     status at the end."""
     design = example("resilient4", observer={"rejoin_listen": listen}, run={"duration": 40.0})
-    swarm = MemorySwarm(design)
-    swarm.start()
-    try:
-        await until(lambda: (1, 10) in swarm.estimates)
-        swarm.kill("agent/2")
-        await until(lambda: (1, 16) in swarm.estimates)
-        swarm.restart(2)
-        await swarm.until_agents_done()
-        newcomer = swarm.ports["agent/2"].status()
-    finally:
-        await swarm.close()
-    sim = simulate(design)
-    scale = np.linalg.norm(sim.event_x, axis=1)[:, None]
-    error = np.linalg.norm(swarm.event_estimates() - sim.event_x[:, None, :], axis=2) / scale
-    return error, newcomer, swarm
+    swarm = await MemorySwarm(design).run([(2, 10.0, 16.0)])
+    return swarm.errors(), swarm.ports["agent/2"].status(), swarm
 
 
 async def test_a_restarted_agent_listens_first_by_default_and_leaves_the_survivors_alone() -> None:
@@ -121,21 +76,7 @@ async def test_lockstep_survives_each_agent_killed_and_restarted() -> None:
     from tests.test_resilience import KILLS
 
     design = example("resilient4", run={"duration": 70.0})
-    swarm = MemorySwarm(design)
-    swarm.start()
-    try:
-        for agent, at, back in KILLS:
-            witness = 1 if agent != 1 else 2
-            await until(lambda w=witness, j=int(at): (w, j) in swarm.estimates)
-            swarm.kill(f"agent/{agent}")
-            await until(lambda w=witness, j=int(back): (w, j) in swarm.estimates)
-            swarm.restart(agent)
-        await swarm.until_agents_done(timeout=60)
-    finally:
-        await swarm.close()
-    sim = simulate(design)
-    scale = np.linalg.norm(sim.event_x, axis=1)[:, None]
-    error = np.linalg.norm(swarm.event_estimates() - sim.event_x[:, None, :], axis=2) / scale
+    error = (await MemorySwarm(design).run(KILLS)).errors()
     for agent, _at, back in KILLS:
         others = [a for a in range(design.m) if a != agent - 1]
         assert np.all(error[int(back) - 2, others] < 1e-6), (agent, error[int(back) - 2])
