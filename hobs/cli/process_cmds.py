@@ -9,7 +9,6 @@ from pathlib import Path
 
 from hobs.cli.common import add_command
 from hobs.deploy import member
-from hobs.errors import ConfigError
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -78,10 +77,6 @@ def _times(text: str) -> list[float]:
 
 def run_agent(args: argparse.Namespace) -> int:
     from hobs.agent.process import AgentSettings, run
-
-    design = member.load(args)
-    if not 1 <= args.id <= design.m:
-        raise ConfigError("--id", f"{args.id} is not an agent (agents are 1..{design.m})")
 
     def body(port, design):
         settings = AgentSettings(

@@ -23,7 +23,7 @@ from typing import Any
 
 from hobs.core.design import Design
 from hobs.deploy import designs, registry
-from hobs.errors import HobsError
+from hobs.errors import ConfigError, HobsError
 from hobs.node import runtime, session
 from hobs.node.netfaults import NetFaults
 from hobs.node.port import Port
@@ -149,6 +149,8 @@ def start(
     faulthandler.register(signal.SIGUSR1, all_threads=True)  # kill -USR1 PID: every stack
     die_with_parent(args.parent)
     design = load(args)
+    if role == "agent" and not 1 <= ident <= design.m:
+        raise ConfigError("--id", f"{ident} is not an agent (agents are 1..{design.m})")
     from hobs.cli.common import check_positive, swarm_name
 
     swarm = swarm_name(args.swarm, design.name)
