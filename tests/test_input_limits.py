@@ -131,6 +131,16 @@ def test_a_swarm_process_refuses_bad_flags_before_starting(
     assert nothing_starts == []
 
 
+@pytest.mark.parametrize("ident", ["0", "4"])
+def test_an_agent_that_is_not_in_the_config_starts_nothing(
+    ident: str, nothing_starts: list[str], capsys: pytest.CaptureFixture[str]
+) -> None:
+    argv = ["agent", PAPER, "--id", ident, "--connect", "tcp/127.0.0.1:9"]
+    line = one_error(argv, capsys)
+    assert line == f"hobs: error: --id: {ident} is not an agent (agents are 1..3)"
+    assert nothing_starts == []
+
+
 # --- hobs simulate ------------------------------------------------------------------------
 
 
