@@ -24,6 +24,7 @@ COMMANDS = (
     "process_cmds",
     "topology_cmd",
     "report_cmd",
+    "creds_cmd",
 )
 MODULE_OF = {
     "design": "design_cmd",
@@ -34,6 +35,7 @@ MODULE_OF = {
     **dict.fromkeys(("plant", "agent", "record"), "process_cmds"),
     "topology": "topology_cmd",
     "report": "report_cmd",
+    "creds": "creds_cmd",
 }
 
 

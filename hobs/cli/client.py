@@ -1,4 +1,11 @@
-"""Joining a running swarm from the command line as one more peer, read-mostly."""
+"""Joining a running swarm from the command line as one more peer, read-mostly.
+
+On a swarm over TLS a command is one of two identities: ``observer`` (reads) or
+``operator`` (also kills, restarts and changes the graph), found in the local run's
+``creds/`` through the registry, or given with ``--identity DIR``. What the identity may
+not do is refused here, by the same policy the members enforce, with one line saying so
+(the members would drop it without a word, and the command would time out).
+"""
 
 from __future__ import annotations
 
@@ -6,15 +13,20 @@ import asyncio
 import contextlib
 import os
 from collections.abc import AsyncIterator
-from typing import Any
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 from hobs.deploy import registry
 from hobs.errors import HobsError
 from hobs.node import session
 from hobs.node.bridge import Link
 from hobs.node.port import Port
+from hobs.protocol import access
 from hobs.protocol.keys import check_swarm
 from hobs.protocol.messages import ControlWire
+
+if TYPE_CHECKING:
+    from hobs.deploy.creds import Credential
 
 
 def add_client_arguments(p: Any) -> None:
@@ -27,6 +39,12 @@ def add_client_arguments(p: Any) -> None:
         action="append",
         default=[],
         help="an endpoint of the swarm, for a swarm started elsewhere (repeatable)",
+    )
+    p.add_argument(
+        "--identity",
+        metavar="DIR",
+        help="an identity directory (RUN/creds/operator or observer) for a swarm over TLS "
+        "(default: the local run's)",
     )
     p.add_argument(
         "--timeout",
@@ -73,24 +91,100 @@ async def joined(
     wire: ControlWire | None = None,
     role: str = "cli",
     ident: int | None = None,
+    credential: Credential | None = None,
 ) -> AsyncIterator[Port]:
     """A port in the swarm (``cli/<pid>`` unless ``role`` and ``ident`` say otherwise),
     listening on a free port, on ``listen`` when it is a list, or not at all. Without
     listening it only talks to the ``endpoints`` it connects to, and the other members never
     link to it: a command for one process then costs the rest nothing (a new peer makes
     every member it links to exchange state). ``wire``: the swarm's full wire, when the
-    command knows the design (else only the control plane is decoded)."""
+    command knows the design (else only the control plane is decoded). ``credential``:
+    who it is, on a swarm over TLS."""
     if isinstance(listen, list):
         ports = listen
     else:
-        ports = [session.endpoint(session.free_ports(1)[0])] if listen else []
-    async with Link(session.config(ports, endpoints)) as link:
+        secure = credential is not None
+        ports = [session.endpoint(session.free_ports(1)[0], secure=secure)] if listen else []
+    security = None if credential is None else credential.security()
+    async with Link(session.config(ports, endpoints, security=security)) as link:
         yield Port(
             link,
             wire or ControlWire(swarm),
             role,
             os.getpid() if ident is None else ident,
         )
+
+
+def credential(
+    identity: str | None, swarm: str, endpoints: list[str], entry: dict[str, Any] | None, want: str
+) -> Credential | None:
+    """Who a command is on the swarm: None on an open (``tcp/``) swarm; else the identity
+    ``identity`` names, or the local run's ``want`` (``observer`` or ``operator``)."""
+    try:
+        secure = session.is_secure(endpoints)
+    except ValueError as exc:
+        raise HobsError(f"--connect: {exc}") from None
+    if not secure:
+        if identity:
+            raise HobsError("--identity: the swarm is open (tcp/ endpoints): no identity is used")
+        return None
+    from hobs.deploy import creds
+
+    if identity:
+        place, flag = Path(identity), "--identity"
+    elif entry is not None and entry.get("run"):
+        place, flag = creds.directory(Path(entry["run"])) / want, "the run's credentials"
+    else:
+        raise HobsError(
+            f"--identity: swarm {swarm!r} is over TLS: give an identity directory "
+            f"(RUN/creds/{want} of its run)"
+        )
+    try:
+        return creds.identity(place, swarm)
+    except HobsError as exc:
+        raise HobsError(f"{flag}: {exc}") from None
+
+
+def refusal(who: Credential | None, operation: str, key: str) -> str | None:
+    """Why the swarm's policy refuses ``who`` the ``operation`` on ``key`` (None: it may)."""
+    if who is None:
+        return None
+    allowed, refused = access.narrow(who.swarm, who.agents, who.subject, operation, key)
+    if allowed == [key]:
+        return None
+    prefix = f"{access.ROOT}/{who.swarm}/"
+    verb = {"subscribe": "read", "query": "query", "put": "put"}[operation]
+    what = ", ".join(k.removeprefix(prefix) for k in refused) or key.removeprefix(prefix)
+    hint = ""
+    if who.subject == "observer" and not access.narrow(
+        who.swarm, who.agents, "operator", operation, key
+    )[1]:
+        hint = f" (the operator may: --identity {who.place.parent / 'operator'})"
+    return f"refused by the swarm's access policy: {who.subject} may not {verb} {what}{hint}"
+
+
+def permitted(who: Credential | None, operation: str, key: str) -> list[str]:
+    """The key expressions to use for ``operation`` on ``key``: ``key`` itself, or the parts
+    of it ``who`` may use (the rest is said once on stderr). Raises ``HobsError`` when the
+    policy allows none of it."""
+    if who is None:
+        return [key]
+    allowed, _ = access.narrow(who.swarm, who.agents, who.subject, operation, key)
+    why = refusal(who, operation, key)
+    if not allowed:
+        raise HobsError(why or f"refused by the swarm's access policy: {key}")
+    if why is not None:
+        from hobs.cli.common import stderr
+
+        stderr.print(f"[yellow]not shown[/]: {why.removeprefix('refused by the ')}")
+    return allowed
+
+
+def require(who: Credential | None, operation: str, key: str) -> None:
+    """Raise ``HobsError`` if the policy refuses ``who`` the ``operation`` on ``key``."""
+    why = refusal(who, operation, key)
+    if why is not None:
+        raise HobsError(why)
 
 
 def member_endpoint(entry: dict[str, Any] | None, name: str, endpoints: list[str]) -> list[str]:

@@ -20,7 +20,7 @@ import numpy as np
 from rich.table import Table
 from rich.tree import Tree
 
-from hobs.cli.client import add_client_arguments, joined, resolve
+from hobs.cli.client import add_client_arguments, credential, joined, permitted, resolve
 from hobs.cli.common import add_command, stdout
 from hobs.errors import HobsError
 from hobs.node.port import Port
@@ -151,11 +151,12 @@ def _member_order(name: str) -> tuple[int, int]:
 
 
 async def _session(args: argparse.Namespace):
+    """``(swarm, endpoints, members expected, credential)`` of the swarm to look at."""
     swarm, endpoints, entry = resolve(args.swarm, args.connect)
     if args.timeout <= 0:
         raise HobsError("--timeout: must be positive")
     expected = set((entry or {}).get("pids", {}))
-    return swarm, endpoints, expected
+    return swarm, endpoints, expected, credential(args.identity, swarm, endpoints, entry, "observer")
 
 
 def absolute(keys: Keys, keyexpr: str) -> str:
@@ -180,8 +181,8 @@ def absolute(keys: Keys, keyexpr: str) -> str:
 
 # -- hobs ls -------------------------------------------------------------------------------
 async def ls(args: argparse.Namespace) -> int:
-    swarm, endpoints, expected = await _session(args)
-    async with joined(swarm, endpoints, listen=False) as port:
+    swarm, endpoints, expected, me = await _session(args)
+    async with joined(swarm, endpoints, listen=False, credential=me) as port:
         peer = Peer(port, expected)
         await peer.settle(args.timeout)
         statuses = await peer.statuses(min(args.timeout, 1.0))
@@ -235,8 +236,8 @@ def _cell(value: Any) -> str:
 async def keys_cmd(args: argparse.Namespace) -> int:
     if args.window <= 0:
         raise HobsError("--window: must be positive")
-    swarm, endpoints, expected = await _session(args)
-    async with joined(swarm, endpoints, listen=False) as port:
+    swarm, endpoints, expected, me = await _session(args)
+    async with joined(swarm, endpoints, listen=False, credential=me) as port:
         keys = port.keys
         expr = absolute(keys, args.keyexpr)
         peer = Peer(port, expected)
@@ -250,7 +251,8 @@ async def keys_cmd(args: argparse.Namespace) -> int:
             entry[1] += len(payload)
             concrete[pattern].add(key)
 
-        port.subscribe_payload(expr, on_payload)
+        for part in permitted(me, "subscribe", expr):
+            port.subscribe_payload(part, on_payload)
         await peer.settle(args.timeout)
         started = time.monotonic()
         await asyncio.sleep(args.window)
@@ -326,12 +328,15 @@ def _chunk_order(chunk: str) -> tuple[int, int, str]:
 async def echo(args: argparse.Namespace) -> int:
     if args.count is not None and args.count <= 0:
         raise HobsError("--count: must be positive")
-    swarm, endpoints, _expected = await _session(args)
-    async with joined(swarm, endpoints, listen=False) as port:
+    swarm, endpoints, _expected, me = await _session(args)
+    async with joined(swarm, endpoints, listen=False, credential=me) as port:
         keys = port.keys
         expr = absolute(keys, args.keyexpr)
         queue: asyncio.Queue = asyncio.Queue()
-        port.subscribe_payload(expr, lambda k, p: queue.put_nowait((time.monotonic(), (k, p))))
+        for part in permitted(me, "subscribe", expr):
+            port.subscribe_payload(
+                part, lambda k, p: queue.put_nowait((time.monotonic(), (k, p)))
+            )
         if args.hz:
             return await _echo_hz(args, keys, queue)
         shown = 0
@@ -471,8 +476,8 @@ def status_key(keys: Keys, text: str) -> str:
 
 
 async def get(args: argparse.Namespace) -> int:
-    swarm, endpoints, _expected = await _session(args)
-    async with joined(swarm, endpoints, listen=False) as port:
+    swarm, endpoints, _expected, me = await _session(args)
+    async with joined(swarm, endpoints, listen=False, credential=me) as port:
         key = status_key(port.keys, args.key)
         name = "/".join(key.split("/")[-2:])
         replies = []
@@ -551,8 +556,8 @@ def _status_table(name: str, status: dict[str, Any]) -> Table:
 
 # -- hobs graph ----------------------------------------------------------------------------
 async def graph(args: argparse.Namespace) -> int:
-    swarm, endpoints, expected = await _session(args)
-    async with joined(swarm, endpoints, listen=False) as port:
+    swarm, endpoints, expected, me = await _session(args)
+    async with joined(swarm, endpoints, listen=False, credential=me) as port:
         peer = Peer(port, expected)
         await peer.settle(args.timeout)
         replies = await port.query_payloads(port.keys.graph, timeout=min(args.timeout, 1.0))

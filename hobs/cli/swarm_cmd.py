@@ -14,7 +14,15 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from hobs.cli.client import add_client_arguments, joined, member_endpoint, resolve, wait_for
+from hobs.cli.client import (
+    add_client_arguments,
+    credential,
+    joined,
+    member_endpoint,
+    require,
+    resolve,
+    wait_for,
+)
 from hobs.cli.common import add_command, analyze_and_warn, fmt, load_design, stderr, stdout
 from hobs.deploy import registry
 from hobs.errors import HobsError
@@ -64,6 +72,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     up.add_argument("--out", metavar="RUN", help="run directory (default: runs/NAME)")
     up.add_argument("--swarm", metavar="NAME", help="swarm name (default: the config's name)")
     up.add_argument("--quiet", action="store_true", help="no live view, only the final summary")
+    up.add_argument(
+        "--insecure",
+        action="store_true",
+        help="plain TCP, no credentials, no access policy: anyone who reaches a port may "
+        "read and write everything (default: mutual TLS and the access policy, see "
+        "'hobs creds')",
+    )
     up.add_argument(
         "--no-figures",
         action="store_true",
@@ -170,10 +185,16 @@ async def up(
     for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
         loop.add_signal_handler(sig, interrupted.set)
     plan = Plan(Path(args.config), design, name, args.mode, args.speed, out, network, scripted)
+    plan.secure = not args.insecure
     try:
         plan.prepare()
     except OSError as exc:
         raise HobsError(f"--out: cannot write the run directory {out}: {exc.strerror}") from None
+    launcher_credential = None
+    if plan.secure:
+        from hobs.deploy import creds
+
+        launcher_credential = creds.identity(creds.directory(out) / "launcher.0", name)
     live_view = stdout.is_terminal and not args.quiet
     is_up = asyncio.Event()
 
@@ -193,6 +214,7 @@ async def up(
         wire=Wire.of(name, design),
         role="launcher",
         ident=0,
+        credential=launcher_credential,
     ) as port:
         swarm = Swarm(plan, port, ProcessSpawner())
         monitor = Monitor(port, design) if live_view else None
@@ -335,7 +357,9 @@ async def run_watch(args: argparse.Namespace) -> int:
     interrupted = asyncio.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, interrupted.set)
-    async with joined(swarm, endpoints, listen=False, wire=Wire.of(swarm, design)) as port:
+    me = credential(args.identity, swarm, endpoints, entry, "operator")
+    wire = Wire.of(swarm, design)
+    async with joined(swarm, endpoints, listen=False, wire=wire, credential=me) as port:
         monitor = Monitor(port, design)
         if entry and entry.get("run"):
             from hobs.recorder.store import recent_faults
@@ -394,7 +418,10 @@ async def control(args: argparse.Namespace) -> int:
     no_launcher = (
         f"swarm {swarm!r} has no launcher answering (was it started with 'hobs swarm up'?)"
     )
-    async with joined(swarm, member_endpoint(entry, "launcher", endpoints), listen=False) as port:
+    me = credential(args.identity, swarm, endpoints, entry, "operator")
+    require(me, "query", f"hobs/{swarm}/control/launcher")
+    launcher = member_endpoint(entry, "launcher", endpoints)
+    async with joined(swarm, launcher, listen=False, credential=me) as port:
         if "launcher/0" not in await wait_for(port, {"launcher/0"}, args.timeout):
             raise HobsError(no_launcher)
         replies = await port.query(

@@ -6,7 +6,15 @@ import argparse
 import asyncio
 import sys
 
-from hobs.cli.client import add_client_arguments, joined, member_endpoint, resolve, wait_for
+from hobs.cli.client import (
+    add_client_arguments,
+    credential,
+    joined,
+    member_endpoint,
+    require,
+    resolve,
+    wait_for,
+)
 from hobs.cli.common import Formatter
 from hobs.deploy import member
 from hobs.errors import HobsError
@@ -103,7 +111,10 @@ def parse_neighbors(text: str) -> list[int]:
 async def send(op: str, args: argparse.Namespace) -> int:
     neighbors = parse_neighbors(args.neighbors) if op == "set" else None
     swarm, endpoints, entry = resolve(args.swarm, args.connect)
-    async with joined(swarm, member_endpoint(entry, "topology/0", endpoints), listen=False) as port:
+    me = credential(args.identity, swarm, endpoints, entry, "operator")
+    require(me, "query", f"hobs/{swarm}/topology/command")
+    topology = member_endpoint(entry, "topology/0", endpoints)
+    async with joined(swarm, topology, listen=False, credential=me) as port:
         if "topology/0" not in await wait_for(port, {"topology/0"}, args.timeout):
             raise HobsError(f"swarm {swarm!r} has no topology controller answering")
         command = Command(op, args.agent, neighbors, args.at, args.force)

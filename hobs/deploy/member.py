@@ -57,6 +57,12 @@ def add_process_arguments(p: argparse.ArgumentParser) -> None:
         default=[],
         help="a swarm member to connect to (repeatable; default: from the local registry)",
     )
+    p.add_argument(
+        "--identity",
+        metavar="DIR",
+        help="this process's identity directory, on a swarm over TLS (default: the running "
+        "swarm's RUN/creds/<role>.<id>)",
+    )
     p.add_argument("--run", metavar="RUN", help=argparse.SUPPRESS)
     p.add_argument("--duration", type=float, metavar="S", help=argparse.SUPPRESS)
     p.add_argument("--network", metavar="JSON", help=argparse.SUPPRESS)
@@ -85,9 +91,11 @@ def network_settings(args: argparse.Namespace) -> dict[str, Any]:
     return config_module.load(args.config).network.model_dump(by_alias=True)
 
 
-def endpoints(args: argparse.Namespace, swarm: str) -> tuple[list[str], list[str]]:
-    listen = [args.listen] if args.listen else [session.endpoint(session.free_ports(1)[0])]
+def endpoints(args: argparse.Namespace, swarm: str) -> tuple[list[str], list[str], Path | None]:
+    """``(listen, connect, run directory)``: the run directory is the launcher's, or the
+    running swarm's when the process is started by hand (None when it is not known)."""
     connect = list(args.connect)
+    run = Path(args.run) if args.run else None
     if not connect:
         entry = registry.lookup(swarm)
         if entry is None:
@@ -96,7 +104,48 @@ def endpoints(args: argparse.Namespace, swarm: str) -> tuple[list[str], list[str
                 f"'hobs swarm up CONFIG' or give --connect ENDPOINT"
             )
         connect = entry["endpoints"]
-    return listen, connect
+        run = run or Path(entry["run"])
+    try:
+        secure = session.is_secure(connect)
+    except ValueError as exc:
+        raise HobsError(f"--connect: {exc}") from None
+    listen = (
+        [args.listen]
+        if args.listen
+        else [session.endpoint(session.free_ports(1)[0], secure=secure)]
+    )
+    if session.is_secure(listen) != secure:
+        raise HobsError(f"--listen: {listen[0]} and the swarm's {connect[0]} use different schemes")
+    return listen, connect, run
+
+
+def security(
+    args: argparse.Namespace, role: str, ident: int, swarm: str, m: int, secure: bool, run: Path | None
+) -> session.Security | None:
+    """The identity and access policy of member ``role/ident`` on a swarm over TLS."""
+    if not secure:
+        if args.identity:
+            raise HobsError("--identity: the swarm's endpoints are tcp/ (open); use tls/ ones")
+        return None
+    from hobs.deploy import creds
+    from hobs.protocol import access
+
+    wanted = access.subject_of(role, ident)
+    if args.identity:
+        place, flag = Path(args.identity), "--identity"
+    elif run is not None:
+        place, flag = creds.directory(run) / wanted, "the run's credentials"
+    else:
+        raise HobsError("--identity: the swarm is over TLS: give this process's identity directory")
+    try:
+        credential = creds.identity(place, swarm)
+    except HobsError as exc:
+        raise HobsError(f"{flag}: {exc}") from None
+    if credential.subject != wanted:
+        raise HobsError(f"{flag}: {place} is {credential.subject}'s identity, not {wanted}'s")
+    if credential.agents != m:
+        raise HobsError(f"{flag}: {place} is for a swarm of {credential.agents} agents, not {m}")
+    return credential.security()
 
 
 def like_the_running_swarm(args: argparse.Namespace, swarm: str, design: Design) -> Design:
@@ -154,7 +203,8 @@ def start(
     from hobs.cli.common import check_positive, swarm_name
 
     swarm = swarm_name(args.swarm, design.name)
-    listen, connect = endpoints(args, swarm)
+    listen, connect, run = endpoints(args, swarm)
+    secured = security(args, role, ident, swarm, design.m, session.is_secure(listen), run)
     design = like_the_running_swarm(args, swarm, design)
     check_positive("--speed", args.speed)
     faults = NetFaults(network_settings(args), ident) if role == "agent" else None
@@ -168,6 +218,7 @@ def start(
         mode=args.mode,
         faults=faults,
         final_status=final_status_file(Path(args.run), role, ident) if args.run else None,
+        security=secured,
     )
 
 

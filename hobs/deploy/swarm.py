@@ -38,7 +38,7 @@ from typing import Any, Protocol
 
 from hobs.agent.process import resume_file
 from hobs.core.design import Design
-from hobs.deploy import designs, registry
+from hobs.deploy import creds, designs, registry
 from hobs.deploy.faults import Fault
 from hobs.deploy.guardian import Guardian
 from hobs.files import write_atomic
@@ -205,6 +205,8 @@ class Plan:
     scripted: list[Fault] = field(default_factory=list)
     members: dict[str, Member] = field(default_factory=dict)
     launcher_endpoint: str = ""
+    secure: bool = True
+    """Mutual TLS and the access policy (``hobs.deploy.creds``); False: plain TCP, open."""
 
     @property
     def endpoints(self) -> list[str]:
@@ -222,17 +224,22 @@ class Plan:
         for stale in ("recording.db", "recording.db-wal", "recording.db-shm", "summary.json"):
             (out / stale).unlink(missing_ok=True)
         designs.write(self.design, self.config.read_text(), out)
+        if self.secure and not creds.usable(out, self.swarm, self.design.m):
+            creds.init(out, self.swarm, self.design.m, force=True)
         roles = (
             [("recorder", 0), ("topology", 0)]
             + [("agent", a.id) for a in self.design.agents]
             + [("plant", 0)]
         )
         ports = session.free_ports(len(roles) + 1)
-        self.launcher_endpoint = session.endpoint(ports[-1])
+        self.launcher_endpoint = self.endpoint(ports[-1])
         for (role, ident), port in zip(roles, ports, strict=False):
             self.members[f"{role}/{ident}"] = Member(
-                role, ident, session.endpoint(port), out / "logs" / f"{role}-{ident}.log"
+                role, ident, self.endpoint(port), out / "logs" / f"{role}-{ident}.log"
             )
+
+    def endpoint(self, port: int) -> str:
+        return session.endpoint(port, secure=self.secure)
 
     def argv(self, member: Member, now: float = 0.0) -> list[str]:
         """The command line of ``member``: it connects to every member listed before it (at
@@ -307,6 +314,7 @@ class Plan:
                 "agents": self.design.m,
                 "mode": self.mode,
                 "speed": self.speed,
+                "secure": self.secure,
                 "started": time.time(),
             },
         )
@@ -443,7 +451,7 @@ class Swarm:
 
     async def spawn(self, member: Member) -> None:
         if member.starts:
-            member.endpoint = session.endpoint(session.free_ports(1)[0])
+            member.endpoint = self.plan.endpoint(session.free_ports(1)[0])
         handle = await self.spawner.start(member, self.plan.argv(member, self.clock.t))
         member.handle = handle
         member.starts += 1

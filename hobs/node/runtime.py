@@ -113,13 +113,15 @@ def serve(
     mode: str = "",
     faults: NetFaults | None = None,
     final_status: Path | None = None,
+    security: session.Security | None = None,
 ) -> int:
     """Process ``role/ident``: ``body(port)`` on a Zenoh peer session listening on
-    ``listen`` and connecting to ``connect``, stopped by SIGTERM, SIGINT or SIGHUP. Its last
-    status goes to ``final_status`` (JSON) on the way out, whatever ended it."""
+    ``listen`` and connecting to ``connect`` (with ``security``: over mutual TLS, under its
+    access policy), stopped by SIGTERM, SIGINT or SIGHUP. Its last status goes to
+    ``final_status`` (JSON) on the way out, whatever ended it."""
 
     async def main() -> int:
-        async with Link(session.config(listen, connect)) as link:
+        async with Link(session.config(listen, connect, security=security)) as link:
             port = Port(link, wire, role, ident, mode=mode, faults=faults)
             loop = asyncio.get_running_loop()
             for sig in STOP_SIGNALS:

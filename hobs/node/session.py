@@ -7,6 +7,10 @@ one member learns the others and connects to them directly (peer to peer, no bro
 ``open`` returns at once instead of waiting half a second for endpoints still starting, and
 failed connections are retried every 50 ms at first. The lease is 1 s (keep-alive every
 250 ms), on every process, so a frozen peer is declared dead in about a second.
+
+A secure session (an ``Identity``) uses ``tls/`` endpoints with mutual authentication: a
+peer without a certificate of the swarm's CA gets no session at all. Its ``access_control``
+policy (``hobs.protocol.access``) then decides, per peer, what may come in and go out.
 """
 
 from __future__ import annotations
@@ -14,20 +18,57 @@ from __future__ import annotations
 import json
 import socket
 from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 import zenoh
 
 LEASE_MS = 1000
 
 
-def endpoint(port: int, host: str = "127.0.0.1") -> str:
-    return f"tcp/{host}:{port}"
 
 
-def config(listen: Sequence[str], connect: Sequence[str], lease_ms: int = LEASE_MS) -> zenoh.Config:
-    """A peer-mode config listening on ``listen`` and connecting to ``connect``."""
+@dataclass(frozen=True)
+class Identity:
+    """Who a process is to the others: its certificate and private key, and the CA whose
+    certificates it accepts."""
+
+    cert: Path
+    key: Path
+    ca: Path
+
+
+@dataclass(frozen=True)
+class Security:
+    """An identity and the access policy the process enforces (Zenoh's ``access_control``)."""
+
+    identity: Identity
+    policy: dict[str, Any]
+
+
+def endpoint(port: int, host: str = "127.0.0.1", secure: bool = False) -> str:
+    return f"{'tls' if secure else 'tcp'}/{host}:{port}"
+
+
+def is_secure(endpoints: Sequence[str]) -> bool:
+    """Whether ``endpoints`` are TLS ones (all of them are, or none: mixing is refused)."""
+    schemes = {e.split("/", 1)[0] for e in endpoints}
+    if len(schemes) > 1:
+        raise ValueError(f"endpoints mix {' and '.join(sorted(schemes))}: {', '.join(endpoints)}")
+    return schemes == {"tls"}
+
+
+def config(
+    listen: Sequence[str],
+    connect: Sequence[str],
+    lease_ms: int = LEASE_MS,
+    security: Security | None = None,
+) -> zenoh.Config:
+    """A peer-mode config listening on ``listen`` and connecting to ``connect``; with
+    ``security``, over mutual TLS and under its access policy."""
     conf = zenoh.Config()
-    settings = {
+    settings: dict[str, Any] = {
         "mode": "peer",
         "listen/endpoints": list(listen),
         "connect/endpoints": [e for e in connect if e not in listen],
@@ -37,6 +78,17 @@ def config(listen: Sequence[str], connect: Sequence[str], lease_ms: int = LEASE_
         "transport/link/tx/lease": lease_ms,
         "transport/link/tx/keep_alive": 4,
     }
+    if security is not None:
+        me = security.identity
+        settings["transport/link/tls"] = {
+            "root_ca_certificate": str(me.ca),
+            "listen_certificate": str(me.cert),
+            "listen_private_key": str(me.key),
+            "connect_certificate": str(me.cert),
+            "connect_private_key": str(me.key),
+            "enable_mtls": True,
+        }
+        settings["access_control"] = security.policy
     for key, value in settings.items():
         conf.insert_json5(key, json.dumps(value))
     return conf
