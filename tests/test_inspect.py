@@ -58,13 +58,20 @@ def test_ls_lists_every_process_with_its_pid(live) -> None:
 
 
 def test_keys_shows_every_documented_key_that_is_in_use(live) -> None:
+    """As the observer (the default) every key but the samples and the truth, which it
+    may not read and which the listing names as hidden; the operator sees the truth."""
     space = json_of(hobs(live, "keys", "--json"))
     p = f"hobs/{live.name}"
     published = {row["key"]: row for row in space["publications"]}
-    expected = {f"{p}/plant/y/{i}" for i in range(1, 5)} | {f"{p}/plant/truth", f"{p}/plant/clock"}
-    expected |= {f"{p}/agent/{i}/z/*/*" for i in range(1, 5)}
+    expected = {f"{p}/plant/clock"} | {f"{p}/agent/{i}/z/*/*" for i in range(1, 5)}
     expected |= {f"{p}/agent/{i}/estimate" for i in range(1, 5)} | {f"{p}/topology/graph"}
     assert expected <= set(published), sorted(published)
+    assert not any("plant/y" in k or "truth" in k for k in published)
+    assert {f"{p}/plant/y/*", f"{p}/plant/truth"} <= set(space["hidden"])
+    operator = str(live.out / "creds" / "operator")
+    seen = json_of(hobs(live, "keys", "plant/**", "--json", "--identity", operator))
+    assert {r["key"] for r in seen["publications"]} == {f"{p}/plant/truth", f"{p}/plant/clock"}
+    assert seen["hidden"] == [f"{p}/plant/y/*"]
     z = published[f"{p}/agent/1/z/*/*"]
     assert 20 < z["rate_hz"] < 40 and z["distinct_keys"] > 1  # q = 30 iterations a second
     queryables = {q["key"] for q in space["queryables"]}
@@ -177,7 +184,12 @@ def test_errors_are_one_line_with_status_2_and_nothing_hangs(live) -> None:
         )
         assert result.returncode == 2 and result.stderr.startswith("hobs: error:"), result.stderr
         assert time.monotonic() - started < 8, command
-    silent = live.hobs("echo", "nothing/here", "--swarm", live.name, "--timeout", "1")
+    outside = live.hobs("echo", "nothing/here", "--swarm", live.name, "--timeout", "1")
+    assert outside.returncode == 2 and outside.stderr == (
+        "hobs: error: refused by the swarm's access policy: nothing/here is not a key of the "
+        "swarm that anyone may read (see 'hobs creds policy')\n"
+    )
+    silent = live.hobs("echo", "fault", "--swarm", live.name, "--timeout", "1")
     assert silent.returncode == 1 and "no message on" in silent.stderr
 
 

@@ -150,15 +150,21 @@ def refusal(who: Credential | None, operation: str, key: str) -> str | None:
     if who is None:
         return None
     allowed, refused = access.narrow(who.swarm, who.agents, who.subject, operation, key)
-    if allowed == [key]:
+    if allowed == [key] or (allowed and not refused):
         return None
     prefix = f"{access.ROOT}/{who.swarm}/"
     verb = {"subscribe": "read", "query": "query", "put": "put"}[operation]
+    if not allowed and not refused:
+        return (
+            f"refused by the swarm's access policy: {key.removeprefix(prefix)} is not a key of "
+            f"the swarm that anyone may {verb} (see 'hobs creds policy')"
+        )
     what = ", ".join(k.removeprefix(prefix) for k in refused) or key.removeprefix(prefix)
     hint = ""
-    if who.subject == "observer" and not access.narrow(
-        who.swarm, who.agents, "operator", operation, key
-    )[1]:
+    if (
+        who.subject == "observer"
+        and not access.narrow(who.swarm, who.agents, "operator", operation, key)[1]
+    ):
         hint = f" (the operator may: --identity {who.place.parent / 'operator'})"
     return f"refused by the swarm's access policy: {who.subject} may not {verb} {what}{hint}"
 

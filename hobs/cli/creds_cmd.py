@@ -96,6 +96,8 @@ def run_policy(args: argparse.Namespace) -> int:
     for column in ("served as", "written by", "read (queried) by"):
         table.add_column(column)
     for key, *rest in access.table_rows():
-        table.add_row(key.strip("`").removeprefix("hobs/<swarm>/"), *(c.replace("`", "") for c in rest))
+        table.add_row(
+            key.strip("`").removeprefix("hobs/<swarm>/"), *(c.replace("`", "") for c in rest)
+        )
     stdout.print(table)
     return 0

@@ -14,7 +14,7 @@ import re
 import sys
 import time
 from collections import defaultdict
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from rich.table import Table
@@ -24,9 +24,12 @@ from hobs.cli.client import add_client_arguments, credential, joined, permitted,
 from hobs.cli.common import add_command, stdout
 from hobs.errors import HobsError
 from hobs.node.port import Port
-from hobs.protocol import codec, schema
+from hobs.protocol import access, codec, schema
 from hobs.protocol.codec import Rejected
 from hobs.protocol.keys import ROLES, Keys
+
+if TYPE_CHECKING:
+    from hobs.deploy.creds import Credential
 
 PROCESS_ROLES = ("plant", "agent", "topology", "recorder")
 """What ``hobs ls`` lists; ``--all`` adds the launcher and command-line peers."""
@@ -156,7 +159,12 @@ async def _session(args: argparse.Namespace):
     if args.timeout <= 0:
         raise HobsError("--timeout: must be positive")
     expected = set((entry or {}).get("pids", {}))
-    return swarm, endpoints, expected, credential(args.identity, swarm, endpoints, entry, "observer")
+    return (
+        swarm,
+        endpoints,
+        expected,
+        credential(args.identity, swarm, endpoints, entry, "observer"),
+    )
 
 
 def absolute(keys: Keys, keyexpr: str) -> str:
@@ -286,6 +294,7 @@ async def keys_cmd(args: argparse.Namespace) -> int:
         "publications": publications,
         "queryables": [{"key": q, "by": name} for q, name in queryables if matches(q)],
         "tokens": [t for t in tokens if matches(t)],
+        "hidden": hidden(me, expr),
     }
     if args.json:
         print(json.dumps(result))
@@ -319,6 +328,14 @@ def _key_tree(keys: Keys, result: dict[str, Any]) -> Tree:
     return root
 
 
+def hidden(me: Credential | None, expr: str) -> list[str]:
+    """The keys inside ``expr`` this command's identity may not read: they are missing from
+    what it shows (the access policy, ``hobs creds policy``)."""
+    if me is None:
+        return []
+    return access.narrow(me.swarm, me.agents, me.subject, "subscribe", expr)[1]
+
+
 def _chunk_order(chunk: str) -> tuple[int, int, str]:
     """Numbers in numeric order, after the names."""
     return (1, int(chunk), "") if chunk.isdigit() else (0, 0, chunk)
@@ -334,9 +351,7 @@ async def echo(args: argparse.Namespace) -> int:
         expr = absolute(keys, args.keyexpr)
         queue: asyncio.Queue = asyncio.Queue()
         for part in permitted(me, "subscribe", expr):
-            port.subscribe_payload(
-                part, lambda k, p: queue.put_nowait((time.monotonic(), (k, p)))
-            )
+            port.subscribe_payload(part, lambda k, p: queue.put_nowait((time.monotonic(), (k, p))))
         if args.hz:
             return await _echo_hz(args, keys, queue)
         shown = 0

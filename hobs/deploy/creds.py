@@ -79,7 +79,9 @@ def _san(hosts: Sequence[str]) -> x509.SubjectAlternativeName:
     return x509.SubjectAlternativeName(names)
 
 
-def _make_ca(swarm: str, now: datetime.datetime) -> tuple[ec.EllipticCurvePrivateKey, x509.Certificate]:
+def _make_ca(
+    swarm: str, now: datetime.datetime
+) -> tuple[ec.EllipticCurvePrivateKey, x509.Certificate]:
     key = _key()
     name = _name(f"{access.common_name(swarm, 'ca')}")
     cert = (
@@ -130,7 +132,9 @@ def _issue(
         .add_extension(_san(hosts), critical=False)
         .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
         .add_extension(
-            x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]),
+            x509.ExtendedKeyUsage(
+                [ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]
+            ),
             critical=False,
         )
         .add_extension(
@@ -184,7 +188,10 @@ def usable(run: Path, swarm: str, m: int) -> bool:
         for subject in access.subjects(m):
             if common_name_of(root / subject / "cert.pem") != access.common_name(swarm, subject):
                 return False
-            if not (root / subject / "key.pem").is_file() or not (root / subject / "ca.pem").is_file():
+            if (
+                not (root / subject / "key.pem").is_file()
+                or not (root / subject / "ca.pem").is_file()
+            ):
                 return False
     except (OSError, ValueError):
         return False

@@ -120,7 +120,13 @@ def endpoints(args: argparse.Namespace, swarm: str) -> tuple[list[str], list[str
 
 
 def security(
-    args: argparse.Namespace, role: str, ident: int, swarm: str, m: int, secure: bool, run: Path | None
+    args: argparse.Namespace,
+    role: str,
+    ident: int,
+    swarm: str,
+    m: int,
+    secure: bool,
+    run: Path | None,
 ) -> session.Security | None:
     """The identity and access policy of member ``role/ident`` on a swarm over TLS."""
     if not secure:

@@ -27,8 +27,6 @@ import zenoh
 LEASE_MS = 1000
 
 
-
-
 @dataclass(frozen=True)
 class Identity:
     """Who a process is to the others: its certificate and private key, and the CA whose

@@ -213,6 +213,34 @@ def intersects(one: str, other: str) -> bool:
     return go(0, 0)
 
 
+def intersection(expr: str, pattern: str) -> set[str]:
+    """The keys both ``expr`` and ``pattern`` match, as key expressions (``pattern`` without
+    ``**``: then every alignment of ``expr`` on its chunks gives one)."""
+    a, b = expr.split("/"), pattern.split("/")
+    found: set[str] = set()
+
+    def go(i: int, j: int, out: tuple[str, ...]) -> None:
+        if i == len(a) and j == len(b):
+            found.add("/".join(out))
+            return
+        if i < len(a) and a[i] == "**":
+            go(i + 1, j, out)
+            if j < len(b):
+                go(i, j + 1, (*out, b[j]))
+            return
+        if i == len(a) or j == len(b):
+            return
+        if a[i] == b[j] or b[j] == "*":
+            go(i + 1, j + 1, (*out, a[i]))
+        elif a[i] == "*":
+            go(i + 1, j + 1, (*out, b[j]))
+
+    if "**" in b:
+        return {expr} if includes(pattern, expr) else ({pattern} if includes(expr, pattern) else set())
+    go(0, 0, ())
+    return found
+
+
 def readable(swarm: str, m: int, subject: str, operation: str) -> list[str]:
     """The key expressions ``subject`` may ``subscribe`` to or ``query`` (or ``put``)."""
     flow = "egress" if operation == "put" else "ingress"
@@ -229,7 +257,7 @@ def narrow(
     allowed = readable(swarm, m, subject, operation)
     if any(includes(a, expr) for a in allowed):
         return [expr], []
-    inside = [a for a in allowed if includes(expr, a)]
+    inside = sorted({k for a in allowed for k in intersection(expr, a)})
     refused = [
         k
         for k in patterns(swarm, QUERYABLE if operation == "query" else PUT)

@@ -353,4 +353,3 @@ STATUS_OF_ROLE: dict[str, type[ProcessStatus]] = {
     "recorder": RecorderStatus,
     "launcher": LauncherStatus,
 }
-
