@@ -3,16 +3,18 @@
 from __future__ import annotations
 
 import json
+import re
 import shutil
 import subprocess
 import sys
 import time
 
 import pytest
+import zenoh
 
 from hobs import config
 from tests.conftest import EXAMPLES
-from tests.swarm import swarm_up
+from tests.swarm import alive, swarm_up, wait_gone
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -199,6 +201,99 @@ def test_every_command_has_help_with_an_example(command) -> None:
         [sys.executable, "-m", "hobs", *command.split(), "--help"], capture_output=True, text=True
     )
     assert result.returncode == 0 and "example:\n  hobs " in result.stdout
+
+
+# -- security: the live swarm is secure (the default) -----------------------------------------
+def _as(run, *args: str, who: str | None = None) -> subprocess.CompletedProcess:
+    identity = () if who is None else ("--identity", str(run.out / "creds" / who))
+    return run.hobs(*args, "--swarm", run.name, *identity, timeout=30)
+
+
+def test_the_observer_reads_and_may_not_act(live) -> None:
+    ls = _as(live, "ls", "--json", who="observer")
+    assert ls.returncode == 0 and len(json.loads(ls.stdout)) == 7, ls.stderr
+    echo = _as(live, "echo", "agent/1/estimate", "--count", "1", who="observer")
+    assert echo.returncode == 0 and "kind=estimate from=agent/1" in echo.stdout
+    get = _as(live, "get", "agent/2", "--json", who="observer")
+    assert get.returncode == 0 and json.loads(get.stdout)["role"] == "agent"
+    graph = _as(live, "graph", "--json", who="observer")
+    assert graph.returncode == 0 and json.loads(graph.stdout)["neighbors"]
+    hint = f" (the operator may: --identity {live.out / 'creds' / 'operator'})"
+    for args, key in (
+        (("swarm", "kill", "2"), "control/launcher"),
+        (("topology", "set", "1", "--neighbors", "2"), "topology/command"),
+    ):
+        refused = _as(live, *args, who="observer")
+        assert refused.returncode == 2
+        assert refused.stderr == (
+            f"hobs: error: refused by the swarm's access policy: observer may not query {key}{hint}\n"
+        )
+    truth = _as(live, "echo", "plant/truth", "--count", "1", who="observer")
+    assert truth.stderr == (
+        f"hobs: error: refused by the swarm's access policy: observer may not read plant/truth{hint}\n"
+    )
+
+
+def test_the_members_refuse_the_observers_orders_themselves(live) -> None:
+    """Not only the command line: a session with the observer's identity that asks the
+    launcher to kill anyway gets no answer, and the agent lives on."""
+    from hobs.deploy.creds import identity
+    from hobs.protocol.control import LauncherRequest
+    from hobs.protocol.keys import Keys
+    from hobs.protocol.messages import ControlWire
+
+    observer = identity(live.out / "creds" / "observer")
+    conf = session_config(live, observer.identity)
+    payload = ControlWire(live.name, 4).control(
+        LauncherRequest("kill", "agent/3"), "cli/1", seq=time.time_ns()
+    )
+    with zenoh.open(conf) as s:
+        time.sleep(0.5)
+        replies = list(s.get(Keys(live.name).launcher, payload=payload, timeout=1.0))
+    assert replies == []
+    assert alive(live.pids()["agent/3"])
+
+
+def session_config(run, identity):
+    from hobs.node import session
+
+    return session.config(
+        [], run.entry()["endpoints"], security=session.Security(identity, {"enabled": False})
+    )
+
+
+def test_the_operator_acts_and_a_replayed_order_is_refused(live) -> None:
+    """``hobs swarm kill`` as the operator works; the same order sent twice (recorded and
+    replayed) is turned away as stale; a graph change is accepted."""
+    from hobs.deploy.creds import identity
+    from hobs.protocol.control import LauncherReply, LauncherRequest
+    from hobs.protocol.keys import Keys
+    from hobs.protocol.messages import ControlWire
+
+    killed = _as(live, "swarm", "kill", "4")
+    assert killed.returncode == 0, killed.stderr
+    assert wait_gone({"agent/4": live.pids()["agent/4"]}, 5) == []
+    changed = _as(live, "topology", "set", "1", "--neighbors", "2")
+    assert changed.returncode == 0 and changed.stdout.startswith("accepted:"), changed.stderr
+    wire = ControlWire(live.name, 4)
+    order = wire.control(LauncherRequest("restart", "agent/4"), "cli/1", seq=time.time_ns())
+    operator = identity(live.out / "creds" / "operator")
+    answers = []
+    with zenoh.open(session_config(live, operator.identity)) as s:
+        time.sleep(0.5)
+        for _ in range(2):
+            for reply in s.get(Keys(live.name).launcher, payload=order, timeout=6.0):
+                msg = wire.read_control(LauncherReply, reply.ok.payload.to_bytes()).message
+                answers.append((msg.ok, msg.message))
+    assert answers[0][0] is True, answers
+    assert answers[1][0] is False and re.match(r"bad request: .*stale", answers[1][1]), answers
+    deadline = time.monotonic() + 10  # the next test needs agent 4 back
+    while time.monotonic() < deadline:
+        rows = json_of(_as(live, "ls", "--json"))
+        if any(r["role"] == "agent" and r["id"] == 4 for r in rows):
+            break
+    else:
+        raise AssertionError("agent 4 did not come back")
 
 
 @pytest.mark.skipif(shutil.which("tmux") is None, reason="needs tmux")

@@ -239,14 +239,16 @@ def test_a_rogue_peer_flooding_every_key_changes_no_estimate(tmp_path, monkeypat
     """Random bytes, truncated and re-shaped messages, NaN and Inf, other swarms, senders that
     are not the key's, replays, far-future indices and duplicates, on every key an agent
     reads, thousands a second through a lockstep run: the agents' estimates are those of an
-    undisturbed run, and each agent counts what it turned away by reason."""
+    undisturbed run, and each agent counts what it turned away by reason. The swarm is open
+    (``--insecure``): what is tested is the decoding, which a secure swarm lets none of this
+    reach (``tests/test_security.py``)."""
     import asyncio
 
     from hobs.cli.client import joined, resolve, wait_for
     from tests.rogue import Rogue
 
     with swarm_up(
-        EXAMPLES / "paper.toml", tmp_path, "--mode", "lockstep", "--duration", "60"
+        EXAMPLES / "paper.toml", tmp_path, "--mode", "lockstep", "--duration", "60", "--insecure"
     ) as run:
         run.wait_ready()
         monkeypatch.setenv("HOBS_RUNTIME_DIR", run.env["HOBS_RUNTIME_DIR"])

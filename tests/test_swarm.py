@@ -237,12 +237,14 @@ def bad_payloads(swarm: str, n: int) -> dict[str, list[tuple[str, bytes]]]:
 
 
 def test_malformed_messages_are_rejected_and_change_nothing(tmp_path, monkeypatch) -> None:
-    """Every malformed case, sent on the real keys of a live agent, is counted and ignored."""
+    """Every malformed case, sent on the real keys of a live agent, is counted and ignored
+    (on an open swarm, ``--insecure``: the decoding is tested, which a secure swarm lets no
+    outsider reach)."""
     import asyncio
 
     from hobs.cli.client import joined, resolve, wait_for
 
-    with swarm_up(EXAMPLES / "paper.toml", tmp_path, "--mode", "lockstep") as run:
+    with swarm_up(EXAMPLES / "paper.toml", tmp_path, "--mode", "lockstep", "--insecure") as run:
         run.wait_ready()
         monkeypatch.setenv("HOBS_RUNTIME_DIR", run.env["HOBS_RUNTIME_DIR"])
         cases = bad_payloads(run.name, 4)

@@ -236,7 +236,9 @@ def intersection(expr: str, pattern: str) -> set[str]:
             go(i + 1, j + 1, (*out, b[j]))
 
     if "**" in b:
-        return {expr} if includes(pattern, expr) else ({pattern} if includes(expr, pattern) else set())
+        return (
+            {expr} if includes(pattern, expr) else ({pattern} if includes(expr, pattern) else set())
+        )
     go(0, 0, ())
     return found
 
