@@ -306,3 +306,20 @@ def test_intruders_change_nothing_in_a_lockstep_run(tmp_path) -> None:
     recording = Recording(run.out)
     assert not [r for r in recording.membership if (r[2], r[3]) == ("agent", 9)]
     assert recording.faults == []
+
+
+def test_every_key_the_swarm_uses_has_its_row_in_the_policy_table() -> None:
+    from hobs.protocol.keys import Keys
+
+    keys = Keys("s")
+    used = [keys.y(2), keys.truth, keys.clock, keys.z(1, 2, 3), keys.z_of(3), keys.estimate(1)]
+    used += [keys.estimates, keys.graph, keys.command, keys.alive("agent", 1)]
+    used += [keys.status("plant", 0), keys.all_status, keys.all_alive, keys.fault, keys.network]
+    used += [keys.launcher, keys.hold]
+    rows = {
+        p
+        for served in (access.PUT, access.QUERYABLE, access.TOKEN)
+        for p in access.patterns("s", served)
+    }
+    for key in used:
+        assert [p for p in rows if access.includes(p, key)], key

@@ -1,26 +1,12 @@
 """The swarm's Zenoh key space: every key hobs publishes, subscribes or queries is built here.
 
-=====================================  ===========  =============================================
-key                                    publisher    payload
-=====================================  ===========  =============================================
-``hobs/<swarm>/plant/y/<i>``           plant        agent i's samples ``y_i`` from sample ``k0``
-``hobs/<swarm>/plant/truth``           plant        the true state ``x`` (for the recorder only)
-``hobs/<swarm>/plant/clock``           plant        simulated time; start, speed and end of run
-``hobs/<swarm>/agent/<i>/z/<j>/<k>``   agent i      ``z_i(k)`` of event ``j`` (also a queryable)
-``hobs/<swarm>/agent/<i>/estimate``    agent i      ``x_i(t_j)`` after event ``j``
-``hobs/<swarm>/topology/graph``        topology     graph versions and the horizon (also queryable)
-``hobs/<swarm>/topology/command``      (queryable)  runtime changes: set, remove, add
-``hobs/<swarm>/alive/<role>/<id>``     everyone     liveliness token
-``hobs/<swarm>/status/<role>/<id>``    (queryable)  a process's status (the launcher's too)
-``hobs/<swarm>/fault``                 launcher     an injected fault (for the recording)
-``hobs/<swarm>/control/network``       launcher     a network partition starts or heals
-``hobs/<swarm>/control/launcher``      (queryable)  kill, restart, stop or cont a member
-``hobs/<swarm>/control/plant``         launcher     lockstep: hold the stream until a member is back
-=====================================  ===========  =============================================
+Every key lies below ``hobs/<swarm>/``, one subtree per writer (``plant/``, ``agent/<i>/``,
+``topology/``, ``control/``), plus ``alive/<role>/<id>`` (liveliness tokens) and
+``status/<role>/<id>`` (status queryables). Who writes and who reads each key is the table
+of ``hobs.protocol.access``, from which the access policy is made; the README shows both.
 
-Roles are ``plant``, ``agent``, ``topology``, ``recorder`` and ``cli``; ids are agent labels
-(1..m) for agents and 0 for the others. The structure, one subtree per publisher, is what
-an access-control policy needs to let only agent ``i`` write ``hobs/<swarm>/agent/<i>/**``.
+Roles are ``plant``, ``agent``, ``topology``, ``recorder``, ``launcher`` and ``cli``; ids are
+agent labels (1..m) for agents and 0 for the others (a command's pid for ``cli``).
 """
 
 from __future__ import annotations
