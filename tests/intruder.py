@@ -52,10 +52,8 @@ class _Remote:
 
 
 def _classify(keys: Keys, key: str) -> str:
-    chunks = keys.parse(key) or ()
-    if len(chunks) == 5 and chunks[0] == "agent" and chunks[2] == "z":
-        return "z"
-    return "/".join(chunks[:2]) if chunks[:1] == ("plant",) else "/".join(chunks)
+    """The key, with a ``z`` key's event and iteration left out."""
+    return keys.pattern(key)
 
 
 def main(spec_path: str) -> int:

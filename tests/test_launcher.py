@@ -439,7 +439,7 @@ async def test_an_agent_that_exits_to_rejoin_is_started_again(launch, mode) -> N
     first.exit(EXIT_REJOIN)
     await until(lambda: rig.fake("agent/2") is not first and rig.swarm.alive.get("agent/2"))
     (_, argv, started_at) = rig.spawner.started[-1]
-    assert argv.count("--connect") == len(MEMBERS) - 1  # back: it connects to everyone
+    assert argv.count("--connect") == len(MEMBERS)  # back: to everyone and the launcher
     holds = rig.published(HoldFor, rig.cli.keys.hold)
     if mode == "lockstep":  # the plant is told to wait for it before it is started
         assert [e.message for _, e in holds] == [HoldFor("agent/2")]
@@ -500,7 +500,7 @@ async def test_a_scripted_plant_restart_in_lockstep(launch) -> None:
     assert old.signals == [signal.SIGCONT, signal.SIGKILL]
     assert "--expect-recorder" not in new.argv
     assert new.argv[new.argv.index("--hold-at") + 1] == "5.0"  # the holds still to come
-    assert new.argv.count("--connect") == len(MEMBERS) - 1
+    assert new.argv.count("--connect") == len(MEMBERS)  # the others and the launcher
     ((fault_at, fault),) = rig.published(FaultRecord, rig.cli.keys.fault)
     ((release_at, release),) = rig.published(Release, rig.cli.keys.hold)
     assert fault.message.detail == f"restart plant/0 (pid {new.pid})" and fault.message.t == 2.0

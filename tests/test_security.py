@@ -291,13 +291,11 @@ def test_intruders_change_nothing_in_a_lockstep_run(tmp_path) -> None:
         assert reports[name]["kill_replies"] == 0 and reports[name]["sent"] > 0
     stolen = reports["agent.3"]
     assert stolen["peers"] >= 5 and stolen["sent"] > 0
-    assert stolen["received"].get("z", 0) > 0  # what agent 3 may read does reach it
-    assert set(stolen["received"]) <= {
-        "z",
-        "agent/1/estimate",
-        "agent/2/estimate",
-        "agent/3/estimate",
-    }
+    p = f"hobs/{run.name}"
+    assert stolen["received"].get(f"{p}/agent/2/z/*/*", 0) > 0  # what agent 3 may read reaches it
+    may_read = access.readable(run.name, 3, "agent.3", "subscribe")
+    for key in stolen["received"]:
+        assert any(access.includes(k, key) for k in may_read), (key, stolen["received"])
     assert stolen["kill_replies"] == 0
     assert recorded_vs_simulated(run.out) < 1e-9
     for member in ("plant/0", "topology/0", "recorder/0", "agent/1", "agent/2", "agent/3"):

@@ -65,9 +65,19 @@ def main(argv: list[str] | None = None) -> int:
     return code
 
 
+MEMBERS = ("plant", "agent", "topology", "record")
+"""The commands that are swarm members: their linear algebra is a few small matrices, so
+numpy's BLAS runs on one thread (a pool per process costs each member 0.14 s of CPU to
+start, and its threads only compete with the other members for the cores)."""
+ONE_THREAD = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+
+
 def _main(argv: list[str] | None) -> int:
     words = sys.argv[1:] if argv is None else argv
     first = words[0] if words else None
+    if first in MEMBERS and "numpy" not in sys.modules:
+        for name in ONE_THREAD:
+            os.environ.setdefault(name, "1")
     args = build_parser(MODULE_OF.get(first)).parse_args(argv)
     try:
         return int(args.func(args) or 0)

@@ -242,8 +242,10 @@ class Plan:
         return session.endpoint(port, secure=self.secure)
 
     def argv(self, member: Member, now: float = 0.0) -> list[str]:
-        """The command line of ``member``: it connects to every member listed before it (at
-        first start) or to all the others (when it comes back, at simulated time ``now``)."""
+        """The command line of ``member``: it connects to the launcher (which listens before
+        any member starts, so that the first link forms as the member opens, not at the
+        launcher's next retry) and to every member listed before it (at first start) or to
+        all the others (when it comes back, at simulated time ``now``)."""
         out = self.out
         argv = [
             sys.executable,
@@ -272,7 +274,7 @@ class Plan:
             if member.starts == 0
             else [n for n in names if n != member.name]
         )
-        for other in [self.members[n].endpoint for n in others] or [member.endpoint]:
+        for other in [self.members[n].endpoint for n in others] + [self.launcher_endpoint]:
             argv += ["--connect", other]
         if member.role == "agent":
             argv += ["--id", str(member.ident), "--network", json.dumps(self.network)]
