@@ -25,7 +25,8 @@ if os.environ.get("HOBS_CI"):
 STARTS_PROCESSES = ("swarm_up", "hobs_record", "Popen", "subprocess.run")
 """What a test that starts real processes calls: such tests run one at a time, on one
 worker, since realtime runs are timed against the wall clock and two swarms at once starve
-each other; the rest run on the other worker."""
+each other; the rest run on the other worker, with the ``exact`` ones (marked: lockstep
+runs whose results cannot depend on timing), one at a time and niced."""
 
 
 def _starts_processes(item: pytest.Item) -> bool:
@@ -41,10 +42,25 @@ def _starts_processes(item: pytest.Item) -> bool:
     return any(name in source for name in STARTS_PROCESSES)
 
 
+EXACT_NICE = 10
+"""The niceness of an ``exact`` test's swarm: it has no deadline, so it takes the CPU the
+timed tests leave."""
+
+
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     for item in items:
-        if _starts_processes(item):
+        if item.get_closest_marker("exact"):
+            item.add_marker(pytest.mark.xdist_group("exact"))
+        elif _starts_processes(item):
             item.add_marker(pytest.mark.xdist_group("swarm"))
+
+
+@pytest.fixture(autouse=True)
+def _exact_runs_nice(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> None:
+    """An ``exact`` test (lockstep: its numbers cannot depend on timing, and it asserts no
+    wall-clock bound) runs its swarms niced, on the other worker, next to the timed ones."""
+    if request.node.get_closest_marker("exact"):
+        monkeypatch.setenv("HOBS_TEST_NICE", str(EXACT_NICE))
 
 
 def example(name: str, **overrides: object) -> Design:

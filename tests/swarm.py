@@ -102,6 +102,13 @@ def alive(pid: int) -> bool:
         return False
 
 
+def _niced(niceness: int):
+    """A ``preexec_fn`` that lowers the new process's priority (its members inherit it)."""
+    if not niceness:
+        return None
+    return lambda: os.nice(niceness)
+
+
 @contextlib.contextmanager
 def swarm_up(config: Path, tmp_path: Path, *args: str, figures: bool = False) -> Iterator[SwarmRun]:
     """``hobs swarm up CONFIG`` in the background; stopped and every child reaped afterwards.
@@ -128,6 +135,7 @@ def swarm_up(config: Path, tmp_path: Path, *args: str, figures: bool = False) ->
         stderr=subprocess.PIPE,
         text=True,
         env=env,
+        preexec_fn=_niced(int(os.environ.get("HOBS_TEST_NICE", "0"))),
     )
     run = SwarmRun(process, name, out, env)
 

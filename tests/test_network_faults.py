@@ -74,6 +74,7 @@ def test_realtime_converges_with_ten_percent_drop_and_half_a_slot_of_delay(name,
     assert sum(missing) > 100  # the drops did happen, and the averages went on without them
 
 
+@pytest.mark.exact
 @pytest.mark.timeout(90)
 def test_duplicated_and_reordered_messages_never_enter_an_average(tmp_path) -> None:
     """Lockstep with 30% of messages duplicated and 30% overtaken: every copy and every

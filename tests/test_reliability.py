@@ -137,9 +137,9 @@ PARTITION = "[[faults]]\nat = 8.0\npartition = [[1, 2], [3, 4]]\nuntil = 11.0\n"
 @pytest.mark.parametrize(
     ("faults", "expected"),
     [
-        (("--kill", "2@5", "--restart", "2@12"), [5.0, 12.0]),
-        (("--stop", "2@8", "--cont", "2@14"), [8.0, 14.0]),
-        ((), [8.0, 11.0]),  # the config's partition
+        pytest.param(("--kill", "2@5", "--restart", "2@12"), [5.0, 12.0], marks=pytest.mark.exact),
+        (("--stop", "2@8", "--cont", "2@14"), [8.0, 14.0]),  # the lease counts: timed
+        pytest.param((), [8.0, 11.0], marks=pytest.mark.exact),  # the config's partition
     ],
     ids=["kill-restart", "stop-cont", "partition"],
 )

@@ -133,6 +133,7 @@ restart_recorder = true
     assert len(summary["faults_injected"]) == 5
 
 
+@pytest.mark.exact
 def test_lockstep_waits_out_a_dead_plant(tmp_path) -> None:
     faults = (
         "[[faults]]\nat = 6.0\nkill_plant = true\n\n[[faults]]\nat = 9.0\nrestart_plant = true\n"
@@ -235,6 +236,7 @@ def test_check_finds_the_critical_agent_of_a_config_built_to_fail(tmp_path) -> N
     assert "Critical agent: 4" in out.stdout
 
 
+@pytest.mark.exact
 def test_a_rogue_peer_flooding_every_key_changes_no_estimate(tmp_path, monkeypatch) -> None:
     """Random bytes, truncated and re-shaped messages, NaN and Inf, other swarms, senders that
     are not the key's, replays, far-future indices and duplicates, on every key an agent

@@ -262,6 +262,7 @@ def _files(place: Path) -> dict[str, str]:
     return {n: str(place / f"{n}.pem") for n in ("cert", "key", "ca")}
 
 
+@pytest.mark.exact
 def test_intruders_change_nothing_in_a_lockstep_run(tmp_path) -> None:
     """A peer without credentials, one with another CA's certificates (as agent 3 and as
     the operator), and one with agent 3's stolen key and no policy of its own forge z, y,

@@ -39,6 +39,7 @@ def agent_counts(run, agent: int) -> dict[str, int]:
     return {"late": status.late, "missing": status.missing, "status": status}
 
 
+@pytest.mark.exact
 @pytest.mark.parametrize("name", ["paper", "switching"])
 def test_lockstep_swarm_equals_the_simulator(name: str, tmp_path) -> None:
     with swarm_up(EXAMPLES / f"{name}.toml", tmp_path, "--mode", "lockstep", figures=True) as run:
@@ -51,6 +52,7 @@ def test_lockstep_swarm_equals_the_simulator(name: str, tmp_path) -> None:
         assert (run.out / png).stat().st_size > 10_000
 
 
+@pytest.mark.exact
 def test_report_json_is_the_simulate_summary(tmp_path, capsys) -> None:
     """``hobs report --json`` and ``hobs simulate --json`` build the same object; a run
     with ``--no-figures`` has its figures drawn later by ``hobs report --plot``."""
@@ -83,6 +85,7 @@ def test_realtime_swarm_converges(tmp_path) -> None:
     assert len(summary["event_times"]) == 12
 
 
+@pytest.mark.exact
 def test_runtime_topology_change_is_applied_at_its_time(tmp_path, monkeypatch, capsys) -> None:
     """A change lands exactly from its ``at``; one that breaks strong connectivity is refused.
 
@@ -236,6 +239,7 @@ def bad_payloads(swarm: str, n: int) -> dict[str, list[tuple[str, bytes]]]:
     }
 
 
+@pytest.mark.exact
 def test_malformed_messages_are_rejected_and_change_nothing(tmp_path, monkeypatch) -> None:
     """Every malformed case, sent on the real keys of a live agent, is counted and ignored
     (on an open swarm, ``--insecure``: the decoding is tested, which a secure swarm lets no
