@@ -71,7 +71,7 @@ def main() -> int:
     duration = 4.0 if args.quick else 6.0
     for way, flags in WAYS.items():
         smallest = None
-        for tau in (0.1, 0.05, 0.02, 0.01):
+        for tau in (0.5, 0.2, 0.1, 0.05, 0.02):
             cfg = paper_variant(work / f"rt3-{tau}.toml", "rt3", tau=tau, duration=duration)
             run = swarm(cfg, work, "--no-figures", *flags)
             missed = sum(a["missing"] for a in run["agents"].values())

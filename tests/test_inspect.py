@@ -228,6 +228,11 @@ def test_the_observer_reads_and_may_not_act(live) -> None:
         assert refused.stderr == (
             f"hobs: error: refused by the swarm's access policy: observer may not query {key}{hint}\n"
         )
+    watch = _as(live, "swarm", "watch", "--once", who="observer")
+    assert watch.returncode == 0 and "errors hidden: this identity may not read the truth" in (
+        watch.stdout
+    ), watch.stdout
+    assert "e-" not in watch.stdout  # no error is shown: none is known
     truth = _as(live, "echo", "plant/truth", "--count", "1", who="observer")
     assert truth.stderr == (
         f"hobs: error: refused by the swarm's access policy: observer may not read plant/truth{hint}\n"

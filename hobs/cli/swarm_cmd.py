@@ -19,6 +19,7 @@ from hobs.cli.client import (
     credential,
     joined,
     member_endpoint,
+    refusal,
     require,
     resolve,
     wait_for,
@@ -360,7 +361,7 @@ async def run_watch(args: argparse.Namespace) -> int:
     me = credential(args.identity, swarm, endpoints, entry, "operator")
     wire = Wire.of(swarm, design)
     async with joined(swarm, endpoints, listen=False, wire=wire, credential=me) as port:
-        monitor = Monitor(port, design)
+        monitor = Monitor(port, design, refusal(me, "subscribe", port.keys.truth) is None)
         if entry and entry.get("run"):
             from hobs.recorder.store import recent_faults
 

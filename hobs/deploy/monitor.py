@@ -36,8 +36,10 @@ POLL_TIMEOUT = 0.5
 class Monitor:
     """What the live view shows, kept up to date from the port (``attach``, ``poll``)."""
 
-    def __init__(self, port: Port, design: Design) -> None:
+    def __init__(self, port: Port, design: Design, sees_truth: bool = True) -> None:
         self.port, self.design = port, design
+        self.sees_truth = sees_truth
+        """False when the view's identity may not read the truth: errors are not shown."""
         self.truth: dict[int, np.ndarray] = {}
         self.estimates: dict[int, tuple[int, np.ndarray]] = {}
         self.alive: dict[str, bool] = {}
@@ -54,7 +56,8 @@ class Monitor:
     def attach(self) -> None:
         """Subscribe to what the view shows (the port's wire must know the design)."""
         keys, port = self.port.keys, self.port
-        port.subscribe(keys.truth, Truth, self._on_truth)
+        if self.sees_truth:
+            port.subscribe(keys.truth, Truth, self._on_truth)
         port.subscribe(keys.estimates, Estimate, self._on_estimate)
         port.subscribe(keys.clock, Clock, self._on_clock)
         port.subscribe(keys.graph, GraphUpdate, self._on_graph)
@@ -148,8 +151,8 @@ class Monitor:
             table.add_row(
                 str(a.id),
                 state,
-                str(err[0]) if err else "-",
-                f"{err[1]:.2e}" if err else "-",
+                str(err[0]) if err else str(self.estimates.get(a.id, ("-",))[0]),
+                f"{err[1]:.2e}" if err else ("-" if self.sees_truth else "hidden"),
                 f"{self.rates.get(name, 0.0):.0f}" if alive else "-",
                 str(agent.late) if agent else "-",
                 str(agent.missing) if agent else "-",
@@ -176,6 +179,8 @@ class Monitor:
         lines = [
             f"t = {self.t:.3f} s of {self.design.duration:g} s | graph version {version} | {others}"
         ]
+        if not self.sees_truth:
+            lines.append("errors hidden: this identity may not read the truth (the operator may)")
         lines += self.events[-4:]
         return "\n".join(lines)
 
