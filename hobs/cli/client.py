@@ -182,7 +182,10 @@ def permitted(who: Credential | None, operation: str, key: str) -> list[str]:
     if why is not None:
         from hobs.cli.common import stderr
 
-        stderr.print(f"[yellow]not shown[/]: {why.removeprefix('refused by the ')}")
+        detail = why.removeprefix("refused by the swarm's access policy: ")
+        stderr.print(
+            f"[yellow]not shown[/], by the swarm's access policy: {detail}", soft_wrap=True
+        )
     return allowed
 
 
