@@ -1,0 +1,177 @@
+"""Hosts on one Linux machine: network namespaces joined by virtual Ethernet (needs root).
+
+A ``Lab`` makes namespaces that behave as separate hosts, each with its own network stack
+and one interface ``eth0``, and always removes what it made (``close``, or leaving the
+``with`` block, whatever happened). ``bridge`` puts hosts on one subnet: each host's veth
+pair ends on a bridge in the root namespace, which has the subnet's ``.254`` address (so
+that the launcher and the command line, which stay in the root namespace, reach every
+host). ``two_subnets`` puts two groups of hosts on two bridges with no IP route between
+them, and a router host with a leg on each: only a Zenoh router there joins the two.
+``cut`` and ``restore`` bring a host's link down and up (from the root side, as a pulled
+cable); ``limit`` caps its rate with ``tc tbf``. Delay and loss are not made here (this
+kernel has no ``netem``): hobs's own network-fault layer makes them.
+
+Interface and namespace names carry a short random tag, so that two labs never collide
+and a lab's leftovers can be found (``ip netns list | grep hb``).
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import os
+import shutil
+import subprocess
+import uuid
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+from hobs.errors import HobsError
+
+
+def available() -> str | None:
+    """Why namespaces cannot be made here (None: they can)."""
+    if os.geteuid() != 0:
+        return "network namespaces need root"
+    if shutil.which("ip") is None:
+        return "the 'ip' command (iproute2) is not installed"
+    return None
+
+
+def _ip(*args: str, netns: str | None = None) -> None:
+    command = ["ip", *(("-n", netns) if netns else ()), *args]
+    done = subprocess.run(command, capture_output=True, text=True, timeout=10)
+    if done.returncode != 0:
+        raise HobsError(f"{' '.join(command)}: {done.stderr.strip()}")
+
+
+@dataclass
+class Host:
+    """One namespace host: its name, namespace, address, and its link's root-side end."""
+
+    name: str
+    netns: str
+    address: str
+    link: str
+    subnet: str
+
+
+@dataclass
+class Lab:
+    """Namespaces, veth pairs and bridges made for a test or a demo (see the module)."""
+
+    tag: str = field(default_factory=lambda: "hb" + uuid.uuid4().hex[:4])
+    hosts: dict[str, Host] = field(default_factory=dict)
+    bridges: list[str] = field(default_factory=list)
+    gateways: dict[str, str] = field(default_factory=dict)
+    """Subnet -> the root namespace's address on it."""
+
+    def __enter__(self) -> Lab:
+        why = available()
+        if why is not None:
+            raise HobsError(why)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- making ----------------------------------------------------------------------------
+    def _bridge(self, subnet: str) -> str:
+        net = ipaddress.ip_network(subnet)
+        name = f"{self.tag}br{len(self.bridges)}"
+        _ip("link", "add", name, "type", "bridge")
+        self.bridges.append(name)
+        gateway = str(net.network_address + 254)
+        _ip("addr", "add", f"{gateway}/{net.prefixlen}", "dev", name)
+        _ip("link", "set", name, "up")
+        self.gateways[subnet] = gateway
+        return name
+
+    def _netns(self, name: str) -> str:
+        netns = f"{self.tag}-{name}"
+        _ip("netns", "add", netns)
+        self.hosts[name] = Host(name, netns, "", "", "")
+        _ip("link", "set", "lo", "up", netns=netns)
+        return netns
+
+    def _leg(self, host: str, bridge: str, subnet: str, index: int, device: str = "eth0") -> str:
+        """A veth pair from ``host``'s namespace (``device``) to ``bridge``; returns the
+        host's address on ``subnet`` (``.index``)."""
+        netns = self.hosts[host].netns
+        net = ipaddress.ip_network(subnet)
+        outer = f"{self.tag}v{len(self.hosts)}{device[-1]}{index % 100}"[:15]
+        _ip("link", "add", outer, "type", "veth", "peer", "name", f"{outer}i")
+        _ip("link", "set", f"{outer}i", "netns", netns)
+        _ip("link", "set", f"{outer}i", "name", device, netns=netns)
+        address = str(net.network_address + index)
+        _ip("addr", "add", f"{address}/{net.prefixlen}", "dev", device, netns=netns)
+        _ip("link", "set", device, "up", netns=netns)
+        _ip("link", "set", outer, "master", bridge)
+        _ip("link", "set", outer, "up")
+        if not self.hosts[host].link:
+            self.hosts[host].link, self.hosts[host].address = outer, address
+            self.hosts[host].subnet = subnet
+        return address
+
+    def bridge(self, names: Sequence[str], subnet: str = "10.77.0.0/24") -> dict[str, Host]:
+        """One namespace per name, all on one bridge of ``subnet`` (addresses .1, .2, ...)."""
+        bridge = self._bridge(subnet)
+        for n, name in enumerate(names, start=1):
+            self._netns(name)
+            self._leg(name, bridge, subnet, n)
+        return {name: self.hosts[name] for name in names}
+
+    def two_subnets(
+        self,
+        left: Sequence[str],
+        right: Sequence[str],
+        router: str = "router",
+        subnets: tuple[str, str] = ("10.77.1.0/24", "10.77.2.0/24"),
+    ) -> dict[str, Host]:
+        """``left`` on one subnet, ``right`` on another, and ``router`` on both (``eth0``
+        on the left, ``eth1`` on the right; forwarding off, as in any new namespace)."""
+        bridges = [self._bridge(s) for s in subnets]
+        for side, names in enumerate((left, right)):
+            for n, name in enumerate(names, start=1):
+                self._netns(name)
+                self._leg(name, bridges[side], subnets[side], n)
+        self._netns(router)
+        self._leg(router, bridges[0], subnets[0], 253, "eth0")
+        self.right_of_router = self._leg(router, bridges[1], subnets[1], 253, "eth1")
+        return {name: self.hosts[name] for name in [*left, *right, router]}
+
+    # -- faults ----------------------------------------------------------------------------
+    def cut(self, name: str) -> None:
+        """Bring ``name``'s link down (every packet to or from it is lost)."""
+        _ip("link", "set", self.hosts[name].link, "down")
+
+    def restore(self, name: str) -> None:
+        _ip("link", "set", self.hosts[name].link, "up")
+
+    def limit(self, name: str, kbit: int) -> None:
+        """Cap the rate towards ``name`` at ``kbit`` kbit/s (a token bucket, ``tc tbf``)."""
+        command = ["tc", "qdisc", "replace", "dev", self.hosts[name].link, "root", "tbf"]
+        command += ["rate", f"{kbit}kbit", "burst", "16kbit", "latency", "50ms"]
+        done = subprocess.run(command, capture_output=True, text=True, timeout=10)
+        if done.returncode != 0:
+            raise HobsError(f"{' '.join(command)}: {done.stderr.strip()}")
+
+    def run_in(self, name: str) -> list[str]:
+        """The command prefix that runs a program on host ``name``."""
+        return ["ip", "netns", "exec", self.hosts[name].netns]
+
+    # -- removing --------------------------------------------------------------------------
+    def close(self) -> None:
+        """Remove every namespace (and with it its veth ends) and bridge this lab made;
+        what is already gone is skipped."""
+        for host in list(self.hosts.values()):
+            subprocess.run(["ip", "netns", "del", host.netns], capture_output=True, timeout=10)
+        for bridge in self.bridges:
+            subprocess.run(["ip", "link", "del", bridge], capture_output=True, timeout=10)
+        self.hosts.clear()
+        self.bridges.clear()
+
+
+def leftovers(tag_prefix: str = "hb") -> list[str]:
+    """Namespaces whose name starts with a lab tag (what a killed test could leave)."""
+    done = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True, timeout=10)
+    return [line.split()[0] for line in done.stdout.splitlines() if line.startswith(tag_prefix)]
