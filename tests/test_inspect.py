@@ -146,7 +146,9 @@ def test_get_shows_a_status_with_counts_timing_and_neighbours(live) -> None:
     status = json_of(hobs(live, "get", "2", "--json"))
     assert status["role"] == "agent" and status["id"] == 2
     assert status["neighbors"] == [1, 2, 3, 4]  # resilient4: N_2 = {1, 2, 3, 4}
-    assert status["counts"]["z_received"] > 0 and status["rejected"] == {}
+    assert status["counts"]["z_received"] > 0
+    # nothing malformed; a z of an event already over is ``stale`` (once, in CI under load)
+    assert set(status["rejected"]) <= {"stale"}, status["rejected"]
     assert {"p50", "p99"} <= set(status["iteration_period_s"])
     assert all(status["alive"][f"agent/{i}"] for i in (1, 3, 4))
     text = hobs(live, "get", "agent/2").stdout
