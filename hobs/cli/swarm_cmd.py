@@ -74,6 +74,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     up.add_argument("--swarm", metavar="NAME", help="swarm name (default: the config's name)")
     up.add_argument("--quiet", action="store_true", help="no live view, only the final summary")
     up.add_argument(
+        "--deploy",
+        metavar="DEPLOY",
+        help="a deployment file: which host runs which member (see the README's Several hosts)",
+    )
+    up.add_argument(
         "--insecure",
         action="store_true",
         help="plain TCP, no credentials, no access policy: anyone who reaches a port may "
@@ -187,6 +192,13 @@ async def up(
         loop.add_signal_handler(sig, interrupted.set)
     plan = Plan(Path(args.config), design, name, args.mode, args.speed, out, network, scripted)
     plan.secure = not args.insecure
+    if args.deploy:
+        from hobs.deploy import deployment
+
+        try:
+            plan.deployment = deployment.load(args.deploy, design.m)
+        except HobsError as exc:
+            raise HobsError(f"--deploy {args.deploy}: {exc}") from None
     try:
         plan.prepare()
     except OSError as exc:

@@ -180,11 +180,18 @@ def init(
     return root
 
 
-def usable(run: Path, swarm: str, m: int) -> bool:
+def usable(run: Path, swarm: str, m: int, hosts: Sequence[str] = HOSTS) -> bool:
     """Whether ``run/creds`` holds an identity of ``swarm`` for every subject of a swarm of
-    ``m`` agents (then ``swarm up`` uses them rather than making new ones)."""
+    ``m`` agents, naming every one of ``hosts`` (then ``swarm up`` uses them rather than
+    making new ones)."""
     root = directory(run)
     try:
+        cert = x509.load_pem_x509_certificate((root / "plant.0" / "cert.pem").read_bytes())
+        san = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+        named = {str(a) for a in san.get_values_for_type(x509.IPAddress)}
+        named |= set(san.get_values_for_type(x509.DNSName))
+        if not set(hosts) <= named:
+            return False
         for subject in access.subjects(m):
             if common_name_of(root / subject / "cert.pem") != access.common_name(swarm, subject):
                 return False
@@ -193,7 +200,7 @@ def usable(run: Path, swarm: str, m: int) -> bool:
                 or not (root / subject / "ca.pem").is_file()
             ):
                 return False
-    except (OSError, ValueError):
+    except (OSError, ValueError, x509.ExtensionNotFound):
         return False
     return True
 

@@ -39,6 +39,7 @@ from typing import Any, Protocol
 from hobs.agent.process import resume_file
 from hobs.core.design import Design
 from hobs.deploy import creds, designs, registry
+from hobs.deploy.deployment import Deployment
 from hobs.deploy.faults import Fault
 from hobs.deploy.guardian import Guardian
 from hobs.files import write_atomic
@@ -121,6 +122,9 @@ class Member:
     starts: int = 0
     stopped: bool = False
     """SIGSTOPped (frozen) right now."""
+    prefix: list[str] = field(default_factory=list)
+    """What its command line starts with to run on its host (``ip netns exec NS``)."""
+    host: str = "local"
 
     @property
     def name(self) -> str:
@@ -207,6 +211,8 @@ class Plan:
     launcher_endpoint: str = ""
     secure: bool = True
     """Mutual TLS and the access policy (``hobs.deploy.creds``); False: plain TCP, open."""
+    deployment: Deployment | None = None
+    """Which host runs which member (``hobs.deploy.deployment``); None: all on 127.0.0.1."""
 
     @property
     def endpoints(self) -> list[str]:
@@ -224,22 +230,42 @@ class Plan:
         for stale in ("recording.db", "recording.db-wal", "recording.db-shm", "summary.json"):
             (out / stale).unlink(missing_ok=True)
         designs.write(self.design, self.config.read_text(), out)
-        if self.secure and not creds.usable(out, self.swarm, self.design.m):
-            creds.init(out, self.swarm, self.design.m, force=True)
+        hosts = (*creds.HOSTS, *(self.deployment.addresses if self.deployment else ()))
+        if self.secure and not creds.usable(out, self.swarm, self.design.m, hosts):
+            creds.init(out, self.swarm, self.design.m, hosts, force=True)
         roles = (
             [("recorder", 0), ("topology", 0)]
             + [("agent", a.id) for a in self.design.agents]
             + [("plant", 0)]
         )
-        ports = session.free_ports(len(roles) + 1)
-        self.launcher_endpoint = self.endpoint(ports[-1])
-        for (role, ident), port in zip(roles, ports, strict=False):
+        d = self.deployment
+        if d is None:
+            ports = session.free_ports(len(roles) + 1)
+            self.launcher_endpoint = self.endpoint(ports[-1])
+            for (role, ident), port in zip(roles, ports, strict=False):
+                self.members[f"{role}/{ident}"] = Member(
+                    role, ident, self.endpoint(port), out / "logs" / f"{role}-{ident}.log"
+                )
+            return
+        self.launcher_endpoint = self.endpoint(session.free_ports(1, d.launcher)[0], d.launcher)
+        where = d.where()
+        for role, ident in roles:
+            host = where[f"{role}/{ident}"]
+            if host.start == "local":
+                port = session.free_ports(1, host.address)[0]
+            else:
+                port = host.port + host.roles.index((role, ident))
             self.members[f"{role}/{ident}"] = Member(
-                role, ident, self.endpoint(port), out / "logs" / f"{role}-{ident}.log"
+                role,
+                ident,
+                self.endpoint(port, host.address),
+                out / "logs" / f"{role}-{ident}.log",
+                prefix=host.prefix(),
+                host=host.name,
             )
 
-    def endpoint(self, port: int) -> str:
-        return session.endpoint(port, secure=self.secure)
+    def endpoint(self, port: int, host: str = "127.0.0.1") -> str:
+        return session.endpoint(port, host, secure=self.secure)
 
     def argv(self, member: Member, now: float = 0.0) -> list[str]:
         """The command line of ``member``: it connects to the launcher (which listens before
@@ -248,6 +274,7 @@ class Plan:
         all the others (when it comes back, at simulated time ``now``)."""
         out = self.out
         argv = [
+            *member.prefix,
             sys.executable,
             "-m",
             "hobs",
@@ -452,7 +479,7 @@ class Swarm:
         log.debug("%s", message)
 
     async def spawn(self, member: Member) -> None:
-        if member.starts:
+        if member.starts and self.plan.deployment is None:  # a deployed one keeps its port
             member.endpoint = self.plan.endpoint(session.free_ports(1)[0])
         handle = await self.spawner.start(member, self.plan.argv(member, self.clock.t))
         member.handle = handle

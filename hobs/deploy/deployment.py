@@ -1,0 +1,150 @@
+"""A deployment file: which hosts a swarm spans, and which members run on each.
+
+```toml
+launcher = "10.77.0.254"      # the address the launcher (and the command line) listens on
+
+[[hosts]]
+name = "sensors"
+address = "10.77.0.1"         # the address hobs listens on there
+start = "netns"               # local | netns | ssh
+netns = "hobs-sensors"        # start = "netns": the namespace (``ip netns exec``)
+plant = true
+recorder = true
+
+[[hosts]]
+name = "robot1"
+address = "10.77.0.2"
+start = "netns"
+netns = "hobs-robot1"
+agents = [1, 2]
+topology = true
+```
+
+Every agent of the config, the plant, the topology controller and the recorder run on
+exactly one host. Members listen on ``tls/<address>:<port>`` (``port``, 7447 by default,
+is the first of the host's ports, one per member there); a ``local`` host picks free ports
+of this machine instead. Errors name the field, like the config's.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import tomllib
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from hobs.config import _MESSAGES, format_location
+from hobs.errors import ConfigError
+
+SINGLE_ROLES = ("plant", "topology", "recorder")
+NAME = r"^[A-Za-z0-9_-]{1,32}$"
+
+
+class Host(BaseModel):
+    """One host of the deployment."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    name: str = Field(pattern=NAME)
+    address: str
+    start: Literal["local", "netns", "ssh"] = "local"
+    netns: str | None = Field(default=None, pattern=r"^[A-Za-z0-9_.-]{1,64}$")
+    ssh: str | None = None
+    port: int = Field(default=7447, ge=1024, le=65000)
+    agents: list[int] = []
+    plant: bool = False
+    topology: bool = False
+    recorder: bool = False
+
+    @model_validator(mode="after")
+    def _how_to_start(self) -> Host:
+        try:
+            ipaddress.ip_address(self.address)
+        except ValueError:
+            if not self.address or " " in self.address:
+                raise ValueError(
+                    f"address {self.address!r} is not an address or host name"
+                ) from None
+        if self.start == "netns" and not self.netns:
+            raise ValueError("start = 'netns' needs netns = NAME (the namespace)")
+        if self.start == "ssh" and not self.ssh:
+            raise ValueError("start = 'ssh' needs ssh = 'user@host'")
+        return self
+
+    @property
+    def roles(self) -> list[tuple[str, int]]:
+        """``(role, id)`` of every member this host runs."""
+        single = [(role, 0) for role in SINGLE_ROLES if getattr(self, role)]
+        return single + [("agent", a) for a in self.agents]
+
+    def prefix(self) -> list[str]:
+        """The command prefix that starts a program on this host."""
+        if self.start == "netns":
+            return ["ip", "netns", "exec", str(self.netns)]
+        return []
+
+
+class Deployment(BaseModel):
+    """The whole file."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    launcher: str = "127.0.0.1"
+    hosts: list[Host] = Field(min_length=1)
+
+    def where(self) -> dict[str, Host]:
+        """``role/id`` -> the host that runs it."""
+        return {f"{role}/{ident}": h for h in self.hosts for role, ident in h.roles}
+
+    def check(self, m: int) -> None:
+        """Every member of a swarm of ``m`` agents on exactly one host (``ConfigError``)."""
+        seen: dict[str, int] = {}
+        for n, host in enumerate(self.hosts, start=1):
+            for a in host.agents:
+                if not 1 <= a <= m:
+                    raise ConfigError(
+                        f"hosts[{n}].agents", f"{a} is not an agent (agents are 1..{m})"
+                    )
+            for role, ident in host.roles:
+                name = f"{role}/{ident}"
+                if name in seen:
+                    what = f"agent {ident}" if role == "agent" else role
+                    field = "agents" if role == "agent" else role
+                    raise ConfigError(
+                        f"hosts[{n}].{field}", f"{what} already runs on hosts[{seen[name]}]"
+                    )
+                seen[name] = n
+        names = [h.name for h in self.hosts]
+        for n, name in enumerate(names, start=1):
+            if names.index(name) != n - 1:
+                raise ConfigError(f"hosts[{n}].name", f"{name!r} names two hosts")
+        wanted = [f"{r}/0" for r in SINGLE_ROLES] + [f"agent/{a}" for a in range(1, m + 1)]
+        missing = [w for w in wanted if w not in seen]
+        if missing:
+            raise ConfigError("hosts", f"no host runs {', '.join(missing)}")
+
+    @property
+    def addresses(self) -> list[str]:
+        """Every address the swarm's certificates must name."""
+        return sorted({self.launcher, *(h.address for h in self.hosts)})
+
+
+def load(path: str | Path, m: int) -> Deployment:
+    """Read, validate and check a deployment file for a swarm of ``m`` agents."""
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(str(path), "no such file") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(str(path), f"not valid TOML: {exc}") from None
+    try:
+        deployment = Deployment.model_validate(data)
+    except ValidationError as exc:
+        err = sorted(exc.errors(), key=lambda e: e["type"] != "extra_forbidden")[0]
+        reason = _MESSAGES.get(err["type"], err["msg"]).removeprefix("Value error, ")
+        raise ConfigError(format_location(err["loc"]) or "deployment", reason) from None
+    deployment.check(m)
+    return deployment

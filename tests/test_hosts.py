@@ -1,0 +1,97 @@
+"""A swarm across hosts: network namespaces on this machine as the hosts (needs root)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from hobs.deploy import netns
+from hobs.deploy.deployment import load
+from hobs.errors import ConfigError
+from tests.conftest import EXAMPLES
+from tests.swarm import swarm_up
+from tests.test_swarm import recorded_vs_simulated
+
+needs_namespaces = pytest.mark.skipif(netns.available() is not None, reason=str(netns.available()))
+
+
+def deploy_file(path: Path, lab: netns.Lab, placement: dict[str, dict], launcher: str) -> Path:
+    """A deployment file putting ``placement[name]`` (``{"agents": [...], "plant": True}``)
+    on the lab's host ``name``."""
+    lines = [f'launcher = "{launcher}"']
+    for name, members in placement.items():
+        host = lab.hosts[name]
+        lines += [
+            "[[hosts]]",
+            f'name = "{name}"',
+            f'address = "{host.address}"',
+            'start = "netns"',
+            f'netns = "{host.netns}"',
+        ]
+        for key, value in members.items():
+            lines.append(f"{key} = {json.dumps(value)}")
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def namespace_of(pid: int) -> str:
+    return subprocess.run(
+        ["ip", "netns", "identify", str(pid)], capture_output=True, text=True, timeout=5
+    ).stdout.strip()
+
+
+PAPER = {
+    "plant": {"plant": True, "topology": True},
+    "rec": {"recorder": True},
+    "a1": {"agents": [1]},
+    "a2": {"agents": [2]},
+    "a3": {"agents": [3]},
+}
+
+
+@needs_namespaces
+@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+def test_the_paper_with_every_member_in_its_own_namespace(tmp_path, mode) -> None:
+    """The plant (with the topology controller), the recorder and each agent on a host of
+    their own, one bridge between them: lockstep equals the simulator, realtime converges
+    below 1e-9; every member really ran in its namespace."""
+    with netns.Lab() as lab:
+        lab.bridge(list(PAPER))
+        deploy = deploy_file(tmp_path / "deploy.toml", lab, PAPER, lab.gateways["10.77.0.0/24"])
+        args = ["--deploy", str(deploy), "--mode", mode]
+        if mode == "realtime":
+            args += ["--speed", "4", "--duration", "14"]
+        with swarm_up(EXAMPLES / "paper.toml", tmp_path, *args) as run:
+            run.wait_ready()
+            placed = {name: namespace_of(pid) for name, pid in run.pids().items()}
+            assert run.wait(timeout=90) == 0, "".join(run.stderr)
+    hosts = {"plant/0": "plant", "topology/0": "plant", "recorder/0": "rec"}
+    hosts |= {f"agent/{i}": f"a{i}" for i in (1, 2, 3)}
+    assert placed == {name: f"{lab.tag}-{host}" for name, host in hosts.items()}
+    summary = json.loads((run.out / "summary.json").read_text())
+    if mode == "lockstep":
+        assert recorded_vs_simulated(run.out) < 1e-9
+    else:
+        assert summary["final_relative_error"] < 1e-9, summary["final_relative_error"]
+    assert netns.leftovers(lab.tag) == []
+
+
+def test_a_deployment_file_with_a_member_twice_or_missing_is_one_line(tmp_path) -> None:
+    path = tmp_path / "d.toml"
+    cases = {
+        'hosts = [{name = "a", address = "10.0.0.1", agents = [1, 2, 3], plant = true, '
+        'topology = true, recorder = true}, {name = "b", address = "10.0.0.2", agents = [2]}]': "hosts[2].agents: agent 2 already runs on hosts[1]",
+        'hosts = [{name = "a", address = "10.0.0.1", agents = [1, 2], plant = true, '
+        "topology = true}]": "hosts: no host runs recorder/0, agent/3",
+        'hosts = [{name = "a", address = "10.0.0.1", agents = [4]}]': "hosts[1].agents: 4 is not an agent (agents are 1..3)",
+        'hosts = [{name = "a", address = "10.0.0.1", start = "netns"}]': "hosts[1]: start = 'netns' needs netns = NAME (the namespace)",
+        'hosts = [{name = "a", address = "10.0.0.1", agent = [1]}]': "hosts[1].agent: unknown field (check its spelling against the README's config format)",
+    }
+    for text, message in cases.items():
+        path.write_text(text)
+        with pytest.raises(ConfigError) as exc:
+            load(path, 3)
+        assert str(exc.value) == message
