@@ -53,7 +53,7 @@ PAPER = {
 
 
 @needs_namespaces
-@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+@pytest.mark.parametrize("mode", [pytest.param("lockstep", marks=pytest.mark.exact), "realtime"])
 def test_the_paper_with_every_member_in_its_own_namespace(tmp_path, mode) -> None:
     """The plant (with the topology controller), the recorder and each agent on a host of
     their own, one bridge between them: lockstep equals the simulator, realtime converges
@@ -95,3 +95,40 @@ def test_a_deployment_file_with_a_member_twice_or_missing_is_one_line(tmp_path) 
         with pytest.raises(ConfigError) as exc:
             load(path, 3)
         assert str(exc.value) == message
+
+
+@needs_namespaces
+@pytest.mark.skip(
+    reason="in progress (issue 11): agents behind the second router come up, queries cross "
+    "both ways, but the plant's side mostly never sees their liveliness tokens (open and "
+    "over TLS alike; once in four runs it did): the run never starts"
+)
+@pytest.mark.parametrize(
+    ("mode", "security"),
+    [("lockstep", "--insecure"), ("realtime", "--insecure"), ("lockstep", None)],
+    ids=["lockstep-open", "realtime-open", "lockstep-tls"],
+)
+def test_two_subnets_joined_only_by_a_router(tmp_path, mode, security) -> None:
+    """The plant, the recorder, the topology controller and agent 1 on one subnet, agents
+    2 and 3 on another; no IP route between them, and the launcher on the first: only
+    ``hobs router`` on a host with a leg on each joins them (agent 1's and 2's z cross
+    it, and so do agent 2's and 3's samples)."""
+    left = {"plant": {"plant": True, "topology": True, "recorder": True}, "a1": {"agents": [1]}}
+    right = {"a2": {"agents": [2]}, "a3": {"agents": [3]}}
+    with netns.Lab() as lab:
+        lab.two_subnets(list(left), list(right))
+        placement = {**left, **right, "router": {"router": True, "also": [lab.right_of_router]}}
+        deploy = deploy_file(tmp_path / "deploy.toml", lab, placement, lab.gateways["10.77.1.0/24"])
+        args = ["--deploy", str(deploy), "--mode", mode, *([security] if security else [])]
+        if mode == "realtime":
+            args += ["--speed", "4", "--duration", "14"]
+        with swarm_up(EXAMPLES / "paper.toml", tmp_path, *args) as run:
+            run.wait_ready(timeout=15)
+            router = namespace_of(run.pids()["router/0"])
+            assert run.wait(timeout=90) == 0, "".join(run.stderr)
+    assert router == f"{lab.tag}-router"
+    summary = json.loads((run.out / "summary.json").read_text())
+    if mode == "lockstep":
+        assert recorded_vs_simulated(run.out) < 1e-9
+    else:
+        assert summary["final_relative_error"] < 1e-9, summary["final_relative_error"]

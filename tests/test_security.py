@@ -178,7 +178,7 @@ def test_creds_init_makes_a_ca_and_a_private_identity_per_subject(tmp_path) -> N
         assert (found.subject, found.swarm, found.agents) == (subject, "demo", 2)
     assert creds.usable(tmp_path, "demo", 2) and not creds.usable(tmp_path, "demo", 3)
     assert not creds.usable(tmp_path, "other", 2)
-    assert creds.about(tmp_path) == ("demo", 2)
+    assert creds.about(tmp_path) == ("demo", 2, 0)
     with pytest.raises(HobsError, match=r"credentials are already there \(--force"):
         creds.init(tmp_path, "demo", 2)
 

@@ -50,6 +50,9 @@ AHEAD_SAMPLES_S = 1.0
 """Samples further ahead of the plant's clock than this (simulated seconds) are rejected."""
 FIND_STREAM = 10.0
 """Seconds a rejoining agent asks the plant at most where its stream is."""
+GRAPH_RETRY = 0.5
+"""Seconds between two graph queries while the topology controller has not answered (it
+may not be reachable yet: a link through routers comes up after the agent starts)."""
 GRAPH_AFTER_PLANT = 2.0
 """Seconds it goes on asking the topology controller for the graph once the plant answered
 (a controller that does not answer is gone: the agent then keeps the graph it had)."""
@@ -560,8 +563,11 @@ class AgentShell:
         port.subscribe(keys.estimates, Estimate, self.on_estimate)
         port.queryable(keys.z_of(self.id), self.on_z_query, kinds=RollCall)
         port.serve_status(self.status)
-        await self._query_graph()
-        await self.graph_ready.wait()
+        while not self.graph_ready.is_set():  # until the controller is reachable and answers
+            await self._query_graph()
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(GRAPH_RETRY):
+                    await self.graph_ready.wait()
         port.ready()
         if self.lockstep:
             self._watch((0, 0, 0))

@@ -32,7 +32,7 @@ MODULE_OF = {
     "simulate": "simulate_cmd",
     "swarm": "swarm_cmd",
     **dict.fromkeys(("ls", "keys", "echo", "get", "graph"), "inspect_cmds"),
-    **dict.fromkeys(("plant", "agent", "record"), "process_cmds"),
+    **dict.fromkeys(("plant", "agent", "record", "router"), "process_cmds"),
     "topology": "topology_cmd",
     "report": "report_cmd",
     "creds": "creds_cmd",
@@ -65,7 +65,7 @@ def main(argv: list[str] | None = None) -> int:
     return code
 
 
-MEMBERS = ("plant", "agent", "topology", "record")
+MEMBERS = ("plant", "agent", "topology", "record", "router")
 """The commands that are swarm members: their linear algebra is a few small matrices, so
 numpy's BLAS runs on one thread (a pool per process costs each member 0.14 s of CPU to
 start, and its threads only compete with the other members for the cores)."""

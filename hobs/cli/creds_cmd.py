@@ -82,9 +82,9 @@ def run_policy(args: argparse.Namespace) -> int:
     from hobs.deploy import creds
     from hobs.protocol import access
 
-    swarm, m = creds.about(Path(args.run))
+    swarm, m, routers = creds.about(Path(args.run))
     if args.json:
-        print(json.dumps(access.policy(swarm, m), indent=1))
+        print(json.dumps(access.policy(swarm, m, routers=routers), indent=1))
         return 0
     from rich.table import Table
 

@@ -53,6 +53,16 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, metavar="RUN", help="the run directory")
     p.set_defaults(func=run_record)
 
+    p = add_command(
+        sub,
+        "router",
+        "Run a Zenoh router for the swarm: it joins subnets its peers cannot reach directly.",
+        "hobs router examples/paper.toml --id 0 --listen tls/10.77.1.253:7447",
+    )
+    member.add_process_arguments(p)
+    p.add_argument("--id", type=int, default=0, metavar="N", help="the router's number (0, 1, ...)")
+    p.set_defaults(func=run_router)
+
 
 def run_plant(args: argparse.Namespace) -> int:
     from hobs.plant.process import PlantSettings, run
@@ -63,6 +73,16 @@ def run_plant(args: argparse.Namespace) -> int:
         )
 
     return member.start("plant", 0, args, body)
+
+
+def run_router(args: argparse.Namespace) -> int:
+    from hobs.router.process import run
+
+    if args.id < 0:
+        from hobs.errors import HobsError
+
+        raise HobsError("--id: a router's number is 0 or more")
+    return member.start("router", args.id, args, run)
 
 
 def _times(text: str) -> list[float]:

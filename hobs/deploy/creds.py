@@ -152,6 +152,7 @@ def init(
     hosts: Sequence[str] = HOSTS,
     *,
     force: bool = False,
+    routers: int = 0,
 ) -> Path:
     """Make the CA and every subject's identity in ``run/creds`` (a new CA each time).
     Refuses credentials already there unless ``force``. Returns the directory."""
@@ -167,20 +168,21 @@ def init(
     ca_pem = _pem(ca_cert)
     (root / CA).mkdir(mode=0o700)
     (root / CA / "cert.pem").write_bytes(ca_pem)
-    (root / CA / "swarm.json").write_text(json.dumps({"swarm": swarm, "agents": m}) + "\n")
+    about = json.dumps({"swarm": swarm, "agents": m, "routers": routers}) + "\n"
+    (root / CA / "swarm.json").write_text(about)
     _write_private(root / CA / "key.pem", _private_pem(ca_key))
-    for subject in access.subjects(m):
+    for subject in access.subjects(m, routers):
         key, cert = _issue(ca_key, ca_cert, access.common_name(swarm, subject), hosts, now)
         place = root / subject
         place.mkdir(mode=0o700)
         (place / "cert.pem").write_bytes(_pem(cert))
         (place / "ca.pem").write_bytes(ca_pem)
-        (place / "swarm.json").write_text(json.dumps({"swarm": swarm, "agents": m}) + "\n")
+        (place / "swarm.json").write_text(about)
         _write_private(place / "key.pem", _private_pem(key))
     return root
 
 
-def usable(run: Path, swarm: str, m: int, hosts: Sequence[str] = HOSTS) -> bool:
+def usable(run: Path, swarm: str, m: int, hosts: Sequence[str] = HOSTS, routers: int = 0) -> bool:
     """Whether ``run/creds`` holds an identity of ``swarm`` for every subject of a swarm of
     ``m`` agents, naming every one of ``hosts`` (then ``swarm up`` uses them rather than
     making new ones)."""
@@ -190,9 +192,9 @@ def usable(run: Path, swarm: str, m: int, hosts: Sequence[str] = HOSTS) -> bool:
         san = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
         named = {str(a) for a in san.get_values_for_type(x509.IPAddress)}
         named |= set(san.get_values_for_type(x509.DNSName))
-        if not set(hosts) <= named:
+        if not set(hosts) <= named or about(run) != (swarm, m, routers):
             return False
-        for subject in access.subjects(m):
+        for subject in access.subjects(m, routers):
             if common_name_of(root / subject / "cert.pem") != access.common_name(swarm, subject):
                 return False
             if (
@@ -200,18 +202,18 @@ def usable(run: Path, swarm: str, m: int, hosts: Sequence[str] = HOSTS) -> bool:
                 or not (root / subject / "ca.pem").is_file()
             ):
                 return False
-    except (OSError, ValueError, x509.ExtensionNotFound):
+    except (OSError, ValueError, HobsError, x509.ExtensionNotFound):
         return False
     return True
 
 
-def about(run: Path) -> tuple[str, int]:
-    """``(swarm, agents)`` the credentials in ``run/creds`` were made for. Raises
+def about(run: Path) -> tuple[str, int, int]:
+    """``(swarm, agents, routers)`` the credentials in ``run/creds`` were made for. Raises
     ``HobsError`` when there are none."""
     path = directory(run) / CA / "swarm.json"
     try:
         meta = json.loads(path.read_text())
-        return str(meta["swarm"]), int(meta["agents"])
+        return str(meta["swarm"]), int(meta["agents"]), int(meta.get("routers", 0))
     except FileNotFoundError:
         raise HobsError(f"{run}: no credentials (make them with 'hobs creds init {run}')") from None
     except (OSError, ValueError, KeyError, TypeError) as exc:
@@ -237,10 +239,12 @@ class Credential:
     agents: int
     identity: Identity
     place: Path
+    routers: int = 0
 
     def security(self) -> Security:
         """The identity with the access policy of its swarm."""
-        return Security(self.identity, access.policy(self.swarm, self.agents))
+        policy = access.policy(self.swarm, self.agents, routers=self.routers)
+        return Security(self.identity, policy)
 
 
 def identity(place: Path, swarm: str | None = None) -> Credential:
@@ -267,11 +271,12 @@ def identity(place: Path, swarm: str | None = None) -> Credential:
         raise HobsError(f"identity {place}: belongs to swarm {parts[1]!r}, not {swarm!r}")
     try:
         meta = json.loads(about.read_text())
-        agents = int(meta["agents"])
+        agents, routers = int(meta["agents"]), int(meta.get("routers", 0))
         if meta["swarm"] != parts[1] or agents < 1:
             raise ValueError("does not match the certificate")
     except (ValueError, KeyError, TypeError) as exc:
         raise HobsError(f"identity {place}: swarm.json: {exc}") from None
-    if parts[2] not in access.subjects(agents):
+    if parts[2] not in access.subjects(agents, routers):
         raise HobsError(f"identity {place}: {parts[2]!r} is not a subject of swarm {parts[1]!r}")
-    return Credential(parts[2], parts[1], agents, Identity(cert=cert, key=key, ca=ca), place)
+    identity = Identity(cert=cert, key=key, ca=ca)
+    return Credential(parts[2], parts[1], agents, identity, place, routers)

@@ -53,6 +53,13 @@ class Host(BaseModel):
     netns: str | None = Field(default=None, pattern=r"^[A-Za-z0-9_.-]{1,64}$")
     ssh: str | None = None
     port: int = Field(default=7447, ge=1024, le=65000)
+    also: list[str] = []
+    """More addresses of the host (its legs on other subnets)."""
+    router: bool = False
+    """Run Zenoh routers there (``hobs router``), one on each of its addresses, linked to
+    each other and to every other host's: members reach each other through them where
+    they cannot directly. (Zenoh routes between peers through routers linked to each
+    other; one router between two peers that cannot reach each other does not relay.)"""
     agents: list[int] = []
     plant: bool = False
     topology: bool = False
@@ -75,9 +82,13 @@ class Host(BaseModel):
 
     @property
     def roles(self) -> list[tuple[str, int]]:
-        """``(role, id)`` of every member this host runs."""
+        """``(role, id)`` of every member this host runs but its router."""
         single = [(role, 0) for role in SINGLE_ROLES if getattr(self, role)]
         return single + [("agent", a) for a in self.agents]
+
+    @property
+    def addresses(self) -> list[str]:
+        return [self.address, *self.also]
 
     def prefix(self) -> list[str]:
         """The command prefix that starts a program on this host."""
@@ -94,9 +105,18 @@ class Deployment(BaseModel):
     launcher: str = "127.0.0.1"
     hosts: list[Host] = Field(min_length=1)
 
-    def where(self) -> dict[str, Host]:
-        """``role/id`` -> the host that runs it."""
-        return {f"{role}/{ident}": h for h in self.hosts for role, ident in h.roles}
+    def where(self) -> dict[str, tuple[Host, str]]:
+        """``role/id`` -> the host that runs it and the address it listens on (routers too:
+        ``router/<n>``, one per address of a host with ``router = true``, in file order)."""
+        sites = [(h, a) for h in self.hosts if h.router for a in h.addresses]
+        placed = {f"router/{n}": site for n, site in enumerate(sites)}
+        for h in self.hosts:
+            placed |= {f"{role}/{ident}": (h, h.address) for role, ident in h.roles}
+        return placed
+
+    @property
+    def routers(self) -> int:
+        return sum(len(h.addresses) for h in self.hosts if h.router)
 
     def check(self, m: int) -> None:
         """Every member of a swarm of ``m`` agents on exactly one host (``ConfigError``)."""
@@ -128,7 +148,7 @@ class Deployment(BaseModel):
     @property
     def addresses(self) -> list[str]:
         """Every address the swarm's certificates must name."""
-        return sorted({self.launcher, *(h.address for h in self.hosts)})
+        return sorted({self.launcher, *(a for h in self.hosts for a in h.addresses)})
 
 
 def load(path: str | Path, m: int) -> Deployment:

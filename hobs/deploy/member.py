@@ -48,7 +48,11 @@ def add_process_arguments(p: argparse.ArgumentParser) -> None:
         help="realtime: simulated seconds per wall second (default: the running swarm's, else 1)",
     )
     p.add_argument(
-        "--listen", metavar="ENDPOINT", help="where to listen (default: a free port on 127.0.0.1)"
+        "--listen",
+        metavar="ENDPOINT",
+        action="append",
+        default=[],
+        help="where to listen (repeatable; default: a free port on 127.0.0.1)",
     )
     p.add_argument(
         "--connect",
@@ -109,12 +113,12 @@ def endpoints(args: argparse.Namespace, swarm: str) -> tuple[list[str], list[str
         secure = session.is_secure(connect)
     except ValueError as exc:
         raise HobsError(f"--connect: {exc}") from None
-    listen = (
-        [args.listen]
-        if args.listen
-        else [session.endpoint(session.free_ports(1)[0], secure=secure)]
-    )
-    if session.is_secure(listen) != secure:
+    listen = list(args.listen) or [session.endpoint(session.free_ports(1)[0], secure=secure)]
+    try:
+        mixed = session.is_secure(listen) != secure
+    except ValueError as exc:
+        raise HobsError(f"--listen: {exc}") from None
+    if mixed:
         raise HobsError(f"--listen: {listen[0]} and the swarm's {connect[0]} use different schemes")
     return listen, connect, run
 
@@ -225,6 +229,7 @@ def start(
         faults=faults,
         final_status=final_status_file(Path(args.run), role, ident) if args.run else None,
         security=secured,
+        zenoh_mode="router" if role == "router" else "peer",
     )
 
 

@@ -64,6 +64,8 @@ class Lab:
     bridges: list[str] = field(default_factory=list)
     gateways: dict[str, str] = field(default_factory=dict)
     """Subnet -> the root namespace's address on it."""
+    right_of_router: str = ""
+    """``two_subnets``: the router's address on the right subnet."""
 
     def __enter__(self) -> Lab:
         why = available()
@@ -75,15 +77,17 @@ class Lab:
         self.close()
 
     # -- making ----------------------------------------------------------------------------
-    def _bridge(self, subnet: str) -> str:
+    def _bridge(self, subnet: str, root: bool = True) -> str:
+        """A bridge for ``subnet``; with ``root``, the root namespace is on it (``.254``)."""
         net = ipaddress.ip_network(subnet)
         name = f"{self.tag}br{len(self.bridges)}"
         _ip("link", "add", name, "type", "bridge")
         self.bridges.append(name)
-        gateway = str(net.network_address + 254)
-        _ip("addr", "add", f"{gateway}/{net.prefixlen}", "dev", name)
+        if root:
+            gateway = str(net.network_address + 254)
+            _ip("addr", "add", f"{gateway}/{net.prefixlen}", "dev", name)
+            self.gateways[subnet] = gateway
         _ip("link", "set", name, "up")
-        self.gateways[subnet] = gateway
         return name
 
     def _netns(self, name: str) -> str:
@@ -128,8 +132,10 @@ class Lab:
         subnets: tuple[str, str] = ("10.77.1.0/24", "10.77.2.0/24"),
     ) -> dict[str, Host]:
         """``left`` on one subnet, ``right`` on another, and ``router`` on both (``eth0``
-        on the left, ``eth1`` on the right; forwarding off, as in any new namespace)."""
-        bridges = [self._bridge(s) for s in subnets]
+        on the left, ``eth1`` on the right; forwarding off, as in any new namespace). The
+        root namespace is on the left subnet only, as a launcher on one of the two would be:
+        it reaches the right through the router like everyone there."""
+        bridges = [self._bridge(subnets[0]), self._bridge(subnets[1], root=False)]
         for side, names in enumerate((left, right)):
             for n, name in enumerate(names, start=1):
                 self._netns(name)

@@ -67,6 +67,8 @@ END_GRACE = 5.0
 """Seconds agents may go on after the plant's stream has ended, and the plant after every
 agent has (a plant that has not ended by then is frozen or hung); also the most the
 recorder is given to catch up at the end."""
+ROUTERS_UP = 5.0
+"""Seconds the routers are given to be up before the other members start."""
 CATCH_UP_POLL = 0.05
 """Seconds between two looks at the recorder's status while it catches up at the end."""
 STALL = 5.0
@@ -85,7 +87,13 @@ SETTLE_TIMEOUT = 5.0
 scripted fault, or to see its effect after it (then it goes on, and logs a warning)."""
 RESTART_WAIT = 2.0
 """Seconds a restart waits for the killed process to be gone before starting the new one."""
-COMMANDS = {"recorder": "record", "topology": "topology", "agent": "agent", "plant": "plant"}
+COMMANDS = {
+    "recorder": "record",
+    "topology": "topology",
+    "agent": "agent",
+    "plant": "plant",
+    "router": "router",
+}
 
 
 class Running(Protocol):
@@ -125,6 +133,12 @@ class Member:
     prefix: list[str] = field(default_factory=list)
     """What its command line starts with to run on its host (``ip netns exec NS``)."""
     host: str = "local"
+    also: list[str] = field(default_factory=list)
+    """More endpoints it listens on (a router's legs on other subnets)."""
+
+    @property
+    def endpoints(self) -> list[str]:
+        return [self.endpoint, *self.also]
 
     @property
     def name(self) -> str:
@@ -216,7 +230,7 @@ class Plan:
 
     @property
     def endpoints(self) -> list[str]:
-        return [m.endpoint for m in self.members.values()]
+        return [e for m in self.members.values() for e in m.endpoints]
 
     @property
     def keys(self) -> Keys:
@@ -230,15 +244,17 @@ class Plan:
         for stale in ("recording.db", "recording.db-wal", "recording.db-shm", "summary.json"):
             (out / stale).unlink(missing_ok=True)
         designs.write(self.design, self.config.read_text(), out)
-        hosts = (*creds.HOSTS, *(self.deployment.addresses if self.deployment else ()))
-        if self.secure and not creds.usable(out, self.swarm, self.design.m, hosts):
-            creds.init(out, self.swarm, self.design.m, hosts, force=True)
+        d = self.deployment
+        hosts = (*creds.HOSTS, *(d.addresses if d else ()))
+        routers = d.routers if d else 0
+        if self.secure and not creds.usable(out, self.swarm, self.design.m, hosts, routers):
+            creds.init(out, self.swarm, self.design.m, hosts, force=True, routers=routers)
         roles = (
-            [("recorder", 0), ("topology", 0)]
+            [("router", n) for n in range(routers)]
+            + [("recorder", 0), ("topology", 0)]
             + [("agent", a.id) for a in self.design.agents]
             + [("plant", 0)]
         )
-        d = self.deployment
         if d is None:
             ports = session.free_ports(len(roles) + 1)
             self.launcher_endpoint = self.endpoint(ports[-1])
@@ -249,16 +265,18 @@ class Plan:
             return
         self.launcher_endpoint = self.endpoint(session.free_ports(1, d.launcher)[0], d.launcher)
         where = d.where()
+        used: dict[str, int] = {}
         for role, ident in roles:
-            host = where[f"{role}/{ident}"]
+            host, address = where[f"{role}/{ident}"]
             if host.start == "local":
-                port = session.free_ports(1, host.address)[0]
-            else:
-                port = host.port + host.roles.index((role, ident))
+                port = session.free_ports(1, address)[0]
+            else:  # the host's ports, one per member there, from its first
+                port = host.port + used.get(host.name, 0)
+                used[host.name] = used.get(host.name, 0) + 1
             self.members[f"{role}/{ident}"] = Member(
                 role,
                 ident,
-                self.endpoint(port, host.address),
+                self.endpoint(port, address),
                 out / "logs" / f"{role}-{ident}.log",
                 prefix=host.prefix(),
                 host=host.name,
@@ -286,8 +304,7 @@ class Plan:
             self.mode,
             "--speed",
             repr(self.speed),
-            "--listen",
-            member.endpoint,
+            *(w for e in member.endpoints for w in ("--listen", e)),
             "--run",
             str(out),
             "--duration",
@@ -301,8 +318,11 @@ class Plan:
             if member.starts == 0
             else [n for n in names if n != member.name]
         )
-        for other in [self.members[n].endpoint for n in others] + [self.launcher_endpoint]:
+        for other in [e for n in others for e in self.members[n].endpoints]:
             argv += ["--connect", other]
+        argv += ["--connect", self.launcher_endpoint]
+        if member.role == "router":
+            argv += ["--id", str(member.ident)]
         if member.role == "agent":
             argv += ["--id", str(member.ident), "--network", json.dumps(self.network)]
             carried = out / resume_file(member.ident)
@@ -469,8 +489,22 @@ class Swarm:
 
     # -- starting ------------------------------------------------------------------------
     async def start(self) -> None:
-        for member in self.members.values():
+        """Start the routers, wait until they are up (at most ``ROUTERS_UP`` seconds), then
+        everyone else: a member that starts before the routers are linked to each other
+        misses what they relay (its first queries go unanswered, and Zenoh does not always
+        bring it the tokens declared beyond them once the link is there)."""
+        routers = [m for m in self.members.values() if m.role == "router"]
+        for member in routers:
             await self.spawn(member)
+        deadline = time.monotonic() + ROUTERS_UP
+        while routers and time.monotonic() < deadline:
+            change = self.changes.next()
+            if all(self.alive.get(m.name) for m in routers):
+                break
+            await wait_event(change, deadline - time.monotonic())
+        for member in self.members.values():
+            if member.role != "router":
+                await self.spawn(member)
         self.plan.register()
 
     def warn(self, kind: str, message: str, t: float | None = None) -> None:

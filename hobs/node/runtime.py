@@ -114,6 +114,7 @@ def serve(
     faults: NetFaults | None = None,
     final_status: Path | None = None,
     security: session.Security | None = None,
+    zenoh_mode: str = "peer",
 ) -> int:
     """Process ``role/ident``: ``body(port)`` on a Zenoh peer session listening on
     ``listen`` and connecting to ``connect`` (with ``security``: over mutual TLS, under its
@@ -121,7 +122,8 @@ def serve(
     ``final_status`` (JSON) on the way out, whatever ended it."""
 
     async def main() -> int:
-        async with Link(session.config(listen, connect, security=security)) as link:
+        conf = session.config(listen, connect, security=security, mode=zenoh_mode)
+        async with Link(conf) as link:
             port = Port(link, wire, role, ident, mode=mode, faults=faults)
             loop = asyncio.get_running_loop()
             for sig in STOP_SIGNALS:

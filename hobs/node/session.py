@@ -62,12 +62,13 @@ def config(
     connect: Sequence[str],
     lease_ms: int = LEASE_MS,
     security: Security | None = None,
+    mode: str = "peer",
 ) -> zenoh.Config:
-    """A peer-mode config listening on ``listen`` and connecting to ``connect``; with
-    ``security``, over mutual TLS and under its access policy."""
+    """A config (a ``peer``, or a ``router``) listening on ``listen`` and connecting to
+    ``connect``; with ``security``, over mutual TLS and under its access policy."""
     conf = zenoh.Config()
     settings: dict[str, Any] = {
-        "mode": "peer",
+        "mode": mode,
         "listen/endpoints": list(listen),
         "connect/endpoints": [e for e in connect if e not in listen],
         "scouting/multicast/enabled": False,

@@ -96,8 +96,9 @@ def members(m: int) -> list[str]:
     return [f"{role}.0" for role in SINGLE] + [f"agent.{i}" for i in range(1, m + 1)]
 
 
-def subjects(m: int) -> list[str]:
-    return [*members(m), *HUMANS]
+def subjects(m: int, routers: int = 0) -> list[str]:
+    """Every subject of a swarm of ``m`` agents and ``routers`` Zenoh routers."""
+    return [*members(m), *(f"router.{r}" for r in range(routers)), *HUMANS]
 
 
 def subject_of(role: str, ident: int = 0) -> str:
@@ -124,8 +125,10 @@ def _instances(who: str, key: str, m: int) -> list[tuple[str, str]]:
     return [(subject_of(who), pattern)]
 
 
-def allowances(swarm: str, m: int) -> dict[tuple[str, str, str], set[str]]:
-    """``(subject, flow, message) -> key expressions`` the policy allows."""
+def allowances(swarm: str, m: int, routers: int = 0) -> dict[tuple[str, str, str], set[str]]:
+    """``(subject, flow, message) -> key expressions`` the policy allows. A router relays
+    for everyone, so everything may come from it and go to it; what it relays was held to
+    its sender's row when it entered the router."""
     prefix = f"{ROOT}/{swarm}/"
     allowed: dict[tuple[str, str, str], set[str]] = defaultdict(set)
     for row in TABLE:
@@ -140,15 +143,22 @@ def allowances(swarm: str, m: int) -> dict[tuple[str, str, str], set[str]]:
     for subject in subjects(m):
         for message in _ASK:
             allowed[subject, "egress", message].add(f"{ROOT}/{swarm}/**")
+    everything = {m for pairs in _READ.values() for _, m in pairs} | set(_ASK)
+    everything |= {m for ms in _WRITE.values() for m in ms}
+    for r in range(routers):
+        for flow in ("ingress", "egress"):
+            for message in everything:
+                allowed[f"router.{r}", flow, message].add(f"{ROOT}/{swarm}/**")
     return allowed
 
 
-def policy(swarm: str, m: int, by: str = "cert_common_names") -> dict[str, Any]:
-    """The ``access_control`` section of a member's Zenoh config. ``by`` is how a subject
-    is recognised: ``cert_common_names`` (mutual TLS) or ``usernames`` (user/password)."""
+def policy(swarm: str, m: int, by: str = "cert_common_names", routers: int = 0) -> dict[str, Any]:
+    """The ``access_control`` section of a member's Zenoh config (a swarm of ``m`` agents
+    and ``routers`` routers). ``by`` is how a subject is recognised: ``cert_common_names``
+    (mutual TLS) or ``usernames`` (user/password)."""
     groups: dict[tuple[str, tuple[str, ...], tuple[str, ...]], list[str]] = defaultdict(list)
     by_rule: dict[tuple[str, str, tuple[str, ...]], list[str]] = defaultdict(list)
-    for (subject, flow, message), keys in allowances(swarm, m).items():
+    for (subject, flow, message), keys in allowances(swarm, m, routers).items():
         by_rule[flow, message, tuple(sorted(keys))].append(subject)
     for (flow, message, keys), who in by_rule.items():
         groups[flow, keys, tuple(sorted(who))].append(message)
@@ -166,9 +176,9 @@ def policy(swarm: str, m: int, by: str = "cert_common_names") -> dict[str, Any]:
         )
         policies.append({"rules": [rule], "subjects": list(who)})
     if by == "cert_common_names":
-        named = [{"id": s, by: [common_name(swarm, s)]} for s in subjects(m)]
+        named = [{"id": s, by: [common_name(swarm, s)]} for s in subjects(m, routers)]
     else:
-        named = [{"id": s, by: [s]} for s in subjects(m)]
+        named = [{"id": s, by: [s]} for s in subjects(m, routers)]
     return {
         "enabled": True,
         "default_permission": "deny",

@@ -267,6 +267,14 @@ class PlantStatus(ProcessStatus):
 
 
 @dataclass(frozen=True)
+class RouterStatus(ProcessStatus):
+    """``status/router/<n>``: a Zenoh router of the swarm (what every process says)."""
+
+    KIND: ClassVar[str] = "status.router"
+    SENDERS: ClassVar[tuple[str, ...]] = ("router",)
+
+
+@dataclass(frozen=True)
 class TopologyStatus(ProcessStatus):
     """``status/topology/0``: the graph published so far and the changes taken."""
 
@@ -352,4 +360,5 @@ STATUS_OF_ROLE: dict[str, type[ProcessStatus]] = {
     "topology": TopologyStatus,
     "recorder": RecorderStatus,
     "launcher": LauncherStatus,
+    "router": RouterStatus,
 }

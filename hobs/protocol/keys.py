@@ -15,7 +15,7 @@ import re
 from dataclasses import dataclass
 
 ROOT = "hobs"
-ROLES = ("plant", "agent", "topology", "recorder", "launcher", "cli")
+ROLES = ("plant", "agent", "topology", "recorder", "launcher", "router", "cli")
 _NAME = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 
 

@@ -1,0 +1,1 @@
+"""``hobs router``: a Zenoh router that joins subnets of one swarm."""
