@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import json
-import subprocess
+import os
 from pathlib import Path
 
 import pytest
@@ -37,10 +37,11 @@ def deploy_file(path: Path, lab: netns.Lab, placement: dict[str, dict], launcher
     return path
 
 
-def namespace_of(pid: int) -> str:
-    return subprocess.run(
-        ["ip", "netns", "identify", str(pid)], capture_output=True, text=True, timeout=5
-    ).stdout.strip()
+def in_namespace(pid: int, netns: str) -> bool:
+    """Whether process ``pid`` runs in the named namespace (its network namespace is the one
+    ``/run/netns/<netns>`` holds; no scan of every namespace, which other tests' labs may
+    be changing meanwhile)."""
+    return os.stat(f"/proc/{pid}/ns/net").st_ino == os.stat(f"/run/netns/{netns}").st_ino
 
 
 PAPER = {
@@ -66,11 +67,12 @@ def test_the_paper_with_every_member_in_its_own_namespace(tmp_path, mode) -> Non
             args += ["--speed", "4", "--duration", "14"]
         with swarm_up(EXAMPLES / "paper.toml", tmp_path, *args) as run:
             run.wait_ready()
-            placed = {name: namespace_of(pid) for name, pid in run.pids().items()}
+            pids = run.pids()
+            hosts = {"plant/0": "plant", "topology/0": "plant", "recorder/0": "rec"}
+            hosts |= {f"agent/{i}": f"a{i}" for i in (1, 2, 3)}
+            placed = {n: in_namespace(pids[n], f"{lab.tag}-{h}") for n, h in hosts.items()}
             assert run.wait(timeout=90) == 0, "".join(run.stderr)
-    hosts = {"plant/0": "plant", "topology/0": "plant", "recorder/0": "rec"}
-    hosts |= {f"agent/{i}": f"a{i}" for i in (1, 2, 3)}
-    assert placed == {name: f"{lab.tag}-{host}" for name, host in hosts.items()}
+    assert all(placed.values()), placed
     summary = json.loads((run.out / "summary.json").read_text())
     if mode == "lockstep":
         assert recorded_vs_simulated(run.out) < 1e-9
@@ -124,9 +126,9 @@ def test_two_subnets_joined_only_by_a_router(tmp_path, mode, security) -> None:
             args += ["--speed", "4", "--duration", "14"]
         with swarm_up(EXAMPLES / "paper.toml", tmp_path, *args) as run:
             run.wait_ready(timeout=15)
-            router = namespace_of(run.pids()["router/0"])
+            router = in_namespace(run.pids()["router/0"], f"{lab.tag}-router")
             assert run.wait(timeout=90) == 0, "".join(run.stderr)
-    assert router == f"{lab.tag}-router"
+    assert router
     summary = json.loads((run.out / "summary.json").read_text())
     if mode == "lockstep":
         assert recorded_vs_simulated(run.out) < 1e-9
