@@ -57,22 +57,23 @@ PAPER = {
 @pytest.mark.parametrize("mode", [pytest.param("lockstep", marks=pytest.mark.exact), "realtime"])
 def test_the_paper_with_every_member_in_its_own_namespace(tmp_path, mode) -> None:
     """The plant (with the topology controller), the recorder and each agent on a host of
-    their own, one bridge between them: lockstep equals the simulator, realtime converges
-    below 1e-9; every member really ran in its namespace."""
+    their own, one bridge between them: lockstep equals the simulator (and every member is
+    seen running in its namespace: 60 s of lockstep leave the time to look), realtime
+    converges below 1e-9."""
     with netns.Lab() as lab:
         lab.bridge(list(PAPER))
         deploy = deploy_file(tmp_path / "deploy.toml", lab, PAPER, lab.gateways["10.77.0.0/24"])
         args = ["--deploy", str(deploy), "--mode", mode]
-        if mode == "realtime":
-            args += ["--speed", "4", "--duration", "14"]
+        args += ["--duration", "60"] if mode == "lockstep" else ["--speed", "4", "--duration", "14"]
         with swarm_up(EXAMPLES / "paper.toml", tmp_path, *args) as run:
             run.wait_ready()
-            pids = run.pids()
-            hosts = {"plant/0": "plant", "topology/0": "plant", "recorder/0": "rec"}
-            hosts |= {f"agent/{i}": f"a{i}" for i in (1, 2, 3)}
-            placed = {n: in_namespace(pids[n], f"{lab.tag}-{h}") for n, h in hosts.items()}
+            if mode == "lockstep":
+                pids = run.pids()
+                hosts = {"plant/0": "plant", "topology/0": "plant", "recorder/0": "rec"}
+                hosts |= {f"agent/{i}": f"a{i}" for i in (1, 2, 3)}
+                placed = {n: in_namespace(pids[n], f"{lab.tag}-{h}") for n, h in hosts.items()}
+                assert all(placed.values()), placed
             assert run.wait(timeout=90) == 0, "".join(run.stderr)
-    assert all(placed.values()), placed
     summary = json.loads((run.out / "summary.json").read_text())
     if mode == "lockstep":
         assert recorded_vs_simulated(run.out) < 1e-9
