@@ -6,6 +6,7 @@ import json
 import os
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from hobs.deploy import netns
@@ -135,3 +136,46 @@ def test_two_subnets_joined_only_by_a_router(tmp_path, mode, security) -> None:
         assert recorded_vs_simulated(run.out) < 1e-9
     else:
         assert summary["final_relative_error"] < 1e-9, summary["final_relative_error"]
+
+
+@needs_namespaces
+def test_a_host_cut_off_is_dead_within_the_lease_and_rejoins_when_its_link_is_back(tmp_path):
+    """resilient4 over five namespace hosts (the plant's, and one per agent), realtime at
+    speed 3: agent 2's link is cut at t = 8 s and restored at t = 15 s. Agent 2 is seen
+    gone within 1.5 s of wall time, the others stay below 1e-6 relative meanwhile, and it
+    comes back when its link does and converges with them."""
+    import time
+
+    from hobs.recorder.store import Recording
+    from tests.test_resilience import relative
+
+    speed = 3.0
+    placement = {"plant": {"plant": True, "topology": True, "recorder": True}}
+    placement |= {f"a{i}": {"agents": [i]} for i in (1, 2, 3, 4)}
+    with netns.Lab() as lab:
+        lab.bridge(list(placement))
+        deploy = deploy_file(tmp_path / "deploy.toml", lab, placement, lab.gateways["10.77.0.0/24"])
+        args = ("--deploy", str(deploy), "--speed", str(speed))
+        with swarm_up(EXAMPLES / "resilient4.toml", tmp_path, *args) as run:
+            run.wait_ready()
+            started = time.monotonic()
+            time.sleep(8 / speed)
+            lab.cut("a2")
+            cut = time.time()
+            time.sleep(max(0.0, 15 / speed - (time.monotonic() - started)))
+            lab.restore("a2")
+            restored = time.time()
+            assert run.wait(timeout=60) == 0, "".join(run.stderr)
+    changes = [
+        (w, alive)
+        for w, _t, role, ident, alive in Recording(run.out).membership
+        if (role, ident) == ("agent", 2)
+    ]
+    gone = [w for w, alive in changes if not alive and cut <= w < restored]
+    back = [w for w, alive in changes if alive and w >= restored]
+    assert gone and gone[0] - cut < 1.5, (changes, cut)
+    assert back and back[0] - restored < 3.0, (changes, restored)
+    t, rel = relative(run.out)
+    during = (t > 9) & (t < 15)
+    assert np.all(rel[during][:, [0, 2, 3]] < 1e-6), rel[during]
+    assert np.all(rel[-1] < 1e-6), rel[-1]

@@ -110,6 +110,7 @@ def test_a_frozen_plant_ends_a_realtime_run_at_its_end(tmp_path) -> None:
     assert "plant/0 was still running" in run.stdout
 
 
+@pytest.mark.exact
 def test_a_frozen_plant_ends_a_lockstep_run_as_stalled(tmp_path) -> None:
     """In lockstep nothing moves while the plant is frozen: after ``STALL`` seconds without
     progress the run is over, with exit status 1 and the reason in the summary."""
