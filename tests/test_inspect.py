@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import re
 import shutil
 import subprocess
@@ -209,6 +210,21 @@ def test_every_command_has_help_with_an_example(command) -> None:
     assert result.returncode == 0 and "example:\n  hobs " in result.stdout
 
 
+def tmux_session(name: str, command: str) -> None:
+    """A detached 110 x 32 tmux session running ``command``. A tmux server whose last session
+    was just killed (by the test before) may still be exiting and refuse it: tried again."""
+    for attempt in range(5):
+        done = subprocess.run(
+            ["tmux", "new-session", "-d", "-s", name, "-x", "110", "-y", "32", command],
+            capture_output=True,
+            text=True,
+        )
+        if done.returncode == 0:
+            return
+        time.sleep(0.3 * (attempt + 1))
+    raise AssertionError(f"tmux new-session failed: {done.stderr}")
+
+
 # -- security: the live swarm is secure (the default) -----------------------------------------
 def _as(run, *args: str, who: str | None = None) -> subprocess.CompletedProcess:
     identity = () if who is None else ("--identity", str(run.out / "creds" / who))
@@ -315,9 +331,7 @@ def test_watch_in_a_terminal_shows_every_agent_and_a_killed_one_dead(live) -> No
         f"env HOBS_RUNTIME_DIR={live.env['HOBS_RUNTIME_DIR']} {sys.executable} -m hobs "
         f"swarm watch --swarm {live.name}"
     )
-    subprocess.run(
-        ["tmux", "new-session", "-d", "-s", session, "-x", "110", "-y", "32", command], check=True
-    )
+    tmux_session(session, command)
 
     def screen() -> str:
         return subprocess.run(
@@ -357,15 +371,13 @@ def test_watch_in_a_terminal_shows_every_agent_and_a_killed_one_dead(live) -> No
 def test_swarm_up_in_a_terminal_shows_its_view_and_carries_out_scripted_faults(tmp_path) -> None:
     """With a terminal, ``swarm up`` draws the live view, which listens to the same keys as
     the launcher's fault clock: both must get every message."""
-    session = f"hobs-up-{tmp_path.name}"[:40]
+    session = f"hobs-up-{os.getpid()}-{time.monotonic_ns() % 10**9}"
     out = tmp_path / "run"
     command = (
         f"env HOBS_RUNTIME_DIR={tmp_path / 'registry'} {sys.executable} -m hobs swarm up "
         f"{CONFIG} --duration 8 --speed 2 --kill 2@3 --swarm up{int(time.time())} --out {out}; sleep 60"
     )
-    subprocess.run(
-        ["tmux", "new-session", "-d", "-s", session, "-x", "110", "-y", "32", command], check=True
-    )
+    tmux_session(session, command)
     try:
         deadline, seen_view = time.monotonic() + 60, False
         while time.monotonic() < deadline and not (out / "summary.json").exists():
