@@ -17,9 +17,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-from bench_swarm import paper_variant, swarm  # noqa: E402
+from bench_swarm import paper_variant, swarm
 
-from hobs.deploy import netns  # noqa: E402
+from hobs.deploy import netns
 
 PLACEMENT = {
     "plant": {"plant": True, "topology": True, "recorder": True},
@@ -68,8 +68,10 @@ def main() -> int:
     print("| measurement | loopback | namespaces | ratio |")
     print("|---|---|---|---|")
     lo, ns = (statistics.median(periods[w]) for w in ("loopback", "namespaces"))
-    print(f"| lockstep iteration period, m = 3 ({pairs} runs each) | {lo:.0f} us | {ns:.0f} us "
-          f"| {ns / lo:.2f} x |")
+    print(
+        f"| lockstep iteration period, m = 3 ({pairs} runs each) | {lo:.0f} us | {ns:.0f} us "
+        f"| {ns / lo:.2f} x |"
+    )
     lo, ns = (statistics.median(ups[w]) for w in ("loopback", "namespaces"))
     print(f"| 6 processes up and connected | {lo:.2f} s | {ns:.2f} s | {ns / lo:.2f} x |")
     print(f"raw: periods {periods}, start-ups {ups}")
