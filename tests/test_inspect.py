@@ -144,7 +144,13 @@ def test_echo_prints_one_line_a_message_and_rates_with_hz(live) -> None:
 
 
 def test_get_shows_a_status_with_counts_timing_and_neighbours(live) -> None:
-    status = json_of(hobs(live, "get", "2", "--json"))
+    deadline = time.monotonic() + 10  # an agent rejoining (once, in CI under load) is not in use
+    while True:
+        status = json_of(hobs(live, "get", "2", "--json"))
+        whole = all(status["alive"].get(f"agent/{i}") for i in (1, 3, 4))
+        if (whole and status["neighbors"] == [1, 2, 3, 4]) or time.monotonic() > deadline:
+            break
+        time.sleep(0.5)
     assert status["role"] == "agent" and status["id"] == 2
     assert status["neighbors"] == [1, 2, 3, 4]  # resilient4: N_2 = {1, 2, 3, 4}
     assert status["counts"]["z_received"] > 0
