@@ -42,9 +42,10 @@ def _starts_processes(item: pytest.Item) -> bool:
     return any(name in source for name in STARTS_PROCESSES)
 
 
-EXACT_NICE = 10
-"""The niceness of an ``exact`` test's swarm: it has no deadline, so it takes the CPU the
-timed tests leave."""
+EXACT_NICE = 4
+"""The niceness of an ``exact`` test's swarm: it has no deadline, so it yields CPU to the
+timed tests (at 10 a restarted member was once starved past the lockstep stall limit, 5 s
+without progress, in CI)."""
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
