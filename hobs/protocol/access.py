@@ -88,7 +88,6 @@ _WRITE = {
 }
 _ASK = ("declare_subscriber", "query", "declare_liveliness_subscriber", "liveliness_query")
 _OPERATION = {"subscribe": "declare_subscriber", "query": "query", "put": "put"}
-OPERATIONS = tuple(_OPERATION)
 
 
 def members(m: int) -> list[str]:
