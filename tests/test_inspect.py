@@ -110,17 +110,17 @@ def test_echo_decodes_z_to_the_numbers_the_agent_reports(live) -> None:
         first = echo.stdout.readline()  # echo is subscribed: what agent 1 sends now, it sees
         for _ in range(4):
             reported.append(json_of(hobs(live, "get", "agent/1", "--json"))["last_z"])
-        out, err = echo.communicate(timeout=30)
-        out = first + out
+        # the rest from the same buffered reader: communicate() would read the pipe itself and
+        # lose what readline() has already buffered (a line or more, under load)
+        out = first + echo.stdout.read()
+        err = echo.stderr.read()
+        echo.wait(timeout=30)
     finally:
         echo.kill()
     assert echo.returncode == 0, err
     shown = [json.loads(line) for line in out.splitlines()]
-    assert len(shown) == 90
     seen = {(m["j"], m["k"]): m for m in shown}
-    # once, in CI under load, one z arrived twice (89 distinct of 90): a copy is the same
-    assert all(m["z"] == seen[(m["j"], m["k"])]["z"] for m in shown)
-    assert len(seen) >= 85
+    assert len(shown) == len(seen) == 90
     matched = [r for r in reported if (r["j"], r["k"]) in seen]
     assert matched, (reported, sorted(seen)[:3])
     for r in matched:
