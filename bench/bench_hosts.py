@@ -29,17 +29,6 @@ PLACEMENT = {
 }
 
 
-def deploy_file(path: Path, lab: netns.Lab) -> Path:
-    lines = [f'launcher = "{lab.gateways["10.77.0.0/24"]}"']
-    for name, members in PLACEMENT.items():
-        host = lab.hosts[name]
-        lines += ["[[hosts]]", f'name = "{name}"', f'address = "{host.address}"']
-        lines += ['start = "netns"', f'netns = "{host.netns}"']
-        lines += [f"{k} = {str(v).lower()}" for k, v in members.items()]
-    path.write_text("\n".join(lines) + "\n")
-    return path
-
-
 def main() -> int:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -57,7 +46,7 @@ def main() -> int:
     ups: dict[str, list[float]] = {"loopback": [], "namespaces": []}
     with netns.Lab() as lab:
         lab.bridge(list(PLACEMENT))
-        deploy = deploy_file(work / "deploy.toml", lab)
+        deploy = lab.deploy_file(work / "deploy.toml", PLACEMENT)
         for _ in range(pairs):
             for way, flags in (("loopback", ()), ("namespaces", ("--deploy", str(deploy)))):
                 run = swarm(cfg, work, "--mode", "lockstep", "--no-figures", *flags)

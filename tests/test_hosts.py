@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import os
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,25 +16,6 @@ from tests.swarm import swarm_up
 from tests.test_swarm import recorded_vs_simulated
 
 needs_namespaces = pytest.mark.skipif(netns.available() is not None, reason=str(netns.available()))
-
-
-def deploy_file(path: Path, lab: netns.Lab, placement: dict[str, dict], launcher: str) -> Path:
-    """A deployment file putting ``placement[name]`` (``{"agents": [...], "plant": True}``)
-    on the lab's host ``name``."""
-    lines = [f'launcher = "{launcher}"']
-    for name, members in placement.items():
-        host = lab.hosts[name]
-        lines += [
-            "[[hosts]]",
-            f'name = "{name}"',
-            f'address = "{host.address}"',
-            'start = "netns"',
-            f'netns = "{host.netns}"',
-        ]
-        for key, value in members.items():
-            lines.append(f"{key} = {json.dumps(value)}")
-    path.write_text("\n".join(lines) + "\n")
-    return path
 
 
 def in_namespace(pid: int, netns: str) -> bool:
@@ -63,7 +43,7 @@ def test_the_paper_with_every_member_in_its_own_namespace(tmp_path, mode) -> Non
     converges below 1e-9."""
     with netns.Lab() as lab:
         lab.bridge(list(PAPER))
-        deploy = deploy_file(tmp_path / "deploy.toml", lab, PAPER, lab.gateways["10.77.0.0/24"])
+        deploy = lab.deploy_file(tmp_path / "deploy.toml", PAPER, lab.gateways["10.77.0.0/24"])
         args = ["--deploy", str(deploy), "--mode", mode]
         args += ["--duration", "60"] if mode == "lockstep" else ["--speed", "4", "--duration", "14"]
         with swarm_up(EXAMPLES / "paper.toml", tmp_path, *args) as run:
@@ -122,7 +102,7 @@ def test_two_subnets_joined_only_by_a_router(tmp_path, mode, security) -> None:
     with netns.Lab() as lab:
         lab.two_subnets(list(left), list(right))
         placement = {**left, **right, "router": {"router": True, "also": [lab.right_of_router]}}
-        deploy = deploy_file(tmp_path / "deploy.toml", lab, placement, lab.gateways["10.77.1.0/24"])
+        deploy = lab.deploy_file(tmp_path / "deploy.toml", placement, lab.gateways["10.77.1.0/24"])
         args = ["--deploy", str(deploy), "--mode", mode, *([security] if security else [])]
         if mode == "realtime":
             args += ["--speed", "4", "--duration", "14"]
@@ -154,7 +134,7 @@ def test_a_host_cut_off_is_dead_within_the_lease_and_rejoins_when_its_link_is_ba
     placement |= {f"a{i}": {"agents": [i]} for i in (1, 2, 3, 4)}
     with netns.Lab() as lab:
         lab.bridge(list(placement))
-        deploy = deploy_file(tmp_path / "deploy.toml", lab, placement, lab.gateways["10.77.0.0/24"])
+        deploy = lab.deploy_file(tmp_path / "deploy.toml", placement, lab.gateways["10.77.0.0/24"])
         args = ("--deploy", str(deploy), "--speed", str(speed))
         with swarm_up(EXAMPLES / "resilient4.toml", tmp_path, *args) as run:
             run.wait_ready()

@@ -18,12 +18,15 @@ and a lab's leftovers can be found (``ip netns list | grep hb``).
 from __future__ import annotations
 
 import ipaddress
+import json
 import os
 import shutil
 import subprocess
 import uuid
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
 
 from hobs.errors import HobsError
 
@@ -160,6 +163,23 @@ class Lab:
         done = subprocess.run(command, capture_output=True, text=True, timeout=10)
         if done.returncode != 0:
             raise HobsError(f"{' '.join(command)}: {done.stderr.strip()}")
+
+    def deploy_file(
+        self, path: Path, placement: dict[str, dict[str, Any]], launcher: str | None = None
+    ) -> Path:
+        """Write a deployment file (``hobs.deploy.deployment``) putting ``placement[name]``
+        (such as ``{"agents": [1, 2], "plant": True}``) on this lab's host ``name``, started
+        with ``ip netns exec``; the launcher listens on ``launcher`` (default: the root
+        namespace's address on the first subnet)."""
+        launcher = launcher or next(iter(self.gateways.values()))
+        lines = [f'launcher = "{launcher}"']
+        for name, members in placement.items():
+            host = self.hosts[name]
+            lines += ["[[hosts]]", f'name = "{name}"', f'address = "{host.address}"']
+            lines += ['start = "netns"', f'netns = "{host.netns}"']
+            lines += [f"{key} = {json.dumps(value)}" for key, value in members.items()]
+        path.write_text("\n".join(lines) + "\n")
+        return path
 
     def run_in(self, name: str) -> list[str]:
         """The command prefix that runs a program on host ``name``."""
