@@ -61,7 +61,10 @@ def assert_survivors_and_rejoined(run, kills: list[tuple[int, float, float]]) ->
     assert np.all(rel[-1] < 1e-6), rel[-1]
 
 
-REALTIME_KILLS = [(2, 8.0, 14.0), (3, 20.0, 26.0)]
+REALTIME_KILLS = [(2, 8.0, 12.0), (3, 20.0, 26.0)]
+"""Agent 2 is back at 12 s, so that it has converged (13 s at rate 2) when agent 3's
+return is checked at 25 s even if its restart comes late: back at 14 s, it was once at
+1.2e-6 there in CI under load."""
 
 
 def test_realtime_survives_two_agents_killed_and_restarted_in_turn(tmp_path) -> None:
