@@ -130,19 +130,11 @@ def credential(
         return None
     from hobs.deploy import creds
 
-    if identity:
-        place, flag = Path(identity), "--identity"
-    elif entry is not None and entry.get("run"):
-        place, flag = creds.directory(Path(entry["run"])) / want, "the run's credentials"
-    else:
-        raise HobsError(
-            f"--identity: swarm {swarm!r} is over TLS: give an identity directory "
-            f"(RUN/creds/{want} of its run)"
-        )
-    try:
-        return creds.identity(place, swarm)
-    except HobsError as exc:
-        raise HobsError(f"{flag}: {exc}") from None
+    run = Path(entry["run"]) if entry and entry.get("run") else None
+    missing = (
+        f"swarm {swarm!r} is over TLS: give an identity directory (RUN/creds/{want} of its run)"
+    )
+    return creds.find(identity, run, want, swarm, missing)
 
 
 def refusal(who: Credential | None, operation: str, key: str) -> str | None:

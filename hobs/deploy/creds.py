@@ -247,6 +247,21 @@ class Credential:
         return Security(self.identity, policy)
 
 
+def find(given: str | None, run: Path | None, subject: str, swarm: str, missing: str) -> Credential:
+    """The identity directory ``given`` (``--identity``), else ``subject``'s in ``run``'s
+    credentials; ``missing`` is the error when there is neither. Errors name which one."""
+    if given:
+        place, flag = Path(given), "--identity"
+    elif run is not None:
+        place, flag = directory(run) / subject, "the run's credentials"
+    else:
+        raise HobsError(f"--identity: {missing}")
+    try:
+        return identity(place, swarm)
+    except HobsError as exc:
+        raise HobsError(f"{flag}: {exc}") from None
+
+
 def identity(place: Path, swarm: str | None = None) -> Credential:
     """The identity directory ``place``: its certificate's subject (with ``swarm``, it must
     be that swarm's), its key (readable by its owner only) and CA. Raises ``HobsError``

@@ -141,16 +141,10 @@ def security(
     from hobs.protocol import access
 
     wanted = access.subject_of(role, ident)
-    if args.identity:
-        place, flag = Path(args.identity), "--identity"
-    elif run is not None:
-        place, flag = creds.directory(run) / wanted, "the run's credentials"
-    else:
-        raise HobsError("--identity: the swarm is over TLS: give this process's identity directory")
-    try:
-        credential = creds.identity(place, swarm)
-    except HobsError as exc:
-        raise HobsError(f"{flag}: {exc}") from None
+    missing = "the swarm is over TLS: give this process's identity directory"
+    credential = creds.find(args.identity, run, wanted, swarm, missing)
+    flag = "--identity" if args.identity else "the run's credentials"
+    place = credential.place
     if credential.subject != wanted:
         raise HobsError(f"{flag}: {place} is {credential.subject}'s identity, not {wanted}'s")
     if credential.agents != m:
