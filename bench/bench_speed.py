@@ -17,7 +17,10 @@ side in the same run, since the machine is shared and noisy:
 - ``handlers``: the bare exchange for m = 3 three ways, twice each, alternating: blocking
   receives on one channel per neighbour (the floor), one Zenoh callback thread per
   neighbour completing the round on whichever brings the last z (an agent's way), and one
-  inbox key per process that every neighbour puts to (one channel, one thread).
+  inbox key per process that every neighbour puts to (one channel, one thread);
+- ``inline``: the Python of one lockstep iteration in one quiet process, no Zenoh: agent 2
+  of ``paper.toml`` (two neighbours) decoding their two z, its node's step and encoding
+  its next z, against a stand-in port that only counts the puts.
 
 From ``HUB_FROM`` agents on a swarm is laid out as a hub (every member a client of one Zenoh
 router) unless told otherwise; there every part runs both layouts, each against the floor of
@@ -252,6 +255,71 @@ def realtime(config: Path, work: Path, *args: str) -> dict:
     }
 
 
+def inline_cost(q: int = 400, repeats: int = 15) -> tuple[float, float]:
+    """Median microseconds of an iteration's Python in this quiet process: decoding the two
+    neighbours' z of agent 2 of ``paper.toml`` (``Wire.reader``, as its port does), and
+    its shell and node taking them, stepping and encoding the next z (the put is a
+    stand-in)."""
+    import numpy as np
+
+    import hobs.config
+    from hobs.agent.process import AgentSettings, AgentShell
+    from hobs.core.design import build
+    from hobs.protocol.keys import Keys
+    from hobs.protocol.messages import GraphUpdate, GraphVersion, Wire, Z
+
+    text = (ROOT / "hobs" / "examples" / "paper.toml").read_text().replace("q = 45", f"q = {q}")
+    with tempfile.NamedTemporaryFile("w", suffix=".toml", delete=False) as f:
+        f.write(text)
+    design = build(hobs.config.load(Path(f.name)))
+    os.unlink(f.name)
+
+    class StandIn:
+        keys, mode, last_beat = Keys("bench"), "lockstep", None
+        wire, lock, puts = Wire.of("bench", design), threading.RLock(), 0
+
+        def publish_payload(self, key: str, payload: bytes, **_: object) -> None:
+            self.puts += 1
+
+        def publish(self, key: str, msg: object, **_: object) -> bytes:
+            self.puts += 1
+            return b""
+
+        def on_loop(self, fn: object, *args: object) -> None:
+            pass
+
+        def subscribe(self, *args: object, **kwargs: object) -> None:
+            pass
+
+        def fail(self, why: str) -> None:
+            raise RuntimeError(why)
+
+    def once() -> tuple[float, float]:
+        port = StandIn()
+        shell = AgentShell(port, design, AgentSettings(agent=2))  # type: ignore[arg-type]
+        graph = GraphVersion(1, 0.0, [[1, 2], [1, 2, 3], [2, 3]], [], "bench")
+        shell.node.on_graph(GraphUpdate([graph], horizon=1e9))
+        shell.node.start([1, 2, 3])
+        shell.node.on_samples(0, np.zeros((design.event_samples, 1)))
+        wire, read = port.wire, port.wire.reader(Z)
+        sent = [
+            [(port.keys.z(s, 1, k), wire.z(s, 1, k, 0.5, np.full(design.n, s / 7))) for s in (1, 3)]
+            for k in range(q - 1)
+        ]
+        t0 = time.perf_counter()
+        got = [[read(key, payload) for key, payload in pair] for pair in sent]
+        t1 = time.perf_counter()
+        for pair in got:
+            for msg in pair:
+                shell.on_z(msg)
+        t2 = time.perf_counter()
+        assert shell.node.counts["iterations"] == q - 1 and port.puts == q
+        return (t1 - t0) / (q - 1) * 1e6, (t2 - t1) / (q - 1) * 1e6
+
+    runs = [once() for _ in range(repeats)]
+    return statistics.median(r[0] for r in runs), statistics.median(r[1] for r in runs)
+
+
 def describe(run: dict) -> str:
     def num(x: float | None, spec: str) -> str:
         return "none" if x is None else format(x, spec)
@@ -351,7 +419,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parts = ("floor", "lockstep", "realtime", "load", "scale", "idle", "handlers")
+    parts = ("floor", "lockstep", "realtime", "load", "scale", "idle", "handlers", "inline")
     parser.add_argument("--part", action="append", choices=parts, help="(default: all)")
     parser.add_argument("--quick", action="store_true", help="fewer rounds, shorter runs")
     parser.add_argument("--m", type=int, action="append", help="only these m (default 3 10 30)")
@@ -465,6 +533,13 @@ def main() -> int:
                 f"bare exchange, m = 3, {style} (plain TCP)",
                 f"{bare['period'] * 1e6:.0f} us a round, cpu {bare['cpu_per_round'] * 1e6:.0f} us",
             )
+
+    if "inline" in chosen:
+        decode, step = inline_cost()
+        row(
+            "one iteration's Python, quiet, no Zenoh: decode 2 z / node + encode",
+            f"{decode + step:.1f} us = {decode:.1f} + {step:.1f} us",
+        )
 
     print()
     print("| measured | value | limit | status |")

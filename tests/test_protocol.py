@@ -142,14 +142,23 @@ FIELDS = {
 }
 
 
-@settings(max_examples=400, deadline=None)
-@given(fields=st.fixed_dictionaries({}, optional=FIELDS), j=st.sampled_from(["1", "2", "31"]))
-def test_the_fast_z_path_takes_exactly_what_the_checks_take(fields, j: str) -> None:
+CHUNKS = ["1", "2", "3", "02", "0", "9", "31", "45", "", "x", "+1", " 2", "\u0663", "\u00b2"]
+"""Key chunks: digits, too large, empty, not digits, digits that are not ASCII."""
+
+
+@settings(max_examples=1000, deadline=None)
+@given(
+    fields=st.fixed_dictionaries({}, optional=FIELDS),
+    label=st.sampled_from(["2", *CHUNKS]),
+    j=st.sampled_from(["1", "2", "31", *CHUNKS]),
+    k=st.sampled_from(["3", *CHUNKS]),
+)
+def test_the_fast_z_path_takes_exactly_what_the_checks_take(fields, label, j, k) -> None:
     """The hot path's one-step check accepts a z only if every check accepts it, and then
     gives the same z; everything else goes to the checks, which say what is wrong."""
     wire = Wire("demo", n=4, outputs=[1, 1, 1], q=45, events=30)
     payload = body(**fields)
-    chunks = ("agent", "2", "z", j, "3")
+    chunks = ("agent", label, "z", j, k)
     fast = wire._well_formed_z(chunks, payload)
     try:
         checked = wire._checked_z(chunks, payload)

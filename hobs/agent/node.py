@@ -84,6 +84,9 @@ class AgentNode:
         self.counts: Counter[str] = Counter()
         self.listening: set[int] = set()
         self.neighbors_used: list[int] = []
+        self._neighbor_lists: dict[tuple[int, int], list[int]] = {}
+        """``N_i(tau_k)`` by ``(event, k)``, as ``_neighbors`` found it; emptied whenever the
+        graph, or whether it may still change, does."""
         self.opened = (0, 0)
         """Realtime: the latest ``(event, iteration)`` whose slot has opened."""
         self.separated: set[int] = set()
@@ -254,6 +257,7 @@ class AgentNode:
         horizon = self.timeline.horizon
         if not self.timeline.update(update) and self.timeline.horizon == horizon:
             return False
+        self._neighbor_lists.clear()
         self._update_listening()
         self._progress()
         return True
@@ -292,6 +296,7 @@ class AgentNode:
 
     def on_topology_alive(self, alive: bool) -> None:
         self.topology_alive = alive
+        self._neighbor_lists.clear()
         self._progress()
 
     def on_slot(self, j: int, k: int, deadline: bool = False) -> None:
@@ -342,11 +347,16 @@ class AgentNode:
 
     def _neighbors(self, k: int) -> list[int] | None:
         """``N_i(tau_k)``, or None while it may still change (lockstep only)."""
+        key = (self.event, k)
+        known = self._neighbor_lists.get(key)
+        if known is not None:
+            return known
         t = self.tau_k(k)
         if self.lockstep and self.topology_alive and not self.timeline.final(t):
             return None
         lists = self.timeline.neighbors(self.id, t)
-        return [self.id] if lists is None else lists
+        self._neighbor_lists[key] = known = [self.id] if lists is None else lists
+        return known
 
     def _available(self, k: int) -> list[int]:
         """Realtime: the neighbours of iteration ``k`` whose ``z(k-1)`` is in."""
@@ -365,9 +375,12 @@ class AgentNode:
         if neighbors is None:
             return None
         box = self.inbox.get((self.event, k - 1), {})
-        use = [s for s in neighbors if s in box and s not in self.separated]
-        waiting = [s for s in neighbors if s not in box and self._awaited(s)]
-        return None if waiting else use
+        missing = [s for s in neighbors if s not in box]
+        if missing and any(self._awaited(s) for s in missing):
+            return None
+        if missing or self.separated:
+            return [s for s in neighbors if s in box and s not in self.separated]
+        return neighbors
 
     def expect(self, agent: int, event: int) -> None:
         """A joiner said it sends its z from ``event`` on: wait for it from there."""
@@ -420,11 +433,10 @@ class AgentNode:
         j, k = self.event, self.done + 1
         if k == 1:
             self.est.start_window(self.snapshots.pop(j))
-        box = self.inbox[(j, k - 1)]
+        box = self.inbox.pop((j, k - 1))
         senders = sorted(senders) if self.id in senders else sorted([*senders, self.id])
         self.neighbors_used = senders
-        z = self.est.iterate(np.stack([box[s] for s in senders]))
-        del self.inbox[(j, k - 1)]
+        z = self.est.iterate(np.array([box[s] for s in senders]))
         self.used[(j, k - 1)] = senders
         self.done = k
         self.counts["iterations"] += 1
@@ -441,6 +453,7 @@ class AgentNode:
             return
         self.event, self.done = j + 1, 0
         self.used = {key: s for key, s in self.used.items() if key[0] == j}
+        self._neighbor_lists.clear()
         self.timeline.forget_before(self.tau_k(1) - d.T)
         self._send_initial()
         self._update_listening()

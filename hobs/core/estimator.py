@@ -88,6 +88,8 @@ class AgentEstimator:
         """``x_i`` at the last event (``x_i(0)`` before the first)."""
         self.z: np.ndarray | None = None
         self._offset: np.ndarray | None = None
+        self._weights: dict[int, np.ndarray] = {}
+        """The averaging row ``1/m_i(k)`` by ``m_i(k)``."""
         self._to_window = expA_rest
         """``e^{A (t_j - tau - s)}``, ``s`` the time of ``estimate``: ``e^{A (T - tau)}`` but after a join."""
 
@@ -129,7 +131,10 @@ class AgentEstimator:
 
     def iterate(self, neighbor_z: np.ndarray) -> np.ndarray:
         """``z_i(k)`` from the ``z_s(k-1)`` of the neighbours in ``N_i(tau_k)`` (rows of ``neighbor_z``)."""
-        weights = np.full((1, neighbor_z.shape[0]), 1.0 / neighbor_z.shape[0])
+        count = neighbor_z.shape[0]
+        weights = self._weights.get(count)
+        if weights is None:
+            weights = self._weights[count] = np.full((1, count), 1.0 / count)
         self.z = estimator_step(weights, neighbor_z, self._P, self._offset)[0]
         return self.z
 

@@ -181,15 +181,32 @@ class Link:
         assert inbox is not None
         return zenoh.handlers.Callback(lambda item: inbox.push(handler, item), indirect=True)
 
-    def _locked(self, handler: Callable[[str, bytes], None]) -> Callable[[Any], None]:
+    def _inline(self, handler: Callable[[str, bytes], None]) -> Callable[[zenoh.Sample], None]:
+        """``handler(key, payload)`` on Zenoh's thread, holding the lock (``run_handler``
+        written out: this is every z's path)."""
         lock, inbox = self.lock, self.inbox
+        assert inbox is not None
 
-        def deliver(item: tuple[str, bytes]) -> None:
+        def on_sample(sample: zenoh.Sample) -> None:
             with lock:
                 if not inbox.closed:
-                    run_handler(handler, *item)
+                    try:
+                        handler(str(sample.key_expr), sample.payload.to_bytes())
+                    except Exception:
+                        log.exception(
+                            "handler %s failed", getattr(handler, "__qualname__", handler)
+                        )
 
-        return deliver
+        return on_sample
+
+    def _queued(self, handler: Callable[[str, bytes], None]) -> Callable[[zenoh.Sample], None]:
+        inbox = self.inbox
+        assert inbox is not None
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            inbox.push(handler, (str(sample.key_expr), sample.payload.to_bytes()))
+
+        return on_sample
 
     # -- declarations --------------------------------------------------------------------
     def subscribe(
@@ -200,11 +217,7 @@ class Link:
         handler; several handlers on one key each get every sample."""
         if (key, handler) in self._subscriptions:
             return
-        inbox = self.inbox
-        deliver = self._locked(handler) if inline else (lambda item: inbox.push(handler, item))
-
-        def on_sample(sample: zenoh.Sample) -> None:
-            deliver((str(sample.key_expr), sample.payload.to_bytes()))
+        on_sample = self._inline(handler) if inline else self._queued(handler)
 
         sub = self.session.declare_subscriber(
             key, zenoh.handlers.Callback(on_sample, indirect=True)

@@ -273,10 +273,11 @@ class Port:
         if (key, handler) in self._subscribed:
             return
         self._subscribed.add((key, handler))
+        read = self.wire.reader(kinds) or (lambda k, payload: self.decode(kinds, k, payload))
 
         def deliver(k: str, payload: bytes) -> None:
             try:
-                msg = self.decode(kinds, k, payload)
+                msg = read(k, payload)
             except Rejected as exc:
                 self.reject(k, exc)
                 return

@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import msgpack
 import numpy as np
@@ -54,8 +54,11 @@ class Clock:
     """The agents alive when the stream started: they take part from event 1."""
 
 
-@dataclass(frozen=True)
-class Z:
+class Z(NamedTuple):
+    """``z_agent(k)`` of event ``j``, sent for iteration time ``t``. A named tuple, not a
+    frozen dataclass like the others: one is built for every z received, and a frozen
+    dataclass takes four times as long to build (1.3 us against 0.3)."""
+
     agent: int
     j: int
     k: int
@@ -144,6 +147,10 @@ class ControlWire:
             raise TypeError(f"{type(msg).__name__} is not a control-plane message")
         return self.control(msg, sender, next_seq() if getattr(msg, "CONTROL", False) else None, t)
 
+    def reader(self, kinds: type | tuple[type, ...]) -> Callable[[str, bytes], Any] | None:
+        """A quicker decoder of ``kinds`` messages than ``decode`` (None: there is none)."""
+        return None
+
     def decode(self, kinds: type | tuple[type, ...], key: str, payload: bytes) -> Envelope:
         """The message on ``key``: one of ``kinds``, checked; raises ``Rejected``."""
         if kinds in STATUS_CLASSES:
@@ -197,6 +204,8 @@ class Wire(ControlWire):
         self.outputs = outputs
         self.q = q
         self.events = events
+        self._z_from = [f"agent/{i}" for i in range(len(outputs) + 1)]
+        self._z_shape = [n]
 
     @classmethod
     def of(cls, swarm: str, design: Any) -> Wire:
@@ -218,6 +227,15 @@ class Wire(ControlWire):
         if kind is GraphUpdate:
             return self.graph(msg)
         return super().encode(msg, sender, next_seq, t)
+
+    def reader(self, kinds: type | tuple[type, ...]) -> Callable[[str, bytes], Any] | None:
+        """A decoder of ``kinds`` messages straight to the message, for kinds without a
+        sequence number where that is quicker than ``decode`` (z: the hot path); None
+        for the others."""
+        if kinds is Z:
+            keys = self.keys
+            return lambda key, payload: self.read_z(keys.parse(key) or (), payload)
+        return None
 
     def decode(self, kinds: type | tuple[type, ...], key: str, payload: bytes) -> Envelope:
         if kinds is Z:
@@ -338,27 +356,31 @@ class Wire(ControlWire):
         """A ``z`` that passes every check of ``read_z``, in a few steps; None for anything
         else, which ``read_z`` then checks one by one to say what is wrong with it."""
         try:
-            if len(chunks) != 5 or not all(_digits(c) for c in (chunks[1], chunks[3], chunks[4])):
+            if len(chunks) != 5:
                 return None
-            agent, j, k = int(chunks[1]), int(chunks[3]), int(chunks[4])
+            _, label, _, event, iteration = chunks
+            digits = label + event + iteration  # each nonempty, or int() below raises
+            if not (digits.isascii() and digits.isdigit()):
+                return None
+            agent, j, k = int(label), int(event), int(iteration)
             body = msgpack.unpackb(payload, raw=False, strict_map_key=True)
             field, t, bj, bk = body["z"], body["t"], body["j"], body["k"]
             data = field["data"]
             if not (
-                body["v"] == codec.VERSION
+                1 <= agent <= self.m
+                and body["v"] == codec.VERSION
                 and body["kind"] == "z"
                 and body["swarm"] == self.swarm
-                and body["from"] == f"agent/{agent}"
+                and body["from"] == self._z_from[agent]
                 and type(bj) is int
                 and type(bk) is int
                 and bj == j
                 and bk == k
-                and 1 <= agent <= self.m
                 and 0 <= k < self.q
                 and 1 <= j <= self.events
                 and type(t) is float
                 and field["dtype"] == codec.FLOAT
-                and field["shape"] == [self.n]
+                and field["shape"] == self._z_shape
                 and type(data) is bytes
                 and len(data) == 8 * self.n
             ):
