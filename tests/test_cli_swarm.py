@@ -55,3 +55,22 @@ def test_list_logs_pause_resume_and_down_act_on_the_swarm_they_name(tmp_path) ->
     )
     finished = run.hobs("logs", "plant", "--run", str(run.out), "--lines", "1")
     assert finished.returncode == 0 and "plant/0 INFO stopping" in finished.stdout
+
+
+@pytest.mark.untimed
+def test_a_fault_after_the_runs_end_is_said_not_to_happen(tmp_path) -> None:
+    """A scripted fault the run ends before is a warning of the summary (and of the start),
+    not a silent no-op; faults within the run still happen."""
+    with swarm_up(
+        EXAMPLES / "paper.toml", tmp_path, "--duration", "3", "--kill", "2@1", "--kill", "3@8"
+    ) as run:
+        assert run.wait(timeout=90) == 0
+    summary = json.loads((run.out / "summary.json").read_text())
+    assert [f.split(": ", 1)[1].split(" (")[0] for f in summary["faults_injected"]] == [
+        "kill agent/2"
+    ]
+    late = [w for w in summary["warnings"] if w["kind"] == "fault_after_end"]
+    assert [w["message"] for w in late] == [
+        "kill agent/3 at t = 8 s comes after the run's end (t = 3 s): not injected"
+    ]
+    assert any("kill agent/3 at t = 8 s comes after the run's end" in line for line in run.stderr)

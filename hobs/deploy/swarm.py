@@ -896,7 +896,16 @@ class Swarm:
         stands still while the plant is down or stopped, so a fault that restarts or
         continues it happens at once."""
         clock = self.clock
-        pending = sorted(faults, key=lambda f: f.at)
+        end = self.design.duration
+        for fault in faults:
+            if fault.at > end and fault.action != "heal":  # a heal after the end: cut there
+                message = (
+                    f"{fault.describe()} at t = {fault.at:g} s comes after the run's end "
+                    f"(t = {end:g} s): not injected"
+                )
+                self.warn("fault_after_end", message, fault.at)
+                log.warning("%s", message)
+        pending = sorted((f for f in faults if f.at <= end), key=lambda f: f.at)
         while pending:
             k = self.sample_of(pending[0].at)
             batch = [f for f in pending if self.sample_of(f.at) == k]
