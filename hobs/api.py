@@ -45,8 +45,17 @@ def load(source: str | Path | Mapping[str, Any], **overrides: object) -> Config:
         data = {"name": "swarm", **source}
         for table, fields in overrides.items():
             data[table] = {**data.get(table, {}), **fields} if isinstance(fields, dict) else fields
-        return config.parse(data)
-    return config.load(source, **overrides)
+        return _faults_checked(config.parse(data))
+    return _faults_checked(config.load(source, **overrides))
+
+
+def _faults_checked(cfg: Config) -> Config:
+    """``cfg``, once its ``[[faults]]`` name members it has (as ``hobs swarm up`` and every
+    command check them): a fault on agent 9 of 3 fails here, not when a swarm starts."""
+    from hobs.deploy.faults import from_config
+
+    from_config(cfg)
+    return cfg
 
 
 def design(
@@ -65,7 +74,7 @@ def design(
     if isinstance(source, Design):
         return source
     if isinstance(source, Config):
-        return build(source)
+        return build(_faults_checked(source))
     if hasattr(source, "A") and not isinstance(source, (str, Path, Mapping)):
         if outputs is None:
             raise ConfigError("outputs", "a state-space model needs the agents' C_i")

@@ -60,3 +60,32 @@ def test_a_simulation_written_by_the_cli_opens_as_the_same_run(tmp_path) -> None
     frame = opened.to_pandas()
     assert list(frame.columns[:3]) == ["t", "agent", "relative_error"] and len(frame) == 5 * 3
     assert np.allclose(frame["relative_error"], opened.errors().reshape(-1))
+
+
+@pytest.mark.parametrize(
+    ("fault", "said"),
+    [
+        (
+            "kill = 9",
+            "faults[1].kill: '9' is not an agent (agents are 1..3) nor plant, topology, "
+            "recorder or router/N",
+        ),
+        (
+            "partition = [[1, 7]]\nuntil = 3.0",
+            "faults[1].partition: 7 is not an agent (agents are 1..3)",
+        ),
+    ],
+)
+def test_a_fault_on_a_member_the_swarm_lacks_fails_the_api_as_the_cli(
+    tmp_path, capsys, fault: str, said: str
+) -> None:
+    """``load``, ``design`` and ``simulate`` refuse it with the line ``hobs design`` and
+    ``hobs swarm up`` print, instead of simulating as if the fault were not there."""
+    path = tmp_path / "bad.toml"
+    path.write_text((EXAMPLES / "paper.toml").read_text() + f"\n[[faults]]\nat = 2.0\n{fault}\n")
+    for call in (hobs.load, hobs.design, hobs.simulate):
+        with pytest.raises(ConfigError) as exc:
+            call(path)
+        assert str(exc.value) == said, call.__name__
+    assert main(["design", str(path)]) == 2
+    assert capsys.readouterr().err == f"hobs: error: {said}\n"
