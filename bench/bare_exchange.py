@@ -9,7 +9,7 @@ agent does in a lockstep iteration; the keys are the swarm's z keys (one per eve
 iteration), the session config is the swarm's (TLS, the access policy), the payload a z of
 ``n`` float64. No hobs code runs in the loop: only the config comes from hobs. Prints one JSON
 line: the median and 99th percentile period, and the process's CPU (user + system, every
-thread) per round over the measured rounds.
+thread) per round over the measured rounds, and its peak resident memory.
 """
 
 from __future__ import annotations
@@ -36,7 +36,11 @@ def cpu() -> float:
 
 
 def report(marks: list[float], cpu_marks: list[float], rounds: int) -> int:
-    """Print the one JSON line: median and 99th percentile period, CPU per round."""
+    """Print the one JSON line: median and 99th percentile period, CPU per round, and the
+    process's peak resident memory (what Python and a Zenoh session take, with no numpy
+    and no hobs)."""
+    import resource
+
     gaps = sorted(b - a for a, b in zip(marks[WARMUP:], marks[WARMUP + 1 :], strict=False))
     print(
         json.dumps(
@@ -44,6 +48,7 @@ def report(marks: list[float], cpu_marks: list[float], rounds: int) -> int:
                 "median": statistics.median(gaps),
                 "p99": gaps[int(0.99 * len(gaps))],
                 "cpu_per_round": (cpu_marks[1] - cpu_marks[0]) / (rounds - WARMUP),
+                "peak_rss_kb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
             }
         )
     )

@@ -118,6 +118,7 @@ def floor(
         "period": statistics.median(o["median"] for o in outs),
         "p99": statistics.median(o["p99"] for o in outs),
         "cpu_per_round": statistics.median(o["cpu_per_round"] for o in outs),
+        "peak_rss_mb": max(o["peak_rss_kb"] for o in outs) / 1024,
     }
 
 
@@ -253,6 +254,19 @@ def realtime(config: Path, work: Path, *args: str) -> dict:
         "rss_kb": max(a["peak_rss_kb"] for a in agents),
         "memory": run["memory"],
     }
+
+
+def imported_rss_mb() -> float:
+    """The resident memory of a Python that has imported what every agent needs, and no
+    more: the floor of an agent's RSS before it opens a session."""
+    code = (
+        "import numpy, zenoh, msgpack, asyncio; from pathlib import Path; "
+        "print(next(l.split()[1] for l in Path('/proc/self/status').read_text().splitlines()"
+        " if l.startswith('VmRSS')))"
+    )
+    env = {**os.environ, "OPENBLAS_NUM_THREADS": "1"}
+    out = subprocess.run([PYTHON, "-c", code], capture_output=True, text=True, env=env, check=True)
+    return int(out.stdout) / 1024
 
 
 def inline_cost(q: int = 400, repeats: int = 15) -> tuple[float, float]:
@@ -517,6 +531,16 @@ def main() -> int:
                 "<= 40 MB",
                 mem.get("pss", 1e9) <= 40,
             )
+
+        bare = floor(30, 300, work, hub=True)
+        row(
+            "memory of a bare exchange process, m = 30, hub: peak RSS",
+            f"{bare['peak_rss_mb']:.0f} MB (Python and a Zenoh session: no numpy, no hobs)",
+        )
+        row(
+            "memory of Python with numpy, zenoh, msgpack, asyncio imported: RSS",
+            f"{imported_rss_mb():.0f} MB (no session)",
+        )
 
     if "idle" in chosen:
         for m in sizes:
