@@ -161,17 +161,28 @@ class Run:
 
 
 def simulate(source: Design | str | Path | Mapping[str, Any], duration: float | None = None) -> Run:
-    """The exact reference simulation of a design (or of what ``design`` accepts)."""
+    """The exact reference simulation of a design (or of what ``design`` accepts). The
+    simulator runs no scripted faults: a config's ``[[faults]]`` are named in the
+    summary's ``warnings`` (``faults_not_simulated``)."""
+    from hobs.config import Config
     from hobs.core import theory
     from hobs.core.design import Design
+    from hobs.deploy import faults
     from hobs.report.runs import run_summary
     from hobs.sim.simulator import simulate as run_simulation
 
-    d = source if isinstance(source, Design) else design(source)
+    unsimulated: list[dict[str, Any]] = []
+    if isinstance(source, Design):
+        d = source
+    else:
+        cfg = source if isinstance(source, Config) else load(source)
+        d = design(cfg)
+        unsimulated = faults.not_simulated(faults.from_config(cfg))
     if duration is not None:
         d = d.replace(duration=float(duration))
     traj = run_simulation(d)
-    return Run(d, run_summary(d, theory.analyze(d), traj, source="simulator"), traj)
+    summary = run_summary(d, theory.analyze(d), traj, source="simulator", warnings=unsimulated)
+    return Run(d, summary, traj)
 
 
 def open_run(path: str | Path) -> Run:

@@ -89,3 +89,24 @@ def test_a_fault_on_a_member_the_swarm_lacks_fails_the_api_as_the_cli(
         assert str(exc.value) == said, call.__name__
     assert main(["design", str(path)]) == 2
     assert capsys.readouterr().err == f"hobs: error: {said}\n"
+
+
+def test_a_simulation_of_a_config_with_faults_says_it_ran_none_of_them(tmp_path, capsys) -> None:
+    """The simulator runs no scripted faults: its numbers are the run without them, and
+    the summary says so (API and CLI, printed under the numbers); without faults it says
+    nothing."""
+    path = tmp_path / "faulty.toml"
+    faults = "[[faults]]\nat = 2.0\nkill = 2\n\n[[faults]]\nat = 3.0\npartition = [[1], [2, 3]]\nuntil = 4.0\n"
+    path.write_text((EXAMPLES / "paper.toml").read_text() + "\n" + faults)
+    said = (
+        "the simulator ran none of the config's scripted faults (kill agent/2 at t = 2 s, "
+        "partition 1 | 2,3 at t = 3 s): these are the numbers without them (hobs swarm up "
+        "runs them)"
+    )
+    run = hobs.simulate(path, duration=5)
+    assert run.summary["warnings"] == [{"kind": "faults_not_simulated", "t": None, "message": said}]
+    clean = hobs.simulate(EXAMPLES / "paper.toml", duration=5)
+    assert clean.summary["warnings"] == []
+    assert run.summary["final_relative_error"] == clean.summary["final_relative_error"]
+    assert main(["simulate", str(path), "--duration", "5"]) == 0
+    assert f"warning: {said}" in " ".join(capsys.readouterr().out.split())

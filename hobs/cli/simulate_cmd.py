@@ -18,7 +18,7 @@ from hobs.cli.common import (
     stdout,
 )
 from hobs.core.design import Design
-from hobs.report.summary import dumps
+from hobs.report.summary import dumps, warning_lines
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -58,6 +58,8 @@ def run(args: argparse.Namespace) -> int:
         raise_bad("--agent", f"{args.agent} is not an agent (agents are 1..{design.m})")
     if not 1 <= args.component <= design.n:
         raise_bad("--component", f"{args.component} is not a state component (1..{design.n})")
+    from hobs import config as config_module
+    from hobs.deploy import faults
     from hobs.report.runs import figures, run_summary
     from hobs.sim.simulator import simulate
 
@@ -65,7 +67,8 @@ def run(args: argparse.Namespace) -> int:
     started = time.perf_counter()
     traj = simulate(design)
     wall = time.perf_counter() - started
-    summary = run_summary(design, constants, traj, source="simulator")
+    unsimulated = faults.not_simulated(faults.from_config(config_module.load(args.config)))
+    summary = run_summary(design, constants, traj, source="simulator", warnings=unsimulated)
     written: list[Path] = []
     if args.out or args.plot:
         from hobs.deploy import designs
@@ -117,5 +120,7 @@ def show(design: Design, summary: dict[str, Any], wall: float, written: list[Pat
         f"{fmt(summary['empirical_rate'], 3)}/s (local observers {fmt(summary['observer_rate'], 3)}/s, "
         f"certified {fmt(summary['certified_rate'], 3)}/s, Theorem 1 lambda {fmt(summary['lambda'], 3)}/s)"
     )
+    for line in warning_lines(summary):
+        stdout.print(line, markup=False, soft_wrap=True)
     for path in written:
         stdout.print(f"wrote {path}")

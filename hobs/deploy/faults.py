@@ -91,6 +91,20 @@ def _expand(f: FaultConfig, m: int, field: str) -> list[Fault]:
     return [Fault(f.at, "partition", "network", groups), Fault(f.until, "heal", "network")]
 
 
+def not_simulated(faults: list[Fault]) -> list[dict[str, object]]:
+    """The summary warning of a simulation of a config with scripted ``faults``: the
+    simulator runs none of them (none: no warning)."""
+    done = [f for f in faults if f.action != "heal"]
+    if not done:
+        return []
+    said = ", ".join(f"{f.describe()} at t = {f.at:g} s" for f in done)
+    message = (
+        f"the simulator ran none of the config's scripted faults ({said}): these are the "
+        "numbers without them (hobs swarm up runs them)"
+    )
+    return [{"kind": "faults_not_simulated", "t": None, "message": message}]
+
+
 CLI_FAULT = re.compile(r"^\s*([A-Za-z0-9/]+)\s*@\s*([0-9.eE+-]+)\s*$")
 
 
