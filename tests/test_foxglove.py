@@ -287,6 +287,48 @@ async def test_a_client_is_told_every_channel_and_gets_what_it_subscribed_to(
     ]
 
 
+async def test_a_client_that_subscribes_mid_run_gets_the_graph_in_force(
+    design: Design, server: FoxgloveSink
+) -> None:
+    """The graph may not change for the rest of the run: a client that subscribes after it
+    was published is sent the version in force and the ones announced after it, not the
+    superseded ones, and then what comes, once."""
+    live = Live(server, design)
+    x = np.array([3.0, 2.0, 4.0, 1.0])
+    versions = [
+        (1, 0.0, "[[1, 2], [1, 2, 3], [2, 3]]", "[]", "initial"),
+        (2, 3.0, "[[1, 2], [1, 2], [3]]", "[]", "set 2"),
+        (3, 8.0, "[[1], [2], [3]]", "[]", "set 3"),
+    ]
+    live.row("graph", versions[0])
+    live.row("graph", versions[1])
+    live.row(*truth_row(design, 5, x))  # t = 5 s: version 2 is in force, 3 is to come
+    live.row("graph", versions[2])
+    later = (4, 9.0, "[[1, 2], [1, 2], [3]]", "[]", "set 4")
+    async with connected(server.port) as client:
+        async with asyncio.timeout(BOUND):
+            await client.hello()
+            await client.subscribe(channels.GRAPH)
+            await client.receive(count=2)
+        live.row("graph", later)
+        live.row("graph", versions[2])  # heard again: not sent again
+        async with asyncio.timeout(BOUND):
+            await client.receive(count=3)
+        await asyncio.sleep(0.2)
+        with contextlib.suppress(TimeoutError):
+            async with asyncio.timeout(0.3):
+                await client.receive(count=4)
+
+    def message(v: tuple) -> dict:
+        return channels.graph_message(v[0], v[1], json.loads(v[2]), json.loads(v[3]), v[4])
+
+    assert [m for _, m in client.on(channels.GRAPH)] == [
+        message(versions[1]),
+        message(versions[2]),
+        message(later),
+    ]
+
+
 def test_a_second_server_on_the_same_port_is_refused_in_one_line(server: FoxgloveSink) -> None:
     with pytest.raises(ConfigError) as refused:
         FoxgloveSink("127.0.0.1", server.port)

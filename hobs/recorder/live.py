@@ -7,7 +7,10 @@ foxglove-sdk (an optional extra, imported only here), a unit test's fake is a li
 message's log time is its simulated ``t`` in nanoseconds, as in the MCAP export. Logging
 never blocks the recorder: the server queues up to ``BACKLOG`` messages per client and drops
 a slow client's oldest, and a channel nobody subscribes to encodes nothing. Clients see what
-is logged after they subscribe (the server keeps no history: the recording does).
+is logged after they subscribe (the server keeps no history: the recording does), except
+the graph: a client that subscribes to it mid-run is sent the version in force and any
+announced after it at once (the other subscribers see them again), since a graph that
+changes seldom would otherwise stay blank.
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ import errno
 import json
 import math
 import socket
+from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
@@ -115,9 +119,19 @@ class FoxgloveSink:
     ) -> None:
         require_sdk()
         import foxglove
+        from foxglove.websocket import ServerListener
+
+        sink = self
+
+        class Listener(ServerListener):
+            def on_subscribe(self, client: Any, channel: Any) -> None:  # the server's thread
+                if sink.on_subscribe is not None:
+                    sink.on_subscribe(channel.topic)
 
         self.context = foxglove.Context()
         self.channels: dict[str, Any] = {}
+        self.on_subscribe: Callable[[str], None] | None = None
+        """Called with a topic when a client subscribes to it."""
         self.advertise(topics or {})
         try:
             self.server = foxglove.start_server(
@@ -125,6 +139,7 @@ class FoxgloveSink:
                 host=host,
                 port=port,
                 context=self.context,
+                server_listener=Listener(),
                 message_backlog_size=BACKLOG,
             )
         except RuntimeError as exc:  # "FoxgloveError: Failed to bind port: <the OS's reason>"
@@ -168,8 +183,22 @@ class Live:
         """Estimates ``(agent, t, x)`` by ``j`` whose true state is not in yet."""
         self.newest = -1
         self.graphs: dict[int, tuple] = {}
-        """The graph versions served, by version."""
+        """The graph versions served that are in force or to come, by version."""
+        self.served: set[int] = set()
+        """Every graph version served."""
+        self.now = -math.inf
+        """The latest simulated time of a true state served."""
         sink.advertise(channels.topics([a.id for a in design.agents]))
+        if hasattr(sink, "on_subscribe"):
+            sink.on_subscribe = self.subscribed
+
+    def subscribed(self, topic: str) -> None:
+        """A client subscribed to ``topic``: a graph subscriber is sent the versions in force."""
+        if topic == channels.GRAPH:
+            rows = sorted(list(self.graphs.values()), key=lambda r: (r[1], r[0]))
+            passed = [r for r in rows if r[1] <= self.now]
+            for row in passed[-1:] + [r for r in rows if r[1] > self.now]:
+                self._send_graph(*row)
 
     def row(self, table: str, row: tuple) -> None:
         """One row the recorder adds to ``table`` (other tables are not served)."""
@@ -178,6 +207,7 @@ class Live:
             handler(*row)
 
     def _truth(self, k: int, t: float, x: bytes) -> None:
+        self.now = max(self.now, t)
         state = np.frombuffer(x, "<f8")
         self.sink.log(channels.TRUTH, channels.truth_message(k, t, state.tolist()), t)
         if k % self.event_samples:
@@ -217,9 +247,23 @@ class Live:
 
     def _graph(self, version: int, at: float, neighbors: str, absent: str, reason: str) -> None:
         row = (version, at, neighbors, absent, reason)
-        if self.graphs.get(version) == row:
+        if self.graphs.get(version) == row or (
+            version in self.served and version not in self.graphs
+        ):
             return  # heard again (the recorder asks for the graph, and hears it published)
         self.graphs[version] = row
+        self.served.add(version)
+        self._send_graph(*row)
+        passed = [r for r in self.graphs.values() if r[1] <= self.now]
+        if passed:  # of the versions already in effect only the latest is still in force
+            latest = max(passed, key=lambda r: (r[1], r[0]))
+            for r in passed:
+                if r is not latest:
+                    del self.graphs[r[0]]
+
+    def _send_graph(
+        self, version: int, at: float, neighbors: str, absent: str, reason: str
+    ) -> None:
         message = channels.graph_message(
             version, at, json.loads(neighbors), json.loads(absent), reason
         )
