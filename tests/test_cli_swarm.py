@@ -74,3 +74,20 @@ def test_a_fault_after_the_runs_end_is_said_not_to_happen(tmp_path) -> None:
         "kill agent/3 at t = 8 s comes after the run's end (t = 3 s): not injected"
     ]
     assert any("kill agent/3 at t = 8 s comes after the run's end" in line for line in run.stderr)
+
+
+@pytest.mark.untimed
+def test_a_fault_at_the_very_end_of_a_realtime_run_is_carried_out_without_a_false_warning(
+    tmp_path,
+) -> None:
+    """The launcher's realtime clock waits for a fault at t = duration by the wall clock and
+    then reads a little past the end, which the recorder's clock never reaches: that must
+    not count as a recorder behind."""
+    with swarm_up(EXAMPLES / "paper.toml", tmp_path, "--duration", "3", "--kill", "2@3") as run:
+        assert run.wait(timeout=90) == 0
+    summary = json.loads((run.out / "summary.json").read_text())
+    assert [f.split(": ", 1)[1].split(" (")[0] for f in summary["faults_injected"]] == [
+        "kill agent/2"
+    ]
+    assert "recorder_behind" not in [w["kind"] for w in summary["warnings"]]
+    assert summary["recorder"]["estimates"]["1"] == summary["recorder"]["estimates"]["3"] == 3

@@ -744,7 +744,9 @@ class Swarm:
         """At a normal end: until the recorder has taken everything the run sent (the
         plant's last clock, every finished agent's last estimate, nothing pending), at most
         ``timeout`` seconds (``END_GRACE``). A recorder still working through its backlog is
-        not stopped in the middle of it (under load it lags behind a lockstep run)."""
+        not stopped in the middle of it (under load it lags behind a lockstep run). The
+        plant's last clock is at the run's end, though a realtime fault clock that waited
+        for a fault at the very end reads a little past it."""
         recorder = self.members["recorder/0"]
         finished = [
             m.ident for m in self.members.values() if m.role == "agent" and m.exit_code == 0
@@ -754,7 +756,7 @@ class Swarm:
             status = await self.port.status_of("recorder/0", SETTLE_QUERY)
             if (
                 isinstance(status, RecorderStatus)
-                and status.t >= self.clock.t
+                and status.t >= min(self.clock.t, self.design.duration)
                 and status.pending == 0
                 and all(status.estimates.get(str(i)) == self.design.events for i in finished)
             ):
