@@ -164,6 +164,34 @@ def test_lockstep_waits_out_a_dead_plant(tmp_path) -> None:
     assert recorded_vs_simulated(run.out) < 1e-9
 
 
+@pytest.mark.exact
+@pytest.mark.parametrize("fault", ["--kill", "--stop"])
+def test_a_fault_on_an_agent_that_has_finished_changes_nothing_and_stalls_nothing(
+    tmp_path, fault: str
+) -> None:
+    """Lockstep, 3 s: every agent's last window opens at t = 2.5 s, so an agent is done
+    before a fault at 2.5 s finds it. The run ends as the fault-free one (the simulator's);
+    a kill leaves no warning, a stop without a cont says the agent was left stopped. Before,
+    the topology controller ignored a death after its last window, the launcher waited
+    5 s to see it and cut the run off as stalled (exit 1); a stopped agent, which cannot
+    exit, made the run stalled too."""
+    with swarm_up(
+        EXAMPLES / "paper.toml", tmp_path, "--mode", "lockstep", "--duration", "3", fault, "2@2.5"
+    ) as run:
+        assert run.wait(timeout=60) == 0, "".join(run.stderr)
+    summary = json.loads((run.out / "summary.json").read_text())
+    assert [f.split(": ", 1)[1].split(" (")[0] for f in summary["faults_injected"]] == [
+        f"{fault[2:]} agent/2"
+    ]
+    left_stopped = (
+        "agent/2 was still stopped by a fault when the stream ended (no cont came after the "
+        "stop): stopped"
+    )
+    expected = [] if fault == "--kill" else [("member_stopped", left_stopped)]
+    assert [(w["kind"], w["message"]) for w in summary["warnings"]] == expected
+    assert recorded_vs_simulated(run.out) < 1e-9
+
+
 def test_hobs_swarm_kill_and_restart_act_on_a_running_swarm(tmp_path) -> None:
     with swarm_up(
         EXAMPLES / "resilient4.toml", tmp_path, "--duration", "40", "--speed", "4"

@@ -722,13 +722,22 @@ class Swarm:
             now = time.monotonic()
             if (streamed or agents_done) and not self.pending_restart and not self.acting:
                 over_since = over_since or now
-                if now - over_since >= END_GRACE:
-                    for member in self.running("agent") + self.running("plant"):
+                left = self.running("agent") + self.running("plant")
+                if now - over_since >= END_GRACE or all(m.stopped for m in left):
+                    ended = "stream" if streamed else "last agent"
+                    for member in left:
+                        if member.stopped:  # it cannot finish: waiting for it is no use
+                            self.warn(
+                                "member_stopped",
+                                f"{member.name} was still stopped by a fault when the "
+                                f"{ended} ended (no cont came after the stop): stopped",
+                                self.clock.t,
+                            )
+                            continue
                         self.warn(
                             "member_hung",
                             f"{member.name} was still running {END_GRACE:g} s after the "
-                            f"{'stream' if streamed else 'last agent'} ended (frozen or "
-                            "hung): stopped",
+                            f"{ended} ended (frozen or hung): stopped",
                             self.clock.t,
                         )
                     return None
@@ -770,7 +779,8 @@ class Swarm:
         ``in_grace``: the stream or the agents are done and the others' ``END_GRACE`` is
         running; it ends the run, naming who hung (the deadline would cut it short by as
         long as the last agent took after the end: once in CI, the summary then said
-        "deadline" instead of "the plant hung")."""
+        "deadline" instead of "the plant hung"; and a lockstep run whose stream was over
+        was called stalled, with exit status 1, for an agent a fault had stopped)."""
         clock = self.clock
         if self.acting or self.pending_restart:
             return None
@@ -786,7 +796,7 @@ class Swarm:
                     duration,
                 )
                 return "deadline"
-        if self.mode == "lockstep" and clock.moved_at is not None:
+        if self.mode == "lockstep" and clock.moved_at is not None and not in_grace:
             idle = time.monotonic() - clock.moved_at
             if idle > STALL / 2 and await self._iterating():
                 return None

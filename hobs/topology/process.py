@@ -105,17 +105,20 @@ class Topology:
         it came back: put it in again. Both from the first window after the horizon."""
         if role != "agent" or not 1 <= agent <= self.design.m:
             return
-        if self.controller.default_time() > self.design.duration:
-            return  # the run is over (agents leave when they are done)
+        over = self.controller.default_time() > self.design.duration
+        """No window of the run is left to change (agents leave when they are done): who
+        is alive is still kept (the launcher waits on it), the graph is not changed."""
         if alive:
             self.alive.add(agent)
-            if agent in self.removed:
+            if agent in self.removed and not over:
                 self.removed.discard(agent)
                 self._change(Command("add", agent, None, None, True), "came back")
             return
         if agent not in self.alive:
             return
         self.alive.discard(agent)
+        if over:
+            return
         self.removed.add(agent)
         self._change(Command("remove", agent, None, None, True), "died")
         from hobs.core.resilience import check_loss
