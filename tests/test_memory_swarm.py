@@ -39,9 +39,9 @@ async def test_a_killed_agent_is_taken_out_and_converges_again_when_it_comes_bac
 
 
 def first_event(design, k: int) -> int:
-    """The first event of an agent that joins at sample ``k``: the first whose window is
-    still ahead (under load the join can land inside the window of the event it is in)."""
-    return max(1, -(-(k + design.window_samples) // design.event_samples))
+    """The first event of an agent that joins at sample ``k``: the first whose window opens
+    after ``k`` (under load the join can land inside the window of the event it is in)."""
+    return max(1, (k + design.window_samples) // design.event_samples + 1)
 
 
 async def restarted_agent_2(listen: float | str) -> tuple[np.ndarray, object, MemorySwarm]:

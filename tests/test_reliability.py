@@ -93,8 +93,9 @@ def test_ctrl_c_stops_everything_within_two_seconds_with_a_member_frozen_from_ou
 
 
 def test_a_frozen_plant_ends_a_realtime_run_at_its_end(tmp_path) -> None:
-    """``--stop plant@2`` and never continued: the agents finish by the wall clock, the
-    launcher stops the plant ``END_GRACE`` later and says so in the summary."""
+    """``--stop plant@2`` and never continued: the agents finish by the wall clock; the
+    plant, which cannot end while it is stopped, is stopped at once then (not a grace
+    period later) and the summary says a fault had left it stopped."""
     from hobs.deploy.swarm import END_GRACE
 
     started = time.monotonic()
@@ -106,8 +107,12 @@ def test_a_frozen_plant_ends_a_realtime_run_at_its_end(tmp_path) -> None:
     assert code == 0, "".join(run.stderr)
     assert took < 6 / 2 + END_GRACE + 25  # the run, the grace, start-up, the report: it ends
     warnings = json.loads((run.out / "summary.json").read_text())["warnings"]
-    assert any(w["kind"] == "member_hung" and "plant/0" in w["message"] for w in warnings)
-    assert "plant/0 was still running" in run.stdout
+    said = (
+        "plant/0 was still stopped by a fault when the last agent ended (no cont came after "
+        "the stop): stopped"
+    )
+    assert [w["message"] for w in warnings if w["kind"] == "member_stopped"] == [said]
+    assert said in " ".join(run.stdout.split())
 
 
 @pytest.mark.exact

@@ -165,30 +165,45 @@ def test_lockstep_waits_out_a_dead_plant(tmp_path) -> None:
 
 
 @pytest.mark.exact
-@pytest.mark.parametrize("fault", ["--kill", "--stop"])
+@pytest.mark.parametrize("fault", ["--kill", "--stop", "--restart"])
 def test_a_fault_on_an_agent_that_has_finished_changes_nothing_and_stalls_nothing(
     tmp_path, fault: str
 ) -> None:
     """Lockstep, 3 s: every agent's last window opens at t = 2.5 s, so an agent is done
-    before a fault at 2.5 s finds it. The run ends as the fault-free one (the simulator's);
-    a kill leaves no warning, a stop without a cont says the agent was left stopped. Before,
-    the topology controller ignored a death after its last window, the launcher waited
-    5 s to see it and cut the run off as stalled (exit 1); a stopped agent, which cannot
-    exit, made the run stalled too."""
+    before a fault at 2.5 s finds it, and has exited unless it still lingers for the
+    others. The run ends as the fault-free one (the simulator's), and says what the fault
+    did: a kill nothing more, a stop that the agent was left stopped, a restart that the
+    new agent had nothing left to join; a kill or stop that found the agent gone, that it
+    was not carried out. Before, the topology controller ignored a death after its last
+    window, the launcher waited 5 s to see it and cut the run off as stalled (exit 1); a
+    stopped agent, which cannot exit, made the run stalled too; the restarted one redid
+    event 3 alone from w_i(0), its estimate replacing the first one in the recording
+    (final error 1.72 instead of 0.0171, no warning); and a fault not carried out was not
+    said at all."""
     with swarm_up(
         EXAMPLES / "paper.toml", tmp_path, "--mode", "lockstep", "--duration", "3", fault, "2@2.5"
     ) as run:
         assert run.wait(timeout=60) == 0, "".join(run.stderr)
     summary = json.loads((run.out / "summary.json").read_text())
-    assert [f.split(": ", 1)[1].split(" (")[0] for f in summary["faults_injected"]] == [
-        f"{fault[2:]} agent/2"
-    ]
+    done = [f.split(": ", 1)[1].split(" (")[0] for f in summary["faults_injected"]]
+    said = [(w["kind"], w["message"]) for w in summary["warnings"]]
+    action = fault[2:]
     left_stopped = (
         "agent/2 was still stopped by a fault when the stream ended (no cont came after the "
         "stop): stopped"
     )
-    expected = [] if fault == "--kill" else [("member_stopped", left_stopped)]
-    assert [(w["kind"], w["message"]) for w in summary["warnings"]] == expected
+    if done:
+        assert done == [f"{action} agent/2"]
+        assert said == ([("member_stopped", left_stopped)] if action == "stop" else [])
+    else:
+        assert action != "restart"  # a restart starts the agent whether or not it ran
+        assert said == [
+            (
+                "fault_not_done",
+                f"{action} agent/2 at t = 2.5 s was not carried out: agent/2 had done its "
+                "work and exited",
+            )
+        ]
     assert recorded_vs_simulated(run.out) < 1e-9
 
 

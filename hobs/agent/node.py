@@ -139,14 +139,17 @@ class AgentNode:
 
     def join(self, k: int) -> None:
         """Join a running swarm at sample ``k`` with the initial estimates: the first event
-        whose window is still ahead is this agent's first."""
+        whose window opens after sample ``k`` is this agent's first. Not one that opens at
+        ``k``: its ``w_i(t_j - tau)`` would be ``w_i(0)``, no sample seen, and in lockstep
+        the others have already done it (they are at rest at ``k`` only once every event
+        whose window opens by ``k`` is done), so a restarted agent would redo it alone."""
         if self.started:
             return
         d = self.design
         self.started = True
         self.joined_at = k
         self.next_sample = k
-        self.event = max(1, -(-(k + d.window_samples) // d.event_samples))
+        self.event = max(1, (k + d.window_samples) // d.event_samples + 1)
         self.joined_event = self.event
         self.done = 0
         if self.resume_from is None:

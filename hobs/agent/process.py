@@ -262,6 +262,10 @@ class AgentShell:
             if self.node.speaks_from > self.node.event
             else "",
         )
+        if self.node.finished:
+            log.info("the run's last window opened before this agent could join: nothing to do")
+            self.port.on_loop(self.finished.set)
+            return
         if not self.lockstep and self.clock is not None:
             self._schedule_slot()
         if self.node.roll_call:

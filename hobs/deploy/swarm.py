@@ -758,7 +758,9 @@ class Swarm:
         for a fault at the very end reads a little past it."""
         recorder = self.members["recorder/0"]
         finished = [
-            m.ident for m in self.members.values() if m.role == "agent" and m.exit_code == 0
+            m.ident
+            for m in self.members.values()
+            if m.role == "agent" and m.exit_code == 0 and self._sent_last_estimate(m)
         ]
         deadline = time.monotonic() + (END_GRACE if timeout is None else timeout)
         while recorder.running and time.monotonic() < deadline:
@@ -772,6 +774,18 @@ class Swarm:
                 return True
             await asyncio.sleep(CATCH_UP_POLL)  # a status is asked for, never announced
         return not recorder.running
+
+    def _sent_last_estimate(self, agent: Member) -> bool:
+        """Whether an agent that exited normally sent its estimate of the run's last event:
+        one restarted after the last window opened exits with nothing to do (its last
+        status says so; without one, it is taken to have)."""
+        from hobs.deploy.member import final_status_file
+
+        try:
+            status = json.loads(final_status_file(self.plan.out, "agent", agent.ident).read_text())
+            return status["counts"].get("events", 0) > 0 and status["event"] == self.design.events
+        except (OSError, ValueError, KeyError, TypeError, AttributeError):
+            return True
 
     async def overdue(self, in_grace: bool = False) -> str | None:
         """Whether the run is past its end by the clock: ``"deadline"`` in realtime,
@@ -842,14 +856,14 @@ class Swarm:
                 return Acted(False, f"no member {fault.target}")
             if fault.action == "kill":
                 if not member.running:
-                    return Acted(False, f"{member.name} is not running")
+                    return Acted(False, self._not_running(member))
                 if member.stopped:
                     self.signal(member, signal.SIGCONT)
                 self.signal(member, signal.SIGKILL)
                 done = f"kill {member.name} ({member.process})"
             elif fault.action in ("stop", "cont"):
                 if not member.running:
-                    return Acted(False, f"{member.name} is not running")
+                    return Acted(False, self._not_running(member))
                 self.signal(member, signal.SIGSTOP if fault.action == "stop" else signal.SIGCONT)
                 member.stopped = fault.action == "stop"
                 done = f"{fault.action} {member.name} ({member.process})"
@@ -869,6 +883,12 @@ class Swarm:
         self.faults_done.append(f"t = {self.sim_time:.6g} s: {done}")
         log.warning("fault at t = %.6g s: %s", self.sim_time, done)
         return Acted(True, done)
+
+    @staticmethod
+    def _not_running(member: Member) -> str:
+        if member.exit_code == 0:
+            return f"{member.name} had done its work and exited"
+        return f"{member.name} is not running"
 
     def publish_fault(self, fault: Fault, detail: str, wall: float) -> None:
         """``FaultRecord`` on ``fault`` at the fault's simulated time (for the recording)."""
@@ -936,8 +956,12 @@ class Swarm:
             for fault in batch:
                 self.sim_time = fault.at if held else max(self.sim_time, clock.t)
                 seen_dead = await self.seen_dead(fault.target) if held else False
-                await self.act(fault)
-                if held:
+                acted = await self.act(fault)
+                if not acted.ok:
+                    message = f"{fault.describe()} at t = {fault.at:g} s was not carried out: {acted.detail}"
+                    self.warn("fault_not_done", message, fault.at)
+                    log.warning("%s", message)
+                elif held:
                     await self.settle(fault, seen_dead)
             if self.mode == "lockstep":
                 self.release(k)  # also a hold not reached yet, for a fault done early
