@@ -207,6 +207,32 @@ def test_a_fault_on_an_agent_that_has_finished_changes_nothing_and_stalls_nothin
     assert recorded_vs_simulated(run.out) < 1e-9
 
 
+@pytest.mark.exact
+@pytest.mark.parametrize("at", ["1.2", "2.5"])
+def test_a_recorder_restarted_in_lockstep_misses_nothing(tmp_path, at: str) -> None:
+    """The plant holds its stream until the new recorder is there, as for a restarted
+    agent. Before, it streamed on while the recorder was starting (a lockstep run goes as
+    fast as the agents): at 2.5 s of 3 the rest of the truth was lost, the recording cut
+    short and the launcher waited 5 s for a recorder that could not catch up."""
+    with swarm_up(
+        EXAMPLES / "paper.toml",
+        tmp_path,
+        "--mode",
+        "lockstep",
+        "--duration",
+        "3",
+        "--restart",
+        f"recorder@{at}",
+    ) as run:
+        assert run.wait(timeout=60) == 0, "".join(run.stderr)
+    summary = json.loads((run.out / "summary.json").read_text())
+    done = [f.split(": ", 1)[1].split(" (")[0] for f in summary["faults_injected"]]
+    assert done == ["restart recorder/0"]
+    assert summary["warnings"] == []
+    assert summary["recorded"]["truth"] == 3001  # every sample, 0 .. 3000
+    assert recorded_vs_simulated(run.out) < 1e-9
+
+
 def test_hobs_swarm_kill_and_restart_act_on_a_running_swarm(tmp_path) -> None:
     with swarm_up(
         EXAMPLES / "resilient4.toml", tmp_path, "--duration", "40", "--speed", "4"

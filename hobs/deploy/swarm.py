@@ -868,7 +868,7 @@ class Swarm:
                 member.stopped = fault.action == "stop"
                 done = f"{fault.action} {member.name} ({member.process})"
             else:
-                if member.role == "agent":
+                if member.role in ("agent", "recorder"):
                     self.hold_for(member)
                 if member.running and member.handle is not None:
                     self.signal(member, signal.SIGCONT)
@@ -879,10 +879,44 @@ class Swarm:
                 await self.spawn(member)
                 self.plan.register()
                 done = f"restart {member.name} ({member.process})"
+                if member.role == "recorder":  # the old one is gone: whoever answers is new
+                    await self._until(f"{member.name} back", self._recorder_answers)
         self.publish_fault(fault, done, acted)
         self.faults_done.append(f"t = {self.sim_time:.6g} s: {done}")
         log.warning("fault at t = %.6g s: %s", self.sim_time, done)
         return Acted(True, done)
+
+    @staticmethod
+    def _recorder_answers(status: dict[str, ProcessStatus]) -> str | None:
+        """The recorder is there to record what comes next (this fault's own record too)."""
+        return (
+            None if isinstance(status.get("recorder/0"), RecorderStatus) else "it does not answer"
+        )
+
+    def _recorder_has(self, k: int) -> Callable[[dict[str, ProcessStatus]], str | None]:
+        """Lockstep, the swarm at rest at sample ``k``: what the recorder still has to
+        write of what was sent before (a killed recorder loses its batch in flight, and a
+        lockstep run sends a lot in a tenth of a second)."""
+        h = self.design.h
+
+        def missing(status: dict[str, ProcessStatus]) -> str | None:
+            rec = status.get("recorder/0")
+            if not isinstance(rec, RecorderStatus):
+                return "it does not answer"
+            if rec.pending:
+                return f"{rec.pending} rows are still to be written"
+            if rec.t < (k - 1) * h - h / 2:
+                return f"it has heard the plant up to t = {rec.t:.6g} s"
+            for m in self._live_agents():
+                s = _agent(status, m.name)
+                if s is None or not s.counts.get("events"):
+                    continue
+                sent = s.event if s.finished else s.event - 1
+                if rec.estimates.get(str(s.id), 0) < sent:
+                    return f"it lacks {m.name}'s estimate of event {sent}"
+            return None
+
+        return missing
 
     @staticmethod
     def _not_running(member: Member) -> str:
@@ -953,6 +987,11 @@ class Swarm:
             held = self.mode == "lockstep" and self.plant_streaming() and clock.k == k
             if held:
                 await self.quiesce(k)
+                if (
+                    any(f.target == "recorder/0" for f in batch)
+                    and self.members["recorder/0"].running
+                ):
+                    await self._until("the recording up to the fault", self._recorder_has(k))
             for fault in batch:
                 self.sim_time = fault.at if held else max(self.sim_time, clock.t)
                 seen_dead = await self.seen_dead(fault.target) if held else False

@@ -128,6 +128,8 @@ class PlantShell:
     def on_member(self, role: str, ident: int, alive: bool) -> None:
         name = f"{role}/{ident}"
         (self.alive.add if alive else self.alive.discard)(name)
+        if alive and self.holding.pop(name, None) is not None:
+            log.info("%s is back: the stream goes on", name)
         if alive and role == "agent" and self.plant.k > 0:
             # a newcomer joins at about the current sample: pace the stream by it from now
             self.done_events.setdefault(ident, self.plant.k // self.design.event_samples)
@@ -142,9 +144,10 @@ class PlantShell:
         self.changed.set()
 
     def on_hold(self, msg: HoldFor | Release) -> None:
-        """Lockstep: the launcher restarts a member (``HoldFor``): hold the stream until it
-        is alive (at most ``HOLD_TIMEOUT`` s), so that it can join where the agents are. Or it
-        releases a scripted hold (``Release``)."""
+        """Lockstep: the launcher restarts a member (``HoldFor``): hold the stream until its
+        token appears after the hold (at most ``HOLD_TIMEOUT`` s), so that it can join where
+        the agents are, or (the recorder) miss nothing; the token of the process it replaces
+        may still be here. Or it releases a scripted hold (``Release``)."""
         if isinstance(msg, Release):
             self.released.add(msg.k)
             self.changed.set()
@@ -161,7 +164,8 @@ class PlantShell:
         """Lockstep: how far the stream may go now."""
         now = time.monotonic()
         for name, until in list(self.holding.items()):
-            if name in self.alive or now > until:
+            if now > until:
+                log.warning("%s was not back within %g s: the stream goes on", name, HOLD_TIMEOUT)
                 del self.holding[name]
         if self.holding:
             return self.plant.k

@@ -89,6 +89,7 @@ class Recorder:
         try:
             out.mkdir(parents=True, exist_ok=True)
             self.store = Store(path, MAX_UNWRITTEN)
+            seen = self.store.recorded_estimates()
         except (sqlite3.Error, OSError) as exc:
             verb = "open" if existed else "create"
             raise CannotWrite(f"cannot {verb} {path}: {describe(exc)}") from None
@@ -100,9 +101,10 @@ class Recorder:
         self.backoff = RETRY_FIRST
         self.gave_up: str | None = None
         self.given_up = asyncio.Event()
-        self.last_estimate: dict[int, int] = {}
-        self.estimates_seen: dict[int, set[int]] = {}
-        """The events of each agent's estimates recorded so far."""
+        self.estimates_seen: dict[int, set[int]] = seen
+        """The events of each agent's estimates recorded so far (by this recorder, or by
+        the one it replaces, in the same file)."""
+        self.last_estimate: dict[int, int] = {a: max(js) for a, js in self.estimates_seen.items()}
         self.live = Live(live, design) if live is not None else None
         for key, value in {
             "config": settings.config_text,

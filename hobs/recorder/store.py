@@ -105,6 +105,14 @@ class Store:
         self.after_close = 0
         self.closed = False
 
+    def recorded_estimates(self) -> dict[int, set[int]]:
+        """The events of each agent's estimates already in the file (a restarted recorder
+        goes on from there)."""
+        out: dict[int, set[int]] = {}
+        for j, agent in self.conn.execute("SELECT j, agent FROM estimates"):
+            out.setdefault(int(agent), set()).add(int(j))
+        return out
+
     def add(self, table: str, row: tuple) -> bool:
         """Queue ``row``; False if it was refused (closed, or ``max_rows`` already held)."""
         if self.closed:
