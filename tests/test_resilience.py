@@ -230,6 +230,7 @@ def test_a_recorder_restarted_in_lockstep_misses_nothing(tmp_path, at: str) -> N
     assert done == ["restart recorder/0"]
     assert summary["warnings"] == []
     assert summary["recorded"]["truth"] == 3001  # every sample, 0 .. 3000
+    assert summary["recorded"]["faults"] == 1  # the restart itself, recorded by the new one
     assert recorded_vs_simulated(run.out) < 1e-9
 
 
