@@ -436,3 +436,21 @@ def test_an_agent_estimate_missing_while_it_stayed_is_a_gap(tmp_path, sim) -> No
             "though it did not leave: its errors there are not in this summary",
         }
     ]
+
+
+def test_true_states_missing_in_between_are_a_gap(tmp_path, sim) -> None:
+    """The truth of t = 12.2 s to 12.5 s not in the recording (a restarting recorder, in
+    realtime, misses what the plant sends meanwhile): no event's error is touched, but what
+    is drawn or exported of x(t) has a hole, and the summary says where. Before, it said
+    nothing."""
+    run = make_run(tmp_path / "run", sim)
+    with sqlite3.connect(run / "recording.db") as conn:
+        conn.execute("DELETE FROM truth WHERE k > 12200 AND k < 12500")
+    assert warnings_of(run) == [
+        {
+            "kind": "recording_gap",
+            "t": 12.201,
+            "message": "the recording has no true state at t = 12.201 s to 12.498 s (100 of "
+            "its instants): x(t) drawn or exported has a hole there",
+        }
+    ]

@@ -15,6 +15,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from hobs.core.design import Design
 from hobs.core.resilience import check_loss, disconnection_between
 from hobs.recorder.store import Recording
@@ -285,7 +287,40 @@ def recording_warnings(facts: Facts) -> list[dict[str, Any]]:
             )
         )
     out += agent_holes(facts, sorted(present))
+    out += truth_holes(facts)
     return out
+
+
+def truth_holes(facts: Facts) -> list[dict[str, Any]]:
+    """Instants the plant records the true state at (``record_stride``, and every event)
+    that the recording lacks though it goes on after them: a recorder restarting, or a
+    plant that was down. The errors at events present are unaffected; what is drawn or
+    exported of ``x(t)`` has a hole there."""
+    from hobs.core.plant import record_stride
+
+    design, rec = facts.design, facts.rec
+    total = round(design.duration / design.h)
+    stride, E = record_stride(design, total), design.event_samples
+    have = rec.truth_k
+    last = int(have[-1])
+    expected = np.union1d(np.arange(0, last + 1, stride), np.arange(E, last + 1, E))
+    missing = np.setdiff1d(expected, have)
+    if not missing.size:
+        return []
+    breaks = np.flatnonzero(np.diff(missing) > stride) + 1
+    spans = [(int(r[0]), int(r[-1])) for r in np.split(missing, breaks)]
+    h = design.h
+    said = ", ".join(
+        f"t = {a * h:.6g} s" + (f" to {b * h:.6g} s" if b > a else "") for a, b in spans
+    )
+    return [
+        warning(
+            "recording_gap",
+            spans[0][0] * h,
+            f"the recording has no true state at {said} ({missing.size} of its instants): "
+            "x(t) drawn or exported has a hole there",
+        )
+    ]
 
 
 def agent_holes(facts: Facts, present: list[int]) -> list[dict[str, Any]]:
