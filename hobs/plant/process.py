@@ -260,14 +260,8 @@ class PlantShell:
         log.info("plant streamed %d samples (%.6g s)", self.plant.k, self.plant.k * d.h)
 
     async def _routes(self, agents: list[int]) -> None:
-        """Until the agents' samples, and the true state when a recorder is expected, have a
-        subscriber (its token can come before its subscriptions, and what is published
-        before is lost: under load the first instants' truth was missing)."""
         keys = self.port.keys
-        wanted = [keys.y(a) for a in agents]
-        if "recorder/0" in self.expected:
-            wanted.append(keys.truth)
-        unrouted = await self.port.routed(wanted, ROUTE_WAIT)
+        unrouted = await self.port.routed([keys.y(a) for a in agents], ROUTE_WAIT)
         if unrouted:
             log.warning("no route yet to %s: streaming anyway", ", ".join(unrouted))
 
