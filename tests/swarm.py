@@ -171,3 +171,8 @@ def swarm_up(
             if alive(pid):
                 with contextlib.suppress(ProcessLookupError):
                     os.kill(pid, signal.SIGKILL)
+
+
+def faults_done(summary: dict) -> list[str]:
+    """What each injected fault did, without its time and pid: ``["kill agent/2"]``."""
+    return [f.split(": ", 1)[1].split(" (")[0] for f in summary["faults_injected"]]

@@ -9,7 +9,7 @@ import sys
 import pytest
 
 from tests.conftest import EXAMPLES
-from tests.swarm import swarm_up, wait_gone
+from tests.swarm import faults_done, swarm_up, wait_gone
 
 
 @pytest.mark.untimed
@@ -66,9 +66,7 @@ def test_a_fault_after_the_runs_end_is_said_not_to_happen(tmp_path) -> None:
     ) as run:
         assert run.wait(timeout=90) == 0
     summary = json.loads((run.out / "summary.json").read_text())
-    assert [f.split(": ", 1)[1].split(" (")[0] for f in summary["faults_injected"]] == [
-        "kill agent/2"
-    ]
+    assert faults_done(summary) == ["kill agent/2"]
     late = [w for w in summary["warnings"] if w["kind"] == "fault_after_end"]
     assert [w["message"] for w in late] == [
         "kill agent/3 at t = 8 s comes after the run's end (t = 3 s): not injected"
@@ -86,8 +84,6 @@ def test_a_fault_at_the_very_end_of_a_realtime_run_is_carried_out_without_a_fals
     with swarm_up(EXAMPLES / "paper.toml", tmp_path, "--duration", "3", "--kill", "2@3") as run:
         assert run.wait(timeout=90) == 0
     summary = json.loads((run.out / "summary.json").read_text())
-    assert [f.split(": ", 1)[1].split(" (")[0] for f in summary["faults_injected"]] == [
-        "kill agent/2"
-    ]
+    assert faults_done(summary) == ["kill agent/2"]
     assert "recorder_behind" not in [w["kind"] for w in summary["warnings"]]
     assert summary["recorder"]["estimates"]["1"] == summary["recorder"]["estimates"]["3"] == 3

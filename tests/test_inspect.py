@@ -15,7 +15,7 @@ import zenoh
 
 from hobs import config
 from tests.conftest import EXAMPLES, UNTIMED_NICE
-from tests.swarm import alive, swarm_up, wait_gone
+from tests.swarm import alive, faults_done, swarm_up, wait_gone
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -421,6 +421,4 @@ def test_swarm_up_in_a_terminal_shows_its_view_and_carries_out_scripted_faults(t
     finally:
         subprocess.run(["tmux", "kill-session", "-t", session], capture_output=True)
     assert seen_view
-    assert [f.split(": ", 1)[1].split(" (")[0] for f in summary["faults_injected"]] == [
-        "kill agent/2"
-    ]
+    assert faults_done(summary) == ["kill agent/2"]

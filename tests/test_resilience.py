@@ -16,7 +16,7 @@ from hobs.cli import main
 from hobs.recorder.store import Recording
 from hobs.report.runs import from_recording, load_run_design
 from tests.conftest import EXAMPLES
-from tests.swarm import swarm_up
+from tests.swarm import faults_done, swarm_up
 from tests.test_swarm import recorded_vs_simulated
 
 pytestmark = pytest.mark.timeout(120)
@@ -185,7 +185,7 @@ def test_a_fault_on_an_agent_that_has_finished_changes_nothing_and_stalls_nothin
     ) as run:
         assert run.wait(timeout=60) == 0, "".join(run.stderr)
     summary = json.loads((run.out / "summary.json").read_text())
-    done = [f.split(": ", 1)[1].split(" (")[0] for f in summary["faults_injected"]]
+    done = faults_done(summary)
     said = [(w["kind"], w["message"]) for w in summary["warnings"]]
     action = fault[2:]
     left_stopped = (
@@ -226,7 +226,7 @@ def test_a_recorder_restarted_in_lockstep_misses_nothing(tmp_path, at: str) -> N
     ) as run:
         assert run.wait(timeout=60) == 0, "".join(run.stderr)
     summary = json.loads((run.out / "summary.json").read_text())
-    done = [f.split(": ", 1)[1].split(" (")[0] for f in summary["faults_injected"]]
+    done = faults_done(summary)
     assert done == ["restart recorder/0"]
     assert summary["warnings"] == []
     assert summary["recorded"]["truth"] == 3001  # every sample, 0 .. 3000
