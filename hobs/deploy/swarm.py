@@ -964,7 +964,7 @@ class Swarm:
         clock = self.clock
         end = self.design.duration
         for fault in faults:
-            if fault.at > end and fault.action != "heal":  # a heal after the end: cut there
+            if fault.at > end and fault.action != "heal":  # the partition lasts to the end
                 message = (
                     f"{fault.describe()} at t = {fault.at:g} s comes after the run's end "
                     f"(t = {end:g} s): not injected"
