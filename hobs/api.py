@@ -166,7 +166,7 @@ def simulate(source: Design | str | Path | Mapping[str, Any], duration: float | 
     summary's ``warnings`` (``faults_not_simulated``)."""
     from hobs.config import Config
     from hobs.core import theory
-    from hobs.core.design import Design
+    from hobs.core.design import Design, build
     from hobs.deploy import faults
     from hobs.report.runs import run_summary
     from hobs.sim.simulator import simulate as run_simulation
@@ -176,8 +176,8 @@ def simulate(source: Design | str | Path | Mapping[str, Any], duration: float | 
         d = source
     else:
         cfg = source if isinstance(source, Config) else load(source)
-        d = design(cfg)
-        unsimulated = faults.not_simulated(faults.from_config(cfg))
+        unsimulated = faults.not_simulated(faults.from_config(cfg))  # also checks them
+        d = build(cfg)
     if duration is not None:
         d = d.replace(duration=float(duration))
     traj = run_simulation(d)

@@ -182,20 +182,14 @@ class Link:
         return zenoh.handlers.Callback(lambda item: inbox.push(handler, item), indirect=True)
 
     def _inline(self, handler: Callable[[str, bytes], None]) -> Callable[[zenoh.Sample], None]:
-        """``handler(key, payload)`` on Zenoh's thread, holding the lock (``run_handler``
-        written out: this is every z's path)."""
+        """``handler(key, payload)`` on Zenoh's thread, holding the lock."""
         lock, inbox = self.lock, self.inbox
         assert inbox is not None
 
         def on_sample(sample: zenoh.Sample) -> None:
             with lock:
                 if not inbox.closed:
-                    try:
-                        handler(str(sample.key_expr), sample.payload.to_bytes())
-                    except Exception:
-                        log.exception(
-                            "handler %s failed", getattr(handler, "__qualname__", handler)
-                        )
+                    run_handler(handler, str(sample.key_expr), sample.payload.to_bytes())
 
         return on_sample
 

@@ -193,12 +193,17 @@ class Live:
             sink.on_subscribe = self.subscribed
 
     def subscribed(self, topic: str) -> None:
-        """A client subscribed to ``topic``: a graph subscriber is sent the versions in force."""
+        """A client subscribed to ``topic`` (on the server's thread): a graph subscriber is
+        sent the versions in force."""
         if topic == channels.GRAPH:
-            rows = sorted(list(self.graphs.values()), key=lambda r: (r[1], r[0]))
-            passed = [r for r in rows if r[1] <= self.now]
-            for row in passed[-1:] + [r for r in rows if r[1] > self.now]:
+            for row in self._in_force():
                 self._send_graph(*row)
+
+    def _in_force(self) -> list[tuple]:
+        """The graph version in force at ``now`` and those announced after it, by time."""
+        rows = sorted(list(self.graphs.values()), key=lambda r: (r[1], r[0]))
+        passed = [r for r in rows if r[1] <= self.now]
+        return passed[-1:] + [r for r in rows if r[1] > self.now]
 
     def row(self, table: str, row: tuple) -> None:
         """One row the recorder adds to ``table`` (other tables are not served)."""
@@ -254,12 +259,7 @@ class Live:
         self.graphs[version] = row
         self.served.add(version)
         self._send_graph(*row)
-        passed = [r for r in self.graphs.values() if r[1] <= self.now]
-        if passed:  # of the versions already in effect only the latest is still in force
-            latest = max(passed, key=lambda r: (r[1], r[0]))
-            for r in passed:
-                if r is not latest:
-                    del self.graphs[r[0]]
+        self.graphs = {r[0]: r for r in self._in_force()}  # a new dict: read on another thread
 
     def _send_graph(
         self, version: int, at: float, neighbors: str, absent: str, reason: str

@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from hobs.core.design import Design
+from hobs.core.plant import record_stride
 from hobs.core.resilience import check_loss, disconnection_between
 from hobs.recorder.store import Recording
 from hobs.report.summary import warning
@@ -296,8 +297,6 @@ def truth_holes(facts: Facts) -> list[dict[str, Any]]:
     that the recording lacks though it goes on after them: a recorder restarting, or a
     plant that was down. The errors at events present are unaffected; what is drawn or
     exported of ``x(t)`` has a hole there."""
-    from hobs.core.plant import record_stride
-
     design, rec = facts.design, facts.rec
     total = round(design.duration / design.h)
     stride, E = record_stride(design, total), design.event_samples

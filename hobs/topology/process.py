@@ -105,9 +105,9 @@ class Topology:
         it came back: put it in again. Both from the first window after the horizon."""
         if role != "agent" or not 1 <= agent <= self.design.m:
             return
+        # past the last window agents leave when they are done: who is alive is still kept
+        # (the launcher waits on it), the graph is no longer changed
         over = self.controller.default_time() > self.design.duration
-        """No window of the run is left to change (agents leave when they are done): who
-        is alive is still kept (the launcher waits on it), the graph is not changed."""
         if alive:
             self.alive.add(agent)
             if agent in self.removed and not over:
