@@ -35,12 +35,20 @@ def cpu() -> float:
     return t.user + t.system
 
 
+def peak_rss_kb() -> int:
+    """``VmHWM``, as an agent reports it: the peak of this address space. Not ``ru_maxrss``,
+    which Linux carries over ``execve`` from the parent that forked this process (a bench
+    process of 130 MB made every bare process look 130 MB)."""
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1])
+    return 0
+
+
 def report(marks: list[float], cpu_marks: list[float], rounds: int) -> int:
     """Print the one JSON line: median and 99th percentile period, CPU per round, and the
     process's peak resident memory (what Python and a Zenoh session take, with no numpy
     and no hobs)."""
-    import resource
-
     gaps = sorted(b - a for a, b in zip(marks[WARMUP:], marks[WARMUP + 1 :], strict=False))
     print(
         json.dumps(
@@ -48,7 +56,7 @@ def report(marks: list[float], cpu_marks: list[float], rounds: int) -> int:
                 "median": statistics.median(gaps),
                 "p99": gaps[int(0.99 * len(gaps))],
                 "cpu_per_round": (cpu_marks[1] - cpu_marks[0]) / (rounds - WARMUP),
-                "peak_rss_kb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
+                "peak_rss_kb": peak_rss_kb(),
             }
         )
     )

@@ -118,7 +118,8 @@ def floor(
         "period": statistics.median(o["median"] for o in outs),
         "p99": statistics.median(o["p99"] for o in outs),
         "cpu_per_round": statistics.median(o["cpu_per_round"] for o in outs),
-        "peak_rss_mb": max(o["peak_rss_kb"] for o in outs) / 1024,
+        "peak_rss_mb": statistics.median(o["peak_rss_kb"] for o in outs) / 1024,
+        "peak_rss_max_mb": max(o["peak_rss_kb"] for o in outs) / 1024,
     }
 
 
@@ -445,8 +446,10 @@ def main() -> int:
     rounds = 600 if args.quick else 2000
     rows: list[tuple[str, str, str, str]] = []
 
-    def row(what: str, measured: str, limit: str = "-", ok: bool | None = None) -> None:
-        status = "info" if ok is None else ("MET" if ok else "NOT MET")
+    def row(what: str, measured: str, limit: str = "-", ok: bool | str | None = None) -> None:
+        status = (
+            "info" if ok is None else ok if isinstance(ok, str) else ("MET" if ok else "NOT MET")
+        )
         rows.append((what, measured, limit, status))
         print(f"{what:58s} {measured:52s} {limit:14s} {status}", flush=True)
 
@@ -497,7 +500,10 @@ def main() -> int:
                 if not ok:
                     break
                 smallest = tau
-            row(f"realtime m = {m}, q = {q}: smallest tau with no missed slot", f"{smallest} s")
+            row(
+                f"realtime m = {m}, q = {q}: smallest tau with no missed slot",
+                f"{smallest} s" if smallest is not None else f"none down to {tau} s",
+            )
 
     if "load" in chosen:
         cfg = oscillators(10, 45, 0.5, 0.01, 20.0, work / "load10.toml", "load10")
@@ -525,17 +531,19 @@ def main() -> int:
             row(f"30 agents up and connected, {how}", f"{up:.2f} s", "< 3 s", up < 3)
             mem = run["memory"]
             row(
-                f"memory per agent, m = 30, {how}: RSS max / PSS / USS mean (limit on PSS)",
+                f"memory per agent, m = 30, {how}: RSS max / PSS / USS mean",
                 f"{mem.get('rss', 0):.0f} / {mem.get('pss', 0):.1f} / {mem.get('uss', 0):.1f} MB"
                 f" (peak RSS {run['rss_kb'] / 1024:.0f} MB)",
                 "<= 40 MB",
-                mem.get("pss", 1e9) <= 40,
+                f"PSS {'MET' if mem.get('pss', 1e9) <= 40 else 'NOT MET'}, "
+                f"RSS {'MET' if mem.get('rss', 1e9) <= 40 else 'NOT MET'}",
             )
 
         bare = floor(30, 300, work, hub=True)
         row(
-            "memory of a bare exchange process, m = 30, hub: peak RSS",
-            f"{bare['peak_rss_mb']:.0f} MB (Python and a Zenoh session: no numpy, no hobs)",
+            "memory of a bare exchange process, m = 30, hub: peak RSS median (max)",
+            f"{bare['peak_rss_mb']:.0f} MB ({bare['peak_rss_max_mb']:.0f}; Python and a Zenoh"
+            " session: no numpy, no hobs)",
         )
         row(
             "memory of Python with numpy, zenoh, msgpack, asyncio imported: RSS",
