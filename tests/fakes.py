@@ -60,3 +60,14 @@ RECORDER_DEFAULTS: dict[str, Any] = {
 def recorder_status(common: dict[str, Any], **fields: Any) -> RecorderStatus:
     """The recorder's status: ``common`` and ``fields`` over the defaults."""
     return RecorderStatus(**common, **(RECORDER_DEFAULTS | fields))
+
+
+def deaf_to(port: Any, lost: str) -> None:
+    """Zenoh's failure seen on a 30-agent mesh: ``port``'s liveliness subscriptions are
+    never told of the token ``lost`` (announced before or after they were declared)."""
+    watch = port.transport.watch_liveliness
+
+    def watch_liveliness(key, handler) -> None:
+        watch(key, lambda k, alive: None if k == lost else handler(k, alive))
+
+    port.transport.watch_liveliness = watch_liveliness

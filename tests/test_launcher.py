@@ -72,6 +72,8 @@ class Fake:
         self.asked = 0
         self.recorded: dict[str, int] = {}
         """A recorder's last event recorded per agent (its status's ``estimates``)."""
+        self.waiting_for: list[str] = []
+        """A plant's: the members it has not seen yet."""
         self.port = bus.port(wire, member.role, member.ident, mode=mode)
         keys = self.port.keys
         self.port.watch(self._on_member)
@@ -105,7 +107,12 @@ class Fake:
             )
         if self.role == "plant":
             return PlantStatus(
-                **common, sample=0, t=self.t, total=30_000, waiting_for=[], held_at=None
+                **common,
+                sample=0,
+                t=self.t,
+                total=30_000,
+                waiting_for=list(self.waiting_for),
+                held_at=None,
             )
         if self.role == "topology":
             alive = [int(n.split("/")[1]) for n, a in self.sees.items() if a and "agent/" in n]
@@ -362,6 +369,41 @@ async def test_a_plant_frozen_past_the_agents_end_is_named_as_hung_not_cut_by_th
     assert "deadline" not in kinds, outcome.warnings
     hung = [w["message"] for w in outcome.warnings if w["kind"] == "member_hung"]
     assert hung and hung[0].startswith("plant/0 was still running 0.5 s after the last agent")
+
+
+@pytest.mark.parametrize("mode", ["realtime", "lockstep"])
+async def test_a_plant_that_never_starts_its_stream_ends_the_run_naming_whom_it_waits_for(
+    launch, monkeypatch, mode
+) -> None:
+    """Seen on a 30-agent mesh: every member up, the plant still waiting for agent 1 (Zenoh
+    never told it of agent 1's token), and the launcher waited with it for ten minutes:
+    no clock had come, so neither the deadline nor the stall could count from one."""
+    from hobs.deploy import swarm as swarm_module
+
+    monkeypatch.setattr(swarm_module, "START_TIMEOUT", 0.3)
+    rig = await launch(mode)
+    rig.fake("plant/0").waiting_for = ["agent/1"]
+    outcome = await rig.end()
+    assert (outcome.code, outcome.ended) == (1, "not_started")
+    assert [w["message"] for w in outcome.warnings] == [
+        "the plant had not started its stream 0.3 s after every member was up (it was "
+        "waiting for agent/1, up as far as the launcher saw): stopped"
+    ]
+
+
+async def test_a_plant_whose_clock_came_is_not_taken_for_one_that_never_started(
+    launch, monkeypatch
+) -> None:
+    from hobs.deploy import swarm as swarm_module
+
+    monkeypatch.setattr(swarm_module, "START_TIMEOUT", 0.3)
+    rig = await launch("realtime")
+    rig.fake("plant/0").tick(0, rig.design.h)
+    await asyncio.sleep(0.6)
+    assert not rig.task.done()
+    rig.interrupted.set()
+    outcome = await rig.end()
+    assert outcome.ended == "interrupted" and outcome.warnings == []
 
 
 async def test_a_member_that_fails_at_start_is_a_failed_start_up(launch) -> None:

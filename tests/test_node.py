@@ -14,6 +14,7 @@ from hobs.node.memory import MemoryBus, intersects
 from hobs.node.port import Port
 from hobs.protocol.control import Partition, PlantStatus
 from hobs.protocol.messages import Estimate, Wire
+from tests.fakes import deaf_to
 
 WIRE = Wire("demo", n=2, outputs=[1, 1, 1], q=3, events=5)
 KEYS = WIRE.keys
@@ -84,6 +85,77 @@ async def test_tokens_appear_for_late_watchers_and_disappear_when_a_process_is_k
     bus.kill(agent)
     await until(lambda: len(seen) == 2)
     assert seen[-1] == ("agent", 2, False) and await plant.alive_now() == set()
+
+
+async def test_a_token_zenoh_never_announced_is_found_by_asking(monkeypatch, caplog) -> None:
+    from hobs.node import port as port_module
+
+    monkeypatch.setattr(port_module, "RECOUNT_AFTER", (0.05, 0.1), raising=False)
+    bus = MemoryBus()
+    plant = bus.port(WIRE, "plant", 0)
+    deaf_to(plant, KEYS.alive("agent", 1))
+    for i in (1, 2):
+        bus.port(WIRE, "agent", i).ready()
+    seen: list[tuple[str, int, bool]] = []
+    plant.watch(lambda role, ident, alive: seen.append((role, ident, alive)))
+    await until(lambda: ("agent", 1, True) in seen)
+    await asyncio.sleep(0.3)  # more looks: it is passed on once
+    assert sorted(seen) == [("agent", 1, True), ("agent", 2, True)]
+    assert [r.getMessage() for r in caplog.records if "found by asking" in r.getMessage()] == [
+        "the liveliness token of agent/1 had not been announced to this process 0 s after it "
+        "began to watch: found by asking"
+    ]
+
+
+async def test_a_token_found_by_asking_and_then_announced_is_passed_on_once(monkeypatch) -> None:
+    from hobs.node import port as port_module
+
+    monkeypatch.setattr(port_module, "RECOUNT_AFTER", (0.05,), raising=False)
+    bus = MemoryBus()
+    plant = bus.port(WIRE, "plant", 0)
+    held: list[tuple[str, bool]] = []
+    watch = plant.transport.watch_liveliness
+    handlers = []
+
+    def late_watch(key, handler) -> None:  # every announcement held back, and let go later
+        handlers.append(handler)
+        watch(key, lambda k, alive: held.append((k, alive)))
+
+    plant.transport.watch_liveliness = late_watch
+    agent = bus.port(WIRE, "agent", 3)
+    agent.ready()
+    seen: list[tuple[str, int, bool]] = []
+    plant.watch(lambda role, ident, alive: seen.append((role, ident, alive)))
+    await until(lambda: seen == [("agent", 3, True)])
+    for key, alive in held:
+        handlers[0](key, alive)
+    bus.kill(agent)
+    await until(lambda: len(held) == 2)
+    handlers[0](*held[1])
+    assert seen == [("agent", 3, True), ("agent", 3, False)]
+
+
+async def test_asking_does_not_bring_back_a_member_whose_token_went(monkeypatch) -> None:
+    """A liveliness query may still answer for a token just gone: only tokens never
+    announced are taken from it."""
+    from hobs.node import port as port_module
+
+    monkeypatch.setattr(port_module, "RECOUNT_AFTER", (0.05,), raising=False)
+    bus = MemoryBus()
+    plant, agent = bus.port(WIRE, "plant", 0), bus.port(WIRE, "agent", 2)
+    agent.ready()
+    seen: list[tuple[str, int, bool]] = []
+    plant.watch(lambda role, ident, alive: seen.append((role, ident, alive)))
+    await until(lambda: seen == [("agent", 2, True)])
+    bus.kill(agent)
+    await until(lambda: len(seen) == 2)
+
+    async def stale(key: str, timeout: float = 1.0) -> list[str]:
+        return [KEYS.alive("agent", 2)]
+
+    plant.transport.liveliness_get = stale
+    await asyncio.sleep(0.3)
+    assert seen == [("agent", 2, True), ("agent", 2, False)]
 
 
 async def test_a_query_ends_when_every_queryable_has_answered_not_at_its_timeout() -> None:

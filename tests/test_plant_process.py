@@ -190,6 +190,23 @@ async def test_it_waits_for_every_agent_and_the_topology_controller(swarm: Swarm
     assert swarm.clocks[0].k == 0 and swarm.clocks[0].members == [1, 2, 3]
 
 
+async def test_it_streams_though_zenoh_never_announced_an_agent_to_it(
+    swarm: Swarm, monkeypatch
+) -> None:
+    """Seen on a 30-agent mesh started under load: every member saw agent 1 but the plant,
+    which waited for it for ten minutes. It now asks which tokens are alive."""
+    from hobs.node import port
+
+    monkeypatch.setattr(port, "RECOUNT_AFTER", (0.05, 0.1), raising=False)
+    agents = [swarm.agent(i) for i in (1, 2, 3)]
+    swarm.member("topology")
+    swarm.start()
+    assert swarm.plant_port is not None
+    fakes.deaf_to(swarm.plant_port, swarm.keys.alive("agent", 1))
+    await until(lambda: all(a.end > 0 for a in agents), timeout=2.0)
+    assert swarm.clocks[0].members == [1, 2, 3]
+
+
 async def test_lockstep_stays_lookahead_events_ahead_of_the_slowest_agent(swarm: Swarm) -> None:
     E = swarm.design.event_samples
     agents = [swarm.agent(i) for i in (1, 2, 3)]

@@ -42,7 +42,13 @@ RECORDER_QUERY = 0.5
 CANCEL_AGAIN = 0.1
 """Seconds after which a task that is still running is cancelled again (see ``cancel``)."""
 
-EXIT_CODES = {"interrupted": 130, "startup_failed": 1, "cannot_write": 1, "stalled": 1}
+EXIT_CODES = {
+    "interrupted": 130,
+    "startup_failed": 1,
+    "cannot_write": 1,
+    "stalled": 1,
+    "not_started": 1,
+}
 """The launcher's exit status by why the run ended (0 otherwise)."""
 
 
@@ -51,10 +57,11 @@ class Outcome:
     """How a run went, for the summary and the exit status."""
 
     code: int
-    """0, 1 (it did not come up, stalled, or the recorder could not write), 130 (interrupted)."""
+    """0, 1 (it did not come up or start, stalled, or the recorder could not write), 130
+    (interrupted)."""
     ended: str | None
     """Why it ended before its end: None (it did not), ``interrupted``, ``startup_failed``,
-    ``cannot_write``, ``stalled`` or ``deadline``."""
+    ``cannot_write``, ``stalled``, ``not_started`` or ``deadline``."""
     startup_s: float | None
     """Wall seconds until every member was up (None: it never was)."""
     run_wall_s: float | None

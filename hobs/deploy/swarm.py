@@ -57,6 +57,7 @@ from hobs.protocol.control import (
     HoldFor,
     MemberState,
     Partition,
+    PlantStatus,
     ProcessStatus,
     RecorderStatus,
     Release,
@@ -94,6 +95,9 @@ REJOINERS = ("agent", "recorder")
 STALL = 5.0
 """Lockstep: wall seconds without progress of the plant's clock (and no fault being carried
 out) after which the run is over: something is frozen that the lease did not catch."""
+START_TIMEOUT = 30.0
+"""Wall seconds, once every member is up, within which the plant's first clock must come:
+a plant still waiting for members then ends the run (``not_started``), naming whom."""
 CHECK_EVERY = 0.5
 """Wall seconds between looks at the end conditions that are about time (deadlines, stalls);
 exits and faults are looked at as they happen."""
@@ -708,6 +712,7 @@ class Swarm:
         progress. A recorder that cannot write ends the run (it exits with
         ``EXIT_CANNOT_WRITE``): ``"cannot_write"``; ``interrupted`` set: ``"interrupted"``."""
         over_since: float | None = None
+        up_at = time.monotonic()
         while self.running("plant") or self.running("agent") or self.pending_restart:
             change = self.changes.next()
             if interrupted is not None and interrupted.is_set():
@@ -743,7 +748,9 @@ class Swarm:
                     return None
             else:
                 over_since = None
-            late = await self.overdue(in_grace=over_since is not None)
+            late = await self.overdue(in_grace=over_since is not None) or await self.unstarted(
+                up_at
+            )
             if late:
                 return late
             await wait_event(change, CHECK_EVERY)
@@ -825,6 +832,30 @@ class Swarm:
                 )
                 return "stalled"
         return None
+
+    async def unstarted(self, up_at: float) -> str | None:
+        """``"not_started"`` when no clock has come ``START_TIMEOUT`` seconds after every
+        member was up (``up_at``), with a warning that says whom the plant waits for."""
+        if self.clock.moved_at is not None or self.acting or self.pending_restart:
+            return None
+        if time.monotonic() - up_at <= START_TIMEOUT:
+            return None
+        status = await self.port.status_of("plant/0", SETTLE_QUERY)
+        if isinstance(status, PlantStatus) and status.waiting_for:
+            why = (
+                f"it was waiting for {', '.join(status.waiting_for)}, up as far as the launcher saw"
+            )
+        elif isinstance(status, PlantStatus):
+            why = "it waited for no one"
+        else:
+            why = "it did not answer"
+        self.warn(
+            "not_started",
+            f"the plant had not started its stream {START_TIMEOUT:g} s after every member "
+            f"was up ({why}): stopped",
+            0.0,
+        )
+        return "not_started"
 
     def signal(self, member: Member, sig: int) -> None:
         if member.running and member.handle is not None:

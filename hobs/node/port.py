@@ -36,6 +36,11 @@ log = logging.getLogger("hobs")
 
 DRAIN_TIMEOUT = 0.3
 """Seconds a process leaving gives the recorder to confirm what it sent last (``drain``)."""
+RECOUNT_AFTER = (2.0, 2.0, 4.0, 8.0, 15.0)
+"""Seconds between the looks ``watch`` takes at the tokens alive (a liveliness query), the
+last repeated for as long as the process lives: Zenoh can fail to announce a token to a
+process that is starting among many (a plant of a 30-agent mesh started under load waited
+for agent 1 for ten minutes while everyone else saw it)."""
 
 M = TypeVar("M")
 Kinds = type | tuple[type, ...]
@@ -157,6 +162,7 @@ class Port:
         self.failure: str | None = None
         self.ready_event = asyncio.Event()
         """Set once the process said it is ready (``ready``): its token is declared."""
+        self._watchers: list[_Watcher] = []
 
     @property
     def loop(self) -> asyncio.AbstractEventLoop:
@@ -442,15 +448,38 @@ class Port:
     # -- membership ----------------------------------------------------------------------
     def watch(self, handler: Callable[[str, int, bool], None], role: str = "*") -> None:
         """``handler(role, id, alive)`` for every member's token (``role``: one role
-        only), the ones alive now included."""
-        keys = self.keys
+        only), the ones alive now included. A token Zenoh never announced here is found
+        by asking (``RECOUNT_AFTER``), logged, and passed on as alive."""
+        watcher = _Watcher(self.keys, role, handler)
+        self.transport.watch_liveliness(f"{self.keys.prefix}/alive/{role}/*", watcher.announced)
+        self._watchers.append(watcher)
+        if len(self._watchers) == 1:
+            self.spawn(self._recount())
 
-        def on_token(key: str, alive: bool) -> None:
-            who = member(keys.parse(key) or ())
-            if who is not None:
-                handler(who[0], who[1], alive)
-
-        self.transport.watch_liveliness(f"{keys.prefix}/alive/{role}/*", on_token)
+    async def _recount(self) -> None:
+        """Ask which tokens are alive, now and then, and pass on each that a watcher was
+        never told of. Only those: a token announced and then gone may still be answered
+        for a while, and a member is not brought back from the dead."""
+        pauses, began = iter(RECOUNT_AFTER), time.monotonic()
+        while True:
+            await asyncio.sleep(next(pauses, RECOUNT_AFTER[-1]))
+            try:
+                alive = await self.transport.liveliness_get(self.keys.all_alive, timeout=1.0)
+            except Exception as exc:  # the session is closing, or Zenoh refused: look again
+                log.debug("could not ask which tokens are alive: %s", exc)
+                continue
+            for key in alive:
+                with self.lock:
+                    missed = [w for w in self._watchers if w.missed(key)]
+                    if missed:
+                        log.warning(
+                            "the liveliness token of %s had not been announced to this "
+                            "process %.0f s after it began to watch: found by asking",
+                            key.removeprefix(f"{self.keys.prefix}/alive/"),
+                            time.monotonic() - began,
+                        )
+                    for w in missed:
+                        w.recover(key)
 
     async def alive_now(self, timeout: float = 1.0) -> set[str]:
         """``role/id`` of every member whose token is alive now."""
@@ -464,6 +493,39 @@ class Port:
     async def routed(self, keys: list[str], timeout: float) -> list[str]:
         """Wait until each of ``keys`` has a subscriber; returns those still without one."""
         return await self.transport.routed(keys, timeout)
+
+
+class _Watcher:
+    """One ``Port.watch``: its handler, and the tokens it was told of."""
+
+    def __init__(self, keys: Keys, role: str, handler: Callable[[str, int, bool], None]) -> None:
+        self.keys = keys
+        self.role = role
+        self.handler = handler
+        self.heard: dict[str, bool] = {}
+        """Each token announced, and whether it was alive at its last announcement."""
+        self.recovered: set[str] = set()
+        """Tokens found by asking: their announcement, should it come late, is not passed
+        on a second time."""
+
+    def announced(self, key: str, alive: bool) -> None:
+        who = member(self.keys.parse(key) or ())
+        if who is None:
+            return
+        if key in self.recovered:
+            self.recovered.discard(key)
+            if alive and self.heard.get(key):
+                return
+        self.heard[key] = alive
+        self.handler(who[0], who[1], alive)
+
+    def missed(self, key: str) -> bool:
+        who = member(self.keys.parse(key) or ())
+        return who is not None and self.role in ("*", who[0]) and key not in self.heard
+
+    def recover(self, key: str) -> None:
+        self.announced(key, True)
+        self.recovered.add(key)
 
 
 def cpu_seconds() -> float:
