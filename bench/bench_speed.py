@@ -525,7 +525,8 @@ def main() -> int:
                 f"realtime m = 30, q = 20, tau = 0.5 s, h = 0.01 (ring), {how}",
                 describe(run),
                 "0 missed, <= 10 x sim.",
-                run["missed"] == 0 and (run["error"] or 1.0) <= 10 * run["simulated"],
+                f"error {'MET' if (run['error'] or 1.0) <= 10 * run['simulated'] else 'NOT MET'}"
+                f", misses {'MET' if run['missed'] == 0 else 'NOT MET'}",
             )
             up = run["startup"]
             row(f"30 agents up and connected, {how}", f"{up:.2f} s", "< 3 s", up < 3)
