@@ -128,6 +128,15 @@ def test_report_of_a_simulation_gives_what_simulate_printed(simulated: Path, cap
     )
 
 
+def test_a_run_too_short_for_a_rate_says_why_there_is_none(tmp_path: Path, capsys) -> None:
+    out = tmp_path / "short"
+    assert main(["simulate", str(SWITCHING), "--duration", "2", "--out", str(out)]) == 0
+    capsys.readouterr()
+    assert main(["report", str(out)]) == 0
+    first = capsys.readouterr().out.splitlines()[0]
+    assert first.endswith("empirical rate - (fewer than 3 events with a decaying error)"), first
+
+
 def test_a_simulation_records_what_a_lockstep_swarm_records(
     simulated: Path, swarm_run: Path
 ) -> None:

@@ -125,3 +125,10 @@ def fmt(value: float | None, digits: int = 6) -> str:
     if value is None:
         return "-"
     return f"{value:.{digits}g}"
+
+
+def rate(value: float | None) -> str:
+    """A decay rate for people: ``1.79/s``, or why there is none."""
+    if value is None:
+        return "- (fewer than 3 events with a decaying error)"
+    return f"{value:.3g}/s"

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from hobs.cli.common import add_command, fmt, stdout
+from hobs.cli.common import add_command, fmt, rate, stdout
 from hobs.errors import HobsError
 from hobs.report.summary import dumps, warning_lines
 
@@ -45,7 +45,7 @@ def run(args: argparse.Namespace) -> int:
         return 0
     stdout.print(
         f"{summary['name']} ({summary.get('mode')}): {len(summary['event_times'])} events; final relative "
-        f"error {fmt(summary['final_relative_error'], 3)}; empirical rate {fmt(summary['empirical_rate'], 3)}/s",
+        f"error {fmt(summary['final_relative_error'], 3)}; empirical rate {rate(summary['empirical_rate'])}",
         soft_wrap=True,
     )
     for line in warning_lines(summary):

@@ -15,6 +15,7 @@ from hobs.cli.common import (
     fmt,
     load_design,
     output_dir,
+    rate,
     stdout,
 )
 from hobs.core.design import Design
@@ -117,7 +118,7 @@ def show(design: Design, summary: dict[str, Any], wall: float, written: list[Pat
     stdout.print(table)
     stdout.print(
         f"final relative error {fmt(summary['final_relative_error'], 3)}; empirical rate "
-        f"{fmt(summary['empirical_rate'], 3)}/s (local observers {fmt(summary['observer_rate'], 3)}/s, "
+        f"{rate(summary['empirical_rate'])} (local observers {fmt(summary['observer_rate'], 3)}/s, "
         f"certified {fmt(summary['certified_rate'], 3)}/s, Theorem 1 lambda {fmt(summary['lambda'], 3)}/s)"
     )
     for line in warning_lines(summary):

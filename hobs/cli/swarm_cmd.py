@@ -26,7 +26,7 @@ from hobs.cli.client import (
     resolve,
     wait_for,
 )
-from hobs.cli.common import add_command, analyze_and_warn, fmt, load_design, stderr, stdout
+from hobs.cli.common import add_command, analyze_and_warn, fmt, load_design, rate, stderr, stdout
 from hobs.deploy import registry
 from hobs.errors import HobsError
 from hobs.protocol.keys import check_swarm
@@ -507,7 +507,7 @@ def _show(summary: dict, out: Path, written: list[Path], timing: dict) -> None:
 
     stdout.print(
         f"{summary['name']}: {len(summary['event_times'])} events recorded; final relative error "
-        f"{fmt(summary['final_relative_error'], 3)}, empirical rate {fmt(summary['empirical_rate'], 3)}/s "
+        f"{fmt(summary['final_relative_error'], 3)}, empirical rate {rate(summary['empirical_rate'])} "
         f"(simulator's local observers {fmt(summary['observer_rate'], 3)}/s); run took "
         f"{timing.get('run_wall_s', 0.0):.2f} s after a {timing.get('startup_s', 0.0):.2f} s start-up"
     )
