@@ -304,6 +304,14 @@ async def test_the_launcher_sees_every_member_up_and_stops_them_all_when_interru
     rig.interrupted.set()
     outcome = await rig.end()
     assert (outcome.code, outcome.ended) == (130, "interrupted")
+    assert outcome.warnings == [
+        {
+            "kind": "interrupted",
+            "t": 0.0,
+            "message": "the run was interrupted at t = 0 s (Ctrl-C, SIGTERM, SIGHUP or hobs "
+            "swarm down): stopped",
+        }
+    ]
     assert all(f.returncode == 0 for f in rig.spawner.now.values())  # SIGTERM, not SIGKILL
     assert rig.spawner.closed and registry.lookup(SWARM) is None
     manifest = json.loads((rig.plan.out / "processes.json").read_text())
@@ -403,7 +411,9 @@ async def test_a_plant_whose_clock_came_is_not_taken_for_one_that_never_started(
     assert not rig.task.done()
     rig.interrupted.set()
     outcome = await rig.end()
-    assert outcome.ended == "interrupted" and outcome.warnings == []
+    assert outcome.ended == "interrupted" and [w["kind"] for w in outcome.warnings] == [
+        "interrupted"
+    ]
 
 
 async def test_a_member_that_fails_at_start_is_a_failed_start_up(launch) -> None:

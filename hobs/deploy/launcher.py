@@ -134,6 +134,13 @@ async def run(
         except BaseExceptionGroup as group:
             raise group.exceptions[0] from None
         over_at = time.monotonic()
+        if ended == "interrupted" and up_at is not None:
+            swarm.warn(
+                "interrupted",
+                f"the run was interrupted at t = {swarm.clock.t:.6g} s (Ctrl-C, SIGTERM, "
+                "SIGHUP or hobs swarm down): stopped",
+                swarm.clock.t,
+            )
         if ended is None and up_at is not None and not await swarm.recorder_caught_up():
             swarm.warn(
                 "recorder_behind",
