@@ -179,10 +179,24 @@ def simulate(source: Design | str | Path | Mapping[str, Any], duration: float | 
         unsimulated = faults.not_simulated(faults.from_config(cfg))  # also checks them
         d = build(cfg)
     if duration is not None:
-        d = d.replace(duration=float(duration))
+        d = d.replace(duration=_checked_duration(duration, d))
     traj = run_simulation(d)
     summary = run_summary(d, theory.analyze(d), traj, source="simulator", warnings=unsimulated)
     return Run(d, summary, traj)
+
+
+def _checked_duration(duration: object, d: Design) -> float:
+    """``duration`` as ``hobs simulate --duration`` takes it, or ``ConfigError`` naming it."""
+    import math
+
+    from hobs.core.design import check_duration
+
+    if isinstance(duration, bool) or not isinstance(duration, int | float):
+        raise ConfigError("duration", f"must be a number of seconds; it is {duration!r}")
+    if not (math.isfinite(duration) and duration > 0):
+        raise ConfigError("duration", f"must be a finite number of seconds > 0; it is {duration!r}")
+    check_duration(float(duration), d.T, d.h, "duration")
+    return float(duration)
 
 
 def open_run(path: str | Path) -> Run:

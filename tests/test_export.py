@@ -137,6 +137,40 @@ def test_a_run_too_short_for_a_rate_says_why_there_is_none(tmp_path: Path, capsy
     assert first.endswith("empirical rate - (fewer than 3 events with a decaying error)"), first
 
 
+TWO_STATES = """
+name = "two"
+[system]
+A = [[0, 1], [-1, 0]]
+x0 = [1, 0]
+[[agents]]
+C = [[1, 0]]
+[[agents]]
+C = [[0, 1]]
+[observer]
+T = 1.0
+tau = 0.5
+q = 20
+omega = 2.0
+h = 0.01
+[graph]
+neighbors = [[1, 2], [1, 2]]
+[run]
+duration = 10.0
+"""
+
+
+def test_a_plant_of_two_states_simulates_and_draws_its_last_component(tmp_path: Path) -> None:
+    """The figures' component defaulted to 3 and was checked even without --plot: every
+    plant of fewer than three states was refused (hobs: error: --component: 3 is not a
+    state component (1..2))."""
+    config = tmp_path / "two.toml"
+    config.write_text(TWO_STATES)
+    out = tmp_path / "run"
+    assert main(["simulate", str(config), "--out", str(out), "--plot"]) == 0
+    assert (out / "summary.json").exists() and list(out.glob("*.png"))
+    assert main(["simulate", str(config), "--component", "3"]) == 2
+
+
 def test_a_simulation_records_what_a_lockstep_swarm_records(
     simulated: Path, swarm_run: Path
 ) -> None:

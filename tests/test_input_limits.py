@@ -152,6 +152,58 @@ def test_simulate_refuses_a_duration_that_is_not_a_positive_number(
     assert line == f"hobs: error: --duration: {SECONDS} {value}"
 
 
+@pytest.mark.parametrize(
+    ("value", "why"),
+    [
+        (
+            "0.5",
+            "0.5 s is shorter than one event period (observer.T = 1 s): the run would have "
+            "no event, so no estimate",
+        ),
+        ("1e9", "1e+09 s at observer.h = 0.001 s is 1e+12 samples; at most 1e+09 are supported"),
+    ],
+)
+@pytest.mark.parametrize("command", [["simulate"], ["swarm", "up"], ["design"]])
+def test_a_duration_without_an_event_or_beyond_the_samples_limit_is_refused(
+    value: str, why: str, command: list[str], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Before, a run shorter than T ran and reported healthy agents as hung (a swarm) or
+    no numbers without a word (the simulator); the limit named observer.h. From a flag the
+    line names the flag, from the config its field (design takes no flag)."""
+    if command == ["design"]:
+        config = paper_with(tmp_path, "duration = 30.0", f"duration = {value}")
+        assert one_error(["design", config], capsys) == f"hobs: error: run.duration: {why}"
+    else:
+        line = one_error([*command, PAPER, "--duration", value], capsys)
+        assert line == f"hobs: error: --duration: {why}"
+
+
+@pytest.mark.parametrize(
+    ("value", "why"),
+    [
+        (-1, "must be a finite number of seconds > 0; it is -1"),
+        (float("nan"), "must be a finite number of seconds > 0; it is nan"),
+        (True, "must be a number of seconds; it is True"),
+        ("5", "must be a number of seconds; it is '5'"),
+        (
+            0.5,
+            "0.5 s is shorter than one event period (observer.T = 1 s): the run would have "
+            "no event, so no estimate",
+        ),
+        (1e12, "1e+12 s at observer.h = 0.001 s is 1e+15 samples; at most 1e+09 are supported"),
+    ],
+)
+def test_the_api_checks_a_duration_as_the_cli_does(value: object, why: str) -> None:
+    """Before: a raw ValueError, OverflowError or MemoryError (7 TiB), or a silent 0 s run."""
+    import hobs
+    from hobs.errors import ConfigError
+
+    design = hobs.design(PAPER)
+    with pytest.raises(ConfigError) as caught:
+        hobs.simulate(design, duration=value)  # type: ignore[arg-type]
+    assert str(caught.value) == f"duration: {why}"
+
+
 # --- the config: states that overflow, too many iterations ---------------------------------
 
 

@@ -89,7 +89,12 @@ def load_design(path: str, duration: float | None = None) -> Design:
 
     overrides = {"run": {"duration": duration}} if duration is not None else {}
     config = config_module.load(path, **overrides)
-    design = build(config)
+    try:
+        design = build(config)
+    except ConfigError as exc:  # the length the user typed, not the config's
+        if duration is not None and exc.field == "run.duration":
+            raise ConfigError("--duration", exc.reason) from None
+        raise
     from_config(config)
     return design
 

@@ -47,7 +47,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--agent", type=int, default=1, help="the agent the figures follow (default 1)")
     p.add_argument(
-        "--component", type=int, default=3, help="the state component of panel (a) (default 3)"
+        "--component",
+        type=int,
+        default=None,
+        help="the state component of panel (a) (default 3, the paper's; n if n < 3)",
     )
     p.set_defaults(func=run)
 
@@ -57,7 +60,9 @@ def run(args: argparse.Namespace) -> int:
     design = load_design(args.config, args.duration)
     if not 1 <= args.agent <= design.m:
         raise_bad("--agent", f"{args.agent} is not an agent (agents are 1..{design.m})")
-    if not 1 <= args.component <= design.n:
+    if args.component is None:
+        args.component = min(3, design.n)
+    elif not 1 <= args.component <= design.n:
         raise_bad("--component", f"{args.component} is not a state component (1..{design.n})")
     from hobs import config as config_module
     from hobs.deploy import faults

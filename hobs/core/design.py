@@ -146,6 +146,23 @@ class Design:
         return replace(self, **changes)
 
 
+def check_duration(duration: float, T: float, h: float, field: str = "run.duration") -> None:
+    """A run's length: at least one event period, and within the samples hobs supports.
+    Raises ``ConfigError`` naming ``field``."""
+    if duration < T:
+        raise ConfigError(
+            field,
+            f"{duration:g} s is shorter than one event period (observer.T = {T:g} s): the run "
+            "would have no event, so no estimate",
+        )
+    if duration / h > MAX_SAMPLES:
+        raise ConfigError(
+            field,
+            f"{duration:g} s at observer.h = {h:g} s is {duration / h:.3g} samples; at most "
+            f"{MAX_SAMPLES:.0e} are supported",
+        )
+
+
 def build(config: Config) -> Design:
     """Check ``config`` and compute every agent's design. Raises ``ConfigError``."""
     from scipy.linalg import expm  # scipy is imported where designs are built, not where they run
@@ -190,12 +207,7 @@ def build(config: Config) -> Design:
             "(each is a round of z messages between neighbours, about 0.2 ms in a swarm: "
             f"q = {MAX_ITERATIONS} already takes 2 s per event)",
         )
-    if config.run.duration / obs.h > MAX_SAMPLES:
-        raise ConfigError(
-            "observer.h",
-            f"= {obs.h:g} s makes {config.run.duration / obs.h:.3g} samples in run.duration; "
-            f"at most {MAX_SAMPLES:.0e} are supported",
-        )
+    check_duration(config.run.duration, obs.T, obs.h)
     for name, value in (("T", obs.T), ("tau", obs.tau)):
         ratio = value / obs.h
         if abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio):
