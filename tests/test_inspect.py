@@ -174,6 +174,24 @@ def test_graph_is_the_config_s_and_draws(live, tmp_path) -> None:
     assert png.stat().st_size > 5_000
 
 
+def test_graph_plot_to_where_it_cannot_write_is_one_line(live, tmp_path) -> None:
+    """Before: a PIL traceback for a missing directory; a hidden '.png' written inside a
+    directory given as the file, and 'wrote DIR/'."""
+    missing = hobs(live, "graph", "--plot", str(tmp_path / "no" / "graph.png"))
+    assert (missing.returncode, missing.stderr) == (
+        2,
+        f"hobs: error: --plot: cannot write {tmp_path / 'no' / 'graph.png'}: No such file or "
+        "directory\n",
+    )
+    for place in (str(tmp_path), f"{tmp_path}/"):
+        into = hobs(live, "graph", "--plot", place)
+        assert (into.returncode, into.stderr) == (
+            2,
+            f"hobs: error: --plot: {place} is a directory; give the PNG file to write\n",
+        )
+    assert list(tmp_path.iterdir()) == []
+
+
 @pytest.mark.untimed
 def test_commands_against_no_swarm_are_one_line_with_status_2_and_do_not_hang(tmp_path) -> None:
     from hobs.node.session import endpoint, free_ports

@@ -14,6 +14,7 @@ import re
 import sys
 import time
 from collections import defaultdict
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -571,6 +572,8 @@ def _status_table(name: str, status: dict[str, Any]) -> Table:
 
 # -- hobs graph ----------------------------------------------------------------------------
 async def graph(args: argparse.Namespace) -> int:
+    if args.plot is not None and (Path(args.plot).is_dir() or args.plot.endswith("/")):
+        raise HobsError(f"--plot: {args.plot} is a directory; give the PNG file to write")
     swarm, endpoints, expected, me = await _session(args)
     async with joined(swarm, endpoints, listen=False, credential=me) as port:
         peer = Peer(port, expected)
@@ -610,7 +613,10 @@ async def graph(args: argparse.Namespace) -> int:
     if args.plot:
         from hobs.report.plots import graph_figure
 
-        graph_figure(neighbors, dead, args.plot, f"{swarm}: graph version {version.version}")
+        try:
+            graph_figure(neighbors, dead, args.plot, f"{swarm}: graph version {version.version}")
+        except OSError as exc:
+            raise HobsError(f"--plot: cannot write {args.plot}: {exc.strerror or exc}") from None
     if args.json:
         print(json.dumps(result))
         return 0
