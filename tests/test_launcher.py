@@ -529,6 +529,22 @@ async def test_a_lockstep_fault_waits_for_rest_at_its_sample_then_releases_it(la
     assert (await rig.status()).released == [k]
 
 
+@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+async def test_a_fault_at_t_0_waits_for_the_plants_first_clock(launch, mode) -> None:
+    """Before, a kill at t = 0 was carried out as soon as everyone was up, before the plant
+    (which waits for every member before its stream) had seen the agent: in one run of two
+    it then waited for the dead agent until the stall cut the run off, with no estimate."""
+    rig = await launch(mode, [Fault(0.0, "kill", "agent/2")])
+    for agent in rig.agents:
+        agent.quiescent_at = 0  # at rest at sample 0, as agents are before the stream
+    await asyncio.sleep(0.3)
+    assert rig.fake("agent/2").returncode is None
+    assert rig.published(FaultRecord, rig.cli.keys.fault) == []
+    rig.fake("plant/0").tick(0, rig.design.h)
+    await until(lambda: rig.published(FaultRecord, rig.cli.keys.fault) != [])
+    assert rig.fake("agent/2").returncode == -signal.SIGKILL
+
+
 async def test_a_scripted_plant_restart_in_lockstep(launch) -> None:
     rig = await launch(
         "lockstep", [Fault(2.0, "restart", "plant/0"), Fault(5.0, "kill", "agent/1")]

@@ -836,7 +836,7 @@ class Swarm:
     async def unstarted(self, up_at: float) -> str | None:
         """``"not_started"`` when no clock has come ``START_TIMEOUT`` seconds after every
         member was up (``up_at``), with a warning that says whom the plant waits for."""
-        if self.clock.moved_at is not None or self.acting or self.pending_restart:
+        if self.clock.heard or self.acting or self.pending_restart:
             return None
         if time.monotonic() - up_at <= START_TIMEOUT:
             return None
@@ -1039,7 +1039,12 @@ class Swarm:
             self.changes.notify()
 
     def _reached(self, at: float, k: int) -> bool:
+        """Whether simulated time has come to a fault at ``at`` (sample ``k``). Never before
+        the plant's stream has started: until then the plant waits for every member, and
+        one killed at t = 0 before the plant had seen it would be waited for to the end."""
         clock = self.clock
+        if not clock.heard:
+            return False
         return clock.k >= k if self.mode == "lockstep" else clock.t >= at
 
     def release(self, k: int) -> None:
@@ -1201,9 +1206,12 @@ class FaultClock:
         self.wall0: float | None = None
         self.moved_at: float | None = None
         """When (monotonic) simulated time last moved."""
+        self.heard = False
+        """Whether a clock of the plant's has come: its stream has started."""
         self._changed = asyncio.Event()
 
     def on_clock(self, t: float, wall0: float, k: int = 0) -> None:
+        self.heard = True
         if t > self.t or self.moved_at is None:
             self.moved_at = time.monotonic()
         self.t = max(self.t, t)
