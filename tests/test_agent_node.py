@@ -52,7 +52,8 @@ class Swarm:
             k0 = self.plant.k
             _, ys = self.plant.advance(min(50, k - k0))
             for a, y in zip(self.design.agents, np.split(ys, self.splits, axis=1), strict=True):
-                self.transport.nodes[a.id].on_samples(k0, y)
+                if a.id in self.transport.nodes:  # a node taken away gets no samples
+                    self.transport.nodes[a.id].on_samples(k0, y)
             update = self.controller.advance(self.plant.k * self.design.h)
             for node in self.nodes:
                 if update is not None:
@@ -114,6 +115,27 @@ def test_a_node_cut_off_starts_afresh_and_its_joined_iterations_wait_for_the_rol
     assert fresh.done == 0  # its window is there, but the roll call is not over
     fresh.roll_call_done()
     assert fresh.done >= 1
+
+
+def test_a_joiner_that_says_it_only_listens_frees_the_iteration_that_waited_for_it() -> None:
+    """Lockstep, agent 2 restarted at t = 2 s: its predecessor's z(0) of event 3 was in,
+    so its neighbours waited for its z(1); the new agent only listens (its roll call says
+    so), which took it off the wait but ran nothing: three agents sat at event 3 until the
+    stall cut the run off (2 of 4 runs of --restart 2@2 on resilient4 under load)."""
+    swarm = Swarm()
+    swarm.stream_to(2000)
+    one, three = swarm.transport.nodes[1], swarm.transport.nodes[3]
+    assert one.inbox[(3, 0)].keys() >= {2} and one.event == 3 and one.done == 0
+    del swarm.transport.nodes[2]  # the predecessor is killed; its successor sends nothing
+    for node in (one, three):
+        node.on_alive(2, False)
+        node.on_alive(2, True)  # the successor's token, before its roll call
+    swarm.stream_to(2600)  # event 3's window is open (t_3 - tau = 2.5 s)
+    assert (one.done, three.done) == (1, 1)  # iteration 2 waits for the successor's z(1)
+    for node in (one, three):
+        node.expect(2, 14)  # its roll call: it sends from event 14 on
+    swarm.pump()
+    assert [(n.event, n.done) for n in (one, three)] == [(4, 0), (4, 0)]  # event 3 is done
 
 
 def test_a_node_with_no_outputs_is_not_at_rest_before_it_starts_only_after() -> None:

@@ -386,9 +386,18 @@ class AgentNode:
         return neighbors
 
     def expect(self, agent: int, event: int) -> None:
-        """A joiner said it sends its z from ``event`` on: wait for it from there."""
+        """A joiner said it sends its z from ``event`` on: wait for it from there (an
+        iteration that waited for it, taking its predecessor's z for its first, goes on)."""
         if event >= self.event:
             self.first_event[agent] = event
+            self._progress()
+
+    def nudge(self) -> bool:
+        """Run what can run now; whether anything did (then whatever made it possible did
+        not say so: a missed wake-up, which the process counts and logs)."""
+        before = (self.event, self.done)
+        self._progress()
+        return (self.event, self.done) != before
 
     def roll_call_done(self) -> None:
         self.roll_call = False

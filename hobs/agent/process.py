@@ -518,13 +518,24 @@ class AgentShell:
         waited on since the last look, and stop waiting for samples that did not come (a
         lost message must not stall the swarm). A gap is skipped only once it has been
         there at two looks: one that a block overtook a moment ago is still on its way,
-        even when the node had been waiting for the plant since the last look."""
+        even when the node had been waiting for the plant since the last look. A node
+        that could go on though nothing told it so (a missed wake-up) is run, counted and
+        logged."""
         with self.port.lock:
             node = self.node
             state = (node.event, node.done, node.next_sample, tuple(sorted(node.pending)))
             if node.finished:
                 return
-            if state == seen:
+            if state == seen and node.nudge():  # it could go on, but nothing had said so
+                node.counts["woken_by_watch"] += 1
+                if node.counts["woken_by_watch"] == 1:
+                    log.warning(
+                        "event %d could go on, but nothing had said so: a missed wake-up "
+                        "(further ones are counted in woken_by_watch)",
+                        node.event,
+                    )
+                state = (node.event, node.done, node.next_sample, tuple(sorted(node.pending)))
+            elif state == seen:
                 for s in node.waiting_for():
                     node.counts["fetched"] += 1
                     self.port.spawn(self._fetch_one(s, node.event, node.done))
