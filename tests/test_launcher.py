@@ -74,6 +74,8 @@ class Fake:
         """A recorder's last event recorded per agent (its status's ``estimates``)."""
         self.waiting_for: list[str] = []
         """A plant's: the members it has not seen yet."""
+        self.iterations = 0
+        """An agent's: iterations done (its status's counts)."""
         self.port = bus.port(wire, member.role, member.ident, mode=mode)
         keys = self.port.keys
         self.port.watch(self._on_member)
@@ -102,7 +104,7 @@ class Fake:
                 common,
                 quiescent_at=self.quiescent_at,
                 partition=self.partition,
-                counts={"iterations": 0},
+                counts={"iterations": self.iterations},
                 alive=dict(self.sees),
             )
         if self.role == "plant":
@@ -414,6 +416,43 @@ async def test_a_plant_whose_clock_came_is_not_taken_for_one_that_never_started(
     assert outcome.ended == "interrupted" and [w["kind"] for w in outcome.warnings] == [
         "interrupted"
     ]
+
+
+async def test_lockstep_agents_still_iterating_after_the_stream_are_waited_for(
+    launch, monkeypatch
+) -> None:
+    """Lockstep under dropped messages (--drop 0.2): the plant, a few events ahead, ended
+    its stream; the agents, slowed by every z they had to ask for again, were cut off 5 s
+    later as "frozen or hung", the run short of 2 of its 5 events, exit status 0. An agent
+    that iterates is not hung: lockstep runs to its end (a stall still ends it)."""
+    from hobs.deploy import swarm as swarm_module
+
+    monkeypatch.setattr(swarm_module, "END_GRACE", 0.3)
+    monkeypatch.setattr(swarm_module, "CHECK_EVERY", 0.05)
+    rig = await launch("lockstep")
+    rig.fake("plant/0").exit(0)
+    for _ in range(12):  # 1.2 s of iterations, four times the grace
+        for agent in rig.agents:
+            agent.iterations += 1
+        rig.swarm.changes.notify()
+        await asyncio.sleep(0.1)
+    assert not rig.task.done()
+    for agent in rig.agents:
+        agent.exit(0)
+    outcome = await rig.end()
+    assert [w["kind"] for w in outcome.warnings if w["kind"] == "member_hung"] == []
+
+
+async def test_lockstep_agents_that_stop_iterating_after_the_stream_are_hung(
+    launch, monkeypatch
+) -> None:
+    from hobs.deploy import swarm as swarm_module
+
+    monkeypatch.setattr(swarm_module, "END_GRACE", 0.3)
+    rig = await launch("lockstep")
+    rig.fake("plant/0").exit(0)
+    outcome = await rig.end()
+    assert [w["kind"] for w in outcome.warnings] == ["member_hung"] * 3
 
 
 async def test_a_member_that_fails_at_start_is_a_failed_start_up(launch) -> None:

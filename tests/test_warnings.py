@@ -365,6 +365,28 @@ FOUND = [
 ]
 
 
+def test_samples_an_agent_never_received_are_a_warning(tmp_path, sim, capsys) -> None:
+    """A lockstep run with --drop 0.2 ended at 0.0022 against the simulator's 0.00027 and
+    said nothing: 500-750 samples per agent had been lost and predicted over."""
+    run = make_run(tmp_path / "run", sim)
+    (run / "logs").mkdir()
+    for ident, missing in ((1, 0), (2, 750), (3, 500)):
+        status = {"role": "agent", "id": ident, "counts": {"samples_missing": missing}}
+        (run / "logs" / f"agent-{ident}.status.json").write_text(json.dumps(status))
+    (run / "logs" / "agent-4.status.json").write_text("{not json")
+    assert main(["report", str(run), "--json"]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert printed["warnings"] == [
+        {
+            "kind": "samples_missing",
+            "t": None,
+            "message": "measurements that never arrived were predicted over (agent 2: 750, "
+            "agent 3: 500 samples): those local observers ran without them, so the numbers "
+            "are not the simulator's",
+        }
+    ]
+
+
 def test_report_reads_without_writing(tmp_path, sim, capsys) -> None:
     run = make_run(tmp_path / "run", sim, gone={2: 12.0, 3: 12.0}, summary=LAUNCHERS)
     before = (run / "summary.json").read_bytes()

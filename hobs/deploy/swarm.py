@@ -726,8 +726,18 @@ class Swarm:
             agents_done = not self.running("agent")
             now = time.monotonic()
             if (streamed or agents_done) and not self.pending_restart and not self.acting:
+                if over_since is None and self.mode == "lockstep" and streamed:
+                    await self._iterating()  # where each agent is as the grace begins
                 over_since = over_since or now
                 left = self.running("agent") + self.running("plant")
+                if (
+                    now - over_since >= END_GRACE
+                    and self.mode == "lockstep"
+                    and streamed
+                    and await self._iterating()
+                ):
+                    over_since = now  # slow, not hung: lockstep runs to its end (a stall ends it)
+                    continue
                 if now - over_since >= END_GRACE or all(m.stopped for m in left):
                     ended = "stream" if streamed else "last agent"
                     for member in left:

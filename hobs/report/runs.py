@@ -24,7 +24,7 @@ from hobs.core.theory import Constants
 from hobs.files import write_atomic
 from hobs.recorder.store import Recording
 from hobs.report.summary import build_summary, jsonable
-from hobs.report.warnings import FROM_RECORDING, read_processes, run_warnings
+from hobs.report.warnings import FROM_RECORDING, missed_samples, read_processes, run_warnings
 from hobs.sim.simulator import Trajectory
 
 
@@ -233,6 +233,7 @@ def report_run(
     marks = marks_of(rec, design)
     extra = dict(extra or {})
     found = run_warnings(design, rec, read_processes(run), extra.get("recorder"))
+    found += missed_samples(run)
     launcher = [w for w in extra.pop("warnings", None) or [] if jsonable(w) not in found]
     summary = run_summary(
         design,

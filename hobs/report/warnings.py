@@ -31,6 +31,7 @@ FROM_RECORDING = frozenset(
         "recording_short",
         "recording_gap",
         "nonfinite",
+        "samples_missing",
     }
 )
 """Kinds the recording (with ``processes.json``) settles whenever a summary is rebuilt; a
@@ -59,6 +60,32 @@ def read_processes(run: Path) -> dict[str, dict[str, Any]] | None:
     return (
         {k: v for k, v in data.items() if isinstance(v, dict)} if isinstance(data, dict) else None
     )
+
+
+def missed_samples(run: Path) -> list[dict[str, Any]]:
+    """A warning if agents predicted over samples that never reached them (their last
+    statuses, ``RUN/logs/agent-*.status.json``, count them): lost on the way, as under
+    injected network faults, their local observers ran without those measurements."""
+    missed: dict[int, int] = {}
+    for path in sorted((run / "logs").glob("agent-*.status.json")):
+        try:
+            status = json.loads(path.read_text())
+            n, ident = status["counts"].get("samples_missing", 0), int(status["id"])
+        except (OSError, ValueError, TypeError, KeyError, AttributeError):
+            continue
+        if isinstance(n, int) and n > 0:
+            missed[ident] = n
+    if not missed:
+        return []
+    each = ", ".join(f"agent {i}: {n}" for i, n in sorted(missed.items()))
+    return [
+        warning(
+            "samples_missing",
+            None,
+            f"measurements that never arrived were predicted over ({each} samples): those "
+            "local observers ran without them, so the numbers are not the simulator's",
+        )
+    ]
 
 
 def run_warnings(
