@@ -171,6 +171,27 @@ def test_a_plant_of_two_states_simulates_and_draws_its_last_component(tmp_path: 
     assert main(["simulate", str(config), "--component", "3"]) == 2
 
 
+def test_a_run_without_its_design_file_is_read_for_the_duration_it_ran(tmp_path, capsys) -> None:
+    """Rebuilt from config.toml alone, a 5 s run of a 30 s config lost every member at 5 s
+    and stopped at 5 s of 30, in the summary; the recording now says how long it ran."""
+    out = tmp_path / "run"
+    assert (
+        main(["simulate", str(EXAMPLES / "paper.toml"), "--duration", "5", "--out", str(out)]) == 0
+    )
+    (out / "design.npz").unlink()
+    capsys.readouterr()
+    assert main(["report", str(out), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert (len(summary["event_times"]), summary["duration"], summary["warnings"]) == (5, 5.0, [])
+    with sqlite3.connect(out / "recording.db") as db:
+        db.execute("DELETE FROM meta WHERE key = 'duration'")
+    assert main(["report", str(out)]) == 2
+    assert capsys.readouterr().err == (
+        f"hobs: error: {out / 'design.npz'}: missing, and the recording does not say how long "
+        "the run was: its design cannot be rebuilt from config.toml alone\n"
+    )
+
+
 def test_a_simulation_records_what_a_lockstep_swarm_records(
     simulated: Path, swarm_run: Path
 ) -> None:

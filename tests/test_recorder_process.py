@@ -140,8 +140,8 @@ async def test_what_the_swarm_publishes_is_recorded_and_counted(run: Run, design
     assert status.estimates == {"1": 1, "2": 2}
     assert status.t == 2 * design.h and status.rejected == {}
     status = await run.stop()
-    # 6 meta, 3 truth, 3 estimates, 2 graph, 2 faults (the removal, the kill), 4 membership
-    assert (status.written, status.pending, status.lost, status.after_close) == (20, 0, 0, 0)
+    # 7 meta, 3 truth, 3 estimates, 2 graph, 2 faults (the removal, the kill), 4 membership
+    assert (status.written, status.pending, status.lost, status.after_close) == (21, 0, 0, 0)
     assert status.path == str(run.out / "recording.db") and not status.degraded
 
     recording = Recording(run.out)
@@ -193,8 +193,8 @@ async def test_a_topology_that_comes_up_late_is_asked_for_its_graph(run: Run) ->
     update = GraphUpdate([GraphVersion(1, 0.0, NEIGHBORS, [], "config")], 2.0)
     topology.queryable(run.wire.keys.graph, lambda q: q.reply(run.wire.keys.graph, update))
     topology.ready()
-    async with asyncio.timeout(BOUND):  # 6 meta, 2 membership rows, then the graph's
-        while (status := await run.status()).written + status.pending < 9:
+    async with asyncio.timeout(BOUND):  # 7 meta, 2 membership rows, then the graph's
+        while (status := await run.status()).written + status.pending < 10:
             pass
     await run.stop()
     assert [(v, reason) for v, _, _, _, reason in run.rows("graph")] == [(1, "config")]
@@ -303,7 +303,7 @@ async def test_a_live_view_that_fails_stops_and_the_recording_goes_on(
         for k in range(3):
             plant.publish(run.wire.keys.truth, Truth(k, k * design.h, np.ones(design.n)))
         status = await run.stop()
-    assert status.written == 6 + 1 + 3  # meta, its own arrival, the truth
+    assert status.written == 7 + 1 + 3  # meta, its own arrival, the truth
     assert Recording(run.out).truth_k.tolist() == [0, 1, 2]
     assert caplog.text.count("the live view failed and is stopped") == 1
 

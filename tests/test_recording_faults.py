@@ -44,11 +44,11 @@ def status_of(shell: recorder.Recorder) -> RecorderStatus:
 
 async def started(out: Path) -> tuple[Port, recorder.Recorder, asyncio.Task]:
     port = MemoryBus().port(Wire(SWARM, N, [1, 1, 1], q=5, events=10), "recorder", 0)
-    design = SimpleNamespace(name=SWARM, m=3, n=N)
+    design = SimpleNamespace(name=SWARM, m=3, n=N, duration=30.0)
     shell = recorder.Recorder(port, design, recorder.RecorderSettings(out, "name = 'demo'\n"))
     task = asyncio.create_task(shell.run())
     async with asyncio.timeout(5):
-        while status_of(shell).written < 7:  # the meta rows and its own arrival (membership)
+        while status_of(shell).written < 8:  # the meta rows and its own arrival (membership)
             await asyncio.sleep(0.01)
     return port, shell, task
 
@@ -106,7 +106,7 @@ def test_the_recorder_holds_rows_while_the_disk_is_full_says_so_and_catches_up(
         feed(shell, range(20))
         await asyncio.sleep(0.3)
         status = status_of(shell)
-        assert status.written == 7 + 20 and not status.degraded
+        assert status.written == 8 + 20 and not status.degraded
         assert (status.write_errors, status.last_write_error, status.unwritten) == (
             0,
             None,
@@ -119,12 +119,12 @@ def test_the_recorder_holds_rows_while_the_disk_is_full_says_so_and_catches_up(
         assert status.degraded and status.write_errors >= 2
         assert status.last_write_error == REASON
         assert status.unwritten == status.pending == 2500 and status.lost == 0
-        assert status.written == 27 and status.path == str(db)
+        assert status.written == 28 and status.path == str(db)
         disk.free()
         await asyncio.sleep(2.0)
         status = status_of(shell)
         assert not status.degraded and status.unwritten == 0 and status.lost == 0
-        assert status.written == 27 + 2500
+        assert status.written == 28 + 2500
         port.stop()
         await task
         assert status_of(shell).after_close == 0

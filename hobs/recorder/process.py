@@ -112,6 +112,7 @@ class Recorder:
             "mode": port.mode,
             "speed": repr(settings.speed),
             "name": design.name,
+            "duration": repr(design.duration),
             "started": repr(time.time()),
         }.items():
             self.store.add("meta", (key, value))

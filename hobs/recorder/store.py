@@ -4,7 +4,7 @@ Tables (vectors are ``n`` little-endian float64 in a BLOB; times ``t`` are simul
 seconds, ``wall`` Unix seconds):
 
 ==============  =================================================================
-``meta``        ``key``, ``value``: the config's text, swarm, mode, speed, start
+``meta``        ``key``, ``value``: the config's text, swarm, mode, speed, duration, start
 ``truth``       ``k`` (sample index, key), ``t``, ``x``: the true state
 ``estimates``   ``j``, ``agent`` (key), ``t = j T``, ``x = x_i(t_j)``, ``wall``
 ``graph``       ``version`` (key), ``at``, ``neighbors`` (JSON lists), ``absent``, ``reason``

@@ -168,14 +168,28 @@ def source_of(rec: Recording) -> str:
 
 
 def load_run_design(run: Path) -> Design:
-    """The design a run used: the launcher's design file, else the config it recorded."""
+    """The design a run used: the launcher's design file, else the config it recorded with
+    the duration the recording says it ran for (``--duration`` is not in the config: without
+    it, a 5 s run read as the config's 30 s lost every member at 5 s). Raises
+    ``HobsError`` when neither says how long the run was."""
     from hobs import config as config_module
     from hobs.core.design import build
     from hobs.deploy import designs
+    from hobs.errors import HobsError
 
     if (run / designs.DESIGN).exists():
         return designs.read(run)
-    return build(config_module.load(run / "config.toml"))
+    recorded = Recording(run).meta.get("duration")
+    try:
+        duration = float(recorded) if recorded is not None else None
+    except ValueError:
+        duration = None
+    if duration is None:
+        raise HobsError(
+            f"{run / designs.DESIGN}: missing, and the recording does not say how long the run "
+            f"was: its design cannot be rebuilt from {designs.CONFIG} alone"
+        )
+    return build(config_module.load(run / designs.CONFIG, run={"duration": duration}))
 
 
 def marks_of(rec: Recording, design: Design) -> list[tuple[float, str]]:

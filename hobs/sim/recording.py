@@ -39,6 +39,7 @@ def rows(design: Design, traj: Trajectory, config_text: str) -> Iterator[tuple[s
         "config": config_text,
         "mode": MODE,
         "name": design.name,
+        "duration": repr(design.duration),
         "started": repr(time.time()),
         "version": __version__,
     }
