@@ -383,6 +383,23 @@ def test_a_database_without_the_tables_or_rows_of_a_recording_says_so(tmp_path, 
     )
 
 
+def test_a_recording_with_an_estimate_that_is_not_finite_is_refused(tmp_path, capsys) -> None:
+    """No agent sends one and the recorder takes none: a NaN estimate in the file was put
+    there by something else. Before, hobs report left it out of the errors and said
+    nothing."""
+    run = tmp_path / "run"
+    db = a_recording(run)
+    with contextlib.closing(sqlite3.connect(db)) as conn, conn:
+        (j, agent, x) = conn.execute("SELECT j, agent, x FROM estimates LIMIT 1").fetchone()
+        nan = np.full(len(x) // 8, np.nan).tobytes()
+        conn.execute("UPDATE estimates SET x = ? WHERE j = ? AND agent = ?", (nan, j, agent))
+    assert report(run, capsys) == (
+        2,
+        f"hobs: error: {db}: not a readable recording (agent {agent}'s estimate of event {j} "
+        "is not finite)\n",
+    )
+
+
 def test_write_atomic_replaces_the_file_or_leaves_it_untouched(disk) -> None:
     from hobs.files import write_atomic
 

@@ -242,6 +242,11 @@ class Recording:
             raise RecordingError(self.path, f"vectors of {lengths} bytes: not all n float64")
         self.n = next(iter(width), 0) // 8
         """The state's dimension (0: no vector recorded)."""
+        for j, agent, _, x in self.estimates:
+            if not np.isfinite(np.frombuffer(x, "<f8")).all():  # never sent, never recorded
+                raise RecordingError(
+                    self.path, f"agent {agent}'s estimate of event {j} is not finite"
+                )
         self.graph = [
             {
                 "version": v,
