@@ -141,3 +141,49 @@ def test_rejoin_listen_defaults_to_auto() -> None:
     assert design.rejoin_listen == tuple(math.log(1e9) / a.rate for a in design.agents)
     assert design.rejoin_listen == pytest.approx((10.36,) * 4, abs=0.01)
     assert example("paper", observer={"rejoin_listen": 0}).rejoin_listen == (0.0,) * 3
+
+
+PAPER_A = [[0, 0.4, 0, 0], [0, 0, 0, 0], [0, 0, 0, 2], [0, 0, -2, 0.2]]
+
+
+def scaled_paper(factor: float, gains: bool = True):
+    """The paper's example with every entry of A times ``factor`` (and its L_i and K_i, or
+    none: designed afresh at the same omega)."""
+    import tomllib
+
+    from hobs import config
+    from hobs.core.design import build
+
+    data = tomllib.loads((EXAMPLES / "paper.toml").read_text())
+    data["system"]["A"] = [[factor * v for v in row] for row in PAPER_A]
+    if not gains:
+        for agent in data["agents"]:
+            agent.pop("L", None)
+            agent.pop("K", None)
+    return build(config.parse(data))
+
+
+def test_local_observers_too_slow_for_the_run_are_a_warning_of_every_run() -> None:
+    """A times 1e-12 with the paper's gains: observers at 3.9e-13/s; the run ended at a
+    relative error of 0.875 with an empty list of warnings and no design note."""
+    from hobs.api import simulate
+
+    design = scaled_paper(1e-12).replace(duration=10.0)
+    ((kind, text),) = theory.analyze(design).cautions
+    assert kind == "slow_observers"
+    assert text == (
+        "the slowest local observer (agent 3) decays at 3.85e-13/s: over the run's 10 s its "
+        "error shrinks by a factor of 1 at most, so the estimates cannot converge within the run"
+    )
+    assert [(w["kind"], w["message"]) for w in simulate(design).summary["warnings"]] == [
+        (kind, text)
+    ]
+    assert theory.analyze(example("paper")).cautions == []
+
+
+def test_gains_large_enough_to_lose_precision_are_a_warning() -> None:
+    """A times 1e-9, gains designed at omega = 2: K_i up to 1.5e10; the error settled on a
+    floor of 6e-5 relative, with no word."""
+    cautions = theory.analyze(scaled_paper(1e-9, gains=False)).cautions
+    assert [kind for kind, _ in cautions] == ["large_gain", "large_gain"]
+    assert cautions[0][1].startswith("agent 1's gain K_i has entries up to ")

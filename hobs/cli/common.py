@@ -115,6 +115,8 @@ def analyze_and_warn(design: Design) -> Constants:
             f"q > {constants.q_bound_text} (eq. q){hint}",
             file=sys.stderr,
         )
+    for _, text in constants.cautions:
+        print(f"hobs: warning: {text}", file=sys.stderr)
     return constants
 
 

@@ -66,6 +66,7 @@ def design_report(design: Design, c: Constants) -> dict[str, Any]:
         "q_certified_min": c.q_certified_min,
         "g": c.g,
         "notes": c.notes,
+        "warnings": [{"kind": kind, "message": text} for kind, text in c.cautions],
         "agents": [
             {
                 "id": a.id,
@@ -157,3 +158,5 @@ def show(design: Design, c: Constants) -> None:
         )
     for note in c.notes:
         stdout.print(f"note: {note}")
+    for _, text in c.cautions:
+        stdout.print(f"warning: {text}", markup=False)

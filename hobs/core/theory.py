@@ -72,6 +72,9 @@ class Constants:
     theta: float | None
     g: float | None
     notes: list[str] = field(default_factory=list)
+    cautions: list[tuple[str, str]] = field(default_factory=list)
+    """``(kind, message)``: what in the design keeps a run from converging as one expects
+    (``slow_observers``, ``large_gain``); a run's summary carries them as warnings."""
 
     @property
     def q_satisfied(self) -> bool:
@@ -256,7 +259,42 @@ def analyze(design: Design) -> Constants:
         theta=cert.theta_norm,
         g=g,
         notes=notes + cert.notes,
+        cautions=cautions(design, rate),
     )
+
+
+LARGE_GAIN = 1e8
+"""Entries of a ``K_i`` beyond this amplify rounding in ``w_i`` as much: the error settles on
+a floor far above machine precision (an ``(C_i, A)`` barely observable at ``omega``)."""
+
+
+def cautions(design: Design, rate: float) -> list[tuple[str, str]]:
+    """What keeps this design's runs from converging as one would expect: local observers
+    too slow for the run's length, gains large enough to lose precision."""
+    out: list[tuple[str, str]] = []
+    shrink = rate * design.duration
+    if shrink < math.log(10):
+        slowest = min(design.agents, key=lambda a: a.rate).id
+        out.append(
+            (
+                "slow_observers",
+                f"the slowest local observer (agent {slowest}) decays at {rate:.3g}/s: over "
+                f"the run's {design.duration:g} s its error shrinks by a factor of "
+                f"{math.exp(shrink):.3g} at most, so the estimates cannot converge within the run",
+            )
+        )
+    for a in design.agents:
+        biggest = float(np.abs(a.K).max()) if a.K.size else 0.0
+        if biggest > LARGE_GAIN:
+            out.append(
+                (
+                    "large_gain",
+                    f"agent {a.id}'s gain K_i has entries up to {biggest:.2g}: (C_i, A) is barely "
+                    "observable at this omega, and rounding in its local observer is amplified "
+                    "as much (expect an error floor far above machine precision)",
+                )
+            )
+    return out
 
 
 @dataclass

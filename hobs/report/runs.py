@@ -23,7 +23,7 @@ from hobs.core.design import Design
 from hobs.core.theory import Constants
 from hobs.files import write_atomic
 from hobs.recorder.store import Recording
-from hobs.report.summary import build_summary, jsonable
+from hobs.report.summary import build_summary, jsonable, warning
 from hobs.report.warnings import FROM_RECORDING, missed_samples, read_processes, run_warnings
 from hobs.sim.simulator import Trajectory
 
@@ -31,7 +31,10 @@ from hobs.sim.simulator import Trajectory
 def run_summary(
     design: Design, c: Constants, traj: Trajectory, source: str, **extra: Any
 ) -> dict[str, Any]:
-    """The summary of a trajectory (simulated or recorded), with the design's context."""
+    """The summary of a trajectory (simulated or recorded), with the design's context and,
+    after ``extra["warnings"]``, what in the design keeps it from converging (``c.cautions``)."""
+    given = list(extra.pop("warnings", None) or [])
+    extra["warnings"] = given + [warning(kind, None, text) for kind, text in c.cautions]
     return build_summary(
         traj.event_t,
         traj.event_x,

@@ -32,6 +32,8 @@ FROM_RECORDING = frozenset(
         "recording_gap",
         "nonfinite",
         "samples_missing",
+        "slow_observers",
+        "large_gain",
     }
 )
 """Kinds the recording (with ``processes.json``) settles whenever a summary is rebuilt; a
