@@ -89,6 +89,14 @@ SWARM_UP_CASES = {
     "jitter-nan": (["--jitter", "nan"], f"--jitter: {DELAY} nan"),
     "delay-negative": (["--delay=-1"], f"--delay: {DELAY} -1"),
     "swarm-empty": (["--swarm", ""], f"--swarm: {SWARM}"),
+    "kill-negative-time": (
+        ["--kill", "2@-1"],
+        "--kill: '2@-1': the time must be seconds >= 0, not -1",
+    ),
+    "kill-no-time": (
+        ["--kill", "2"],
+        "--kill: '2' is not WHO@TIME (for example 2@8: agent 2 at t = 8 s)",
+    ),
 }
 
 

@@ -153,8 +153,10 @@ async def test_a_refused_command_says_why_and_is_counted(swarm: Swarm) -> None:
     assert reply.message.startswith("the graph from t = 2.5 s would not be strongly connected")
     reply = await swarm.command(Command("add", 4))
     assert reply == CommandReply(False, "agent 4 is already in the graph at t = 2.5 s")
+    reply = await swarm.command(Command("set", 1, [1, 2], at=-5.0))
+    assert not reply.ok and reply.at == -5.0  # the time asked for (its --json showed null)
     status = await swarm.status()
-    assert status.refused == 2 and status.changes == ["remove agent 2 from t = 2.5 s"]
+    assert status.refused == 3 and status.changes == ["remove agent 2 from t = 2.5 s"]
     assert status.rejected == {}
 
 

@@ -112,11 +112,13 @@ def from_cli(action: str, text: str, m: int) -> Fault:
     """``--kill 2@8`` -> kill agent 2 at t = 8 s (``--kill plant@8`` for the plant)."""
     match = CLI_FAULT.match(text)
     try:
-        at = float(match.group(2)) if match else -1.0
+        at = float(match.group(2)) if match else None
     except ValueError:
-        at = -1.0
-    if match is None or at < 0:
+        at = None
+    if match is None or at is None:
         raise HobsError(
             f"--{action}: {text!r} is not WHO@TIME (for example 2@8: agent 2 at t = 8 s)"
         )
+    if not at >= 0:
+        raise HobsError(f"--{action}: {text!r}: the time must be seconds >= 0, not {at:g}")
     return Fault(at, action, member(match.group(1), m, f"--{action}"))

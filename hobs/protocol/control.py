@@ -62,7 +62,8 @@ class Command:
 
 @dataclass(frozen=True)
 class CommandReply:
-    """The topology controller's answer: accepted (from ``at`` on) or refused, and why."""
+    """The topology controller's answer: accepted (from ``at`` on) or refused, and why
+    (``at``: the time the command asked for, if it named one)."""
 
     KIND: ClassVar[str] = "command_reply"
     SENDERS: ClassVar[tuple[str, ...]] = ("topology/0",)

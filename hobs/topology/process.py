@@ -93,7 +93,7 @@ class Topology:
         except Refused as exc:
             self.refused += 1
             log.warning("refused %s %d: %s", cmd.op, cmd.agent, exc)
-            request.reply(key, CommandReply(False, str(exc)))
+            request.reply(key, CommandReply(False, str(exc), cmd.at))  # the time refused
             return
         text = f"{change.describe()} from t = {change.at:.6g} s"
         self.accepted.append(text)
