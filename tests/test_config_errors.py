@@ -557,8 +557,10 @@ def test_the_api_gets_every_problem_too() -> None:
 def test_long_event_period_does_not_crash(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    """zeta T = 720 overflows e^{zeta T}: the factor is reported infinite, not a crash."""
-    path = bad_config(tmp_path, set_("observer.T", 3600.0))
+    """zeta T = 800 overflows e^{zeta T}: the factor is reported infinite, not a crash (a
+    large zeta from a nilpotent block: the state itself grows only linearly)."""
+    A = [[0, 400.0, 0, 0], [0, 0, 0, 0], [0, 0, 0, 2], [0, 0, -2, 0.2]]
+    path = bad_config(tmp_path, set_("system.A", A), set_("observer.T", 4.0))
     status, _, err = run_design(path, capsys)
     assert "Traceback" not in err
     assert status == 0

@@ -6,6 +6,7 @@ import json
 import os
 import re
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -223,6 +224,10 @@ def test_errors_are_one_line_with_status_2_and_nothing_hangs(live) -> None:
         ),
         (["echo", "agent/#", "--swarm", live.name], "(`#` and `?` are forbidden characters)"),
         (["get", "agent/x", "--swarm", live.name], "KEY: 'agent/x' names no process"),
+        (  # at once, not after the timeout (as hobs swarm kill 9)
+            ["get", "9", "--swarm", live.name],
+            f"KEY: '9' is not an agent of swarm {live.name!r} (agents are 1..4)",
+        ),
         (["keys", "--window", "0", "--swarm", live.name], "--window: must be positive"),
     ]
     for args, message in cases:
@@ -305,6 +310,25 @@ def test_watch_json_is_the_view_as_data(live) -> None:
     hidden = json.loads(_as(live, "swarm", "watch", "--once", "--json", who="observer").stdout)
     assert hidden["errors_hidden"] is True
     assert {a["relative_error"] for a in hidden["agents"]} == {None}
+
+
+def test_ctrl_c_ends_the_watch_with_status_130(live) -> None:
+    """As for echo, keys and logs --follow (it exited 0)."""
+    watch = subprocess.Popen(
+        [sys.executable, "-m", "hobs", "swarm", "watch", "--json", "--swarm", live.name],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=live.env,
+    )
+    try:
+        assert watch.stdout is not None and json.loads(watch.stdout.readline())["agents"]
+        watch.send_signal(signal.SIGINT)
+        assert watch.wait(timeout=10) == 130
+    finally:
+        if watch.poll() is None:
+            watch.kill()
+            watch.wait()
 
 
 def test_the_members_refuse_the_observers_orders_themselves(live) -> None:

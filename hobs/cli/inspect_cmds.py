@@ -492,10 +492,16 @@ def status_key(keys: Keys, text: str) -> str:
 
 
 async def get(args: argparse.Namespace) -> int:
-    swarm, endpoints, _expected, me = await _session(args)
+    swarm, endpoints, expected, me = await _session(args)
+    key = status_key(Keys(swarm), args.key)
+    name = "/".join(key.split("/")[-2:])
+    agents = sorted(int(n.split("/")[1]) for n in expected if n.startswith("agent/"))
+    if name.startswith("agent/") and agents and name not in expected:
+        raise HobsError(
+            f"KEY: {args.key!r} is not an agent of swarm {swarm!r} (agents are "
+            f"{agents[0]}..{agents[-1]})"
+        )
     async with joined(swarm, endpoints, listen=False, credential=me) as port:
-        key = status_key(port.keys, args.key)
-        name = "/".join(key.split("/")[-2:])
         replies = []
         deadline = time.monotonic() + args.timeout
         while not replies and time.monotonic() < deadline:  # the links may still be coming up

@@ -598,7 +598,7 @@ async def run_watch(args: argparse.Namespace) -> int:
                         break
                 else:
                     quiet_since = None
-    return 0
+    return 130 if interrupted.is_set() else 0  # Ctrl-C exits as for echo, keys and logs
 
 
 def run_control(args: argparse.Namespace) -> int:

@@ -250,7 +250,8 @@ def report_run(
     marks = marks_of(rec, design)
     extra = dict(extra or {})
     found = run_warnings(design, rec, read_processes(run), extra.get("recorder"))
-    found += missed_samples(run)
+    if rec.meta.get("mode") == "lockstep":  # in realtime the deadline rule predicts over late ones
+        found += missed_samples(run)
     launcher = [w for w in extra.pop("warnings", None) or [] if jsonable(w) not in found]
     summary = run_summary(
         design,

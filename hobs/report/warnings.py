@@ -65,9 +65,10 @@ def read_processes(run: Path) -> dict[str, dict[str, Any]] | None:
 
 
 def missed_samples(run: Path) -> list[dict[str, Any]]:
-    """A warning if agents predicted over samples that never reached them (their last
-    statuses, ``RUN/logs/agent-*.status.json``, count them): lost on the way, as under
-    injected network faults, their local observers ran without those measurements."""
+    """Lockstep: a warning if agents predicted over samples that never reached them (their
+    last statuses, ``RUN/logs/agent-*.status.json``, count them): lost on the way, as under
+    injected network faults, their local observers ran without those measurements. (In
+    realtime a sample late for its window is predicted over by design, and counted.)"""
     missed: dict[int, int] = {}
     for path in sorted((run / "logs").glob("agent-*.status.json")):
         try:
