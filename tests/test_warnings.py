@@ -267,6 +267,16 @@ def test_dead_members_from_processes_json(tmp_path, sim) -> None:
     ]
 
 
+def test_an_agent_still_stopped_at_the_end_is_not_said_to_have_exited_75(tmp_path, sim) -> None:
+    """--stop 3@2 and no cont: continued and terminated with the swarm, it noticed it had
+    been cut off and exited 75, which the warning gave as how it was lost."""
+    stopped = {**member(75), "stopped_at_end": True}
+    run = make_run(tmp_path / "run", sim, gone={3: 4.0}, processes={"agent/3": stopped})
+    assert [w for w in warnings_of(run) if w["kind"] == "member_lost"] == [
+        lost(3, 4.0, " (stopped by a fault, and still stopped when the run ended)")
+    ]
+
+
 def test_an_agent_lost_unseen_by_the_recording(tmp_path, sim) -> None:
     """The manifest says agents 2 and 3 died; the recording has no departure (a restarted
     recorder cannot see it), only their estimates stopping: they count as gone from then."""

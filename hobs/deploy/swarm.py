@@ -155,6 +155,8 @@ class Member:
     starts: int = 0
     stopped: bool = False
     """SIGSTOPped (frozen) right now."""
+    stopped_at_end: bool = False
+    """Still stopped by a fault when the swarm was stopped: how it exited says nothing."""
     prefix: list[str] = field(default_factory=list)
     """What its command line starts with to run on its host (``ip netns exec NS``)."""
     host: str = "local"
@@ -520,6 +522,7 @@ class Plan:
                         "exit": m.exit_code,
                         "starts": m.starts,
                         "log": str(m.log),
+                        **({"stopped_at_end": True} if m.stopped_at_end else {}),
                     }
                     for name, m in self.members.items()
                 },
@@ -1177,7 +1180,7 @@ class Swarm:
         self.phase = "stopping"
         for member in self.running():
             self.signal(member, signal.SIGCONT)
-            member.stopped = False
+            member.stopped_at_end, member.stopped = member.stopped, False
             self.signal(member, signal.SIGTERM)
         deadline = time.monotonic() + grace
         while True:

@@ -196,6 +196,8 @@ def lost_members(facts: Facts) -> list[dict[str, Any]]:
         noun = NOUNS.get(role, f"agent {ident}" if role == "agent" else f"{role}/{ident}")
         when = "" if t is None else f" {'at' if recorded else 'after'} t = {t:.6g} s"
         how = "" if code is None else f" ({exit_text(code)})"
+        if facts.processes.get(f"{role}/{ident}", {}).get("stopped_at_end"):
+            how = " (stopped by a fault, and still stopped when the run ended)"
         out.append(
             warning(
                 "member_lost",
