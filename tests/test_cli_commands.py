@@ -30,3 +30,21 @@ def test_a_swarm_member_loads_neither_the_live_view_nor_the_figures() -> None:
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
+
+
+def test_a_run_stopped_before_anything_was_recorded_says_so(tmp_path, paper, capsys) -> None:
+    """Ctrl-C 1.5 s into swarm up: 'no summary of the run: RUN/recording.db', a file that
+    does not exist, as if it were the reason."""
+    from types import SimpleNamespace
+
+    from hobs.cli.swarm_cmd import _finish
+    from hobs.core.theory import analyze
+    from hobs.deploy.launcher import Outcome
+
+    outcome = Outcome(130, "interrupted", None, None, None)
+    plan = SimpleNamespace(links="mesh")
+    assert _finish(plan, paper, analyze(paper), tmp_path, outcome) == 130  # type: ignore[arg-type]
+    assert capsys.readouterr().err == (
+        f"hobs: error: no summary of the run: {tmp_path / 'recording.db'} was never written "
+        "(the run ended before the recorder wrote anything)\n"
+    )

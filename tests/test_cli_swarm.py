@@ -55,6 +55,11 @@ def test_list_logs_pause_resume_and_down_act_on_the_swarm_they_name(tmp_path) ->
     )
     finished = run.hobs("logs", "plant", "--run", str(run.out), "--lines", "1")
     assert finished.returncode == 0 and "plant/0 INFO stopping" in finished.stdout
+    nowhere = run.hobs("logs", "plant", "--run", str(run.out / "no"))
+    assert (nowhere.returncode, nowhere.stderr) == (
+        2,
+        f"hobs: error: --run: {run.out / 'no'} is not a run directory (no such directory)\n",
+    )
 
 
 @pytest.mark.untimed

@@ -42,7 +42,10 @@ def _where(args: argparse.Namespace) -> tuple[Path, str | None]:
     from hobs.deploy import registry
 
     if args.run:
-        return rundir.resolve(args.run), None
+        run = rundir.resolve(args.run)
+        if not run.is_dir():
+            raise HobsError(f"--run: {args.run} is not a run directory (no such directory)")
+        return run, None
     if args.swarm:
         entry = registry.lookup(args.swarm)
         if entry is None:

@@ -468,7 +468,12 @@ def _finish(
             )
             code = code or 1
     except (HobsError, OSError) as exc:
-        print(f"hobs: error: no summary of the run: {exc}", file=sys.stderr)
+        why = (
+            f"{exc.args[0]} was never written (the run ended before the recorder wrote anything)"
+            if isinstance(exc, FileNotFoundError) and exc.args
+            else str(exc)
+        )
+        print(f"hobs: error: no summary of the run: {why}", file=sys.stderr)
         for warning in outcome.warnings:
             print(f"warning: {warning['message']}", file=sys.stderr)
         return code or 1
