@@ -404,3 +404,14 @@ def test_large_n_bounds_rho_within_its_budget() -> None:
         "upper bound (branch and bound stopped after 13 products, all that n = 400 affords)"
     )
     assert math.isfinite(value)
+
+
+def test_a_config_given_for_a_deployment_file_is_named_as_such(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """It said 'name: unknown field (check its spelling against the README's config
+    format)': the first key a deployment file does not have."""
+    assert one_error(["lab", PAPER], capsys) == (
+        f"hobs: error: {PAPER}: is a hobs config (it has [system] and [[agents]]), not a "
+        "deployment file (hosts and where each member runs: see the README's 'Several hosts')"
+    )

@@ -188,6 +188,12 @@ def load(path: str | Path, m: int | None) -> Deployment:
         raise ConfigError(str(path), "no such file") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(str(path), f"not valid TOML: {exc}") from None
+    if isinstance(data, dict) and {"system", "agents"} <= data.keys() and "hosts" not in data:
+        raise ConfigError(
+            str(path),
+            "is a hobs config (it has [system] and [[agents]]), not a deployment file (hosts "
+            "and where each member runs: see the README's 'Several hosts')",
+        )
     try:
         deployment = Deployment.model_validate(data)
     except ValidationError as exc:
