@@ -412,3 +412,15 @@ def test_lockstep_node_waits_for_a_block_that_was_overtaken() -> None:
     assert stuck.next_sample == 40
     stuck.skip_gap()
     assert stuck.next_sample == 60 and stuck.counts["samples_missing"] == 10
+
+
+def test_unreachable_agents_beyond_the_few_named_are_counted_in_words() -> None:
+    """It ended '; and 3 more source(s)'."""
+    import numpy as np
+
+    from hobs.core.graph import describe_unreachable
+
+    adjacency = np.eye(4, dtype=bool)
+    assert describe_unreachable(adjacency, limit=1) == (
+        "information from agent 1 never reaches agents 2, 3, 4 (and from 3 other agents)"
+    )

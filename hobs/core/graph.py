@@ -80,7 +80,7 @@ def describe_unreachable(
         )
     more = len(gaps) - limit
     text = "; ".join(parts)
-    return text + (f"; and {more} more source(s)" if more > 0 else "")
+    return text + (f" (and from {more} other agent{'s' if more > 1 else ''})" if more > 0 else "")
 
 
 def random_strongly_connected(
