@@ -3,6 +3,8 @@ transport, the graph timeline and the topology controller."""
 
 from __future__ import annotations
 
+import time
+
 import msgpack
 import numpy as np
 import pytest
@@ -424,3 +426,41 @@ def test_unreachable_agents_beyond_the_few_named_are_counted_in_words() -> None:
     assert describe_unreachable(adjacency, limit=1) == (
         "information from agent 1 never reaches agents 2, 3, 4 (and from 3 other agents)"
     )
+
+
+BOMB = b"\xdd" + (5_000_000).to_bytes(4, "big") + b"\xc0" * 5_000_000
+"""Well-formed msgpack: an array of five million nils. Decoding it took 0.3-0.6 s and 200 MB:
+a handful a second on an agent's own keys (or as query payloads) stalled its neighbours
+past their lease."""
+
+
+def test_a_payload_larger_than_its_kind_may_be_is_refused_before_it_is_decoded(
+    wire: Wire,
+) -> None:
+    for read in (
+        lambda: wire.read_z(("agent", "2", "z", "1", "3"), BOMB),
+        lambda: wire.read_estimate(2, BOMB),
+        lambda: wire.read_truth(BOMB),
+        lambda: wire.read_control(Command, BOMB),
+    ):
+        started = time.perf_counter()
+        with pytest.raises(Rejected) as err:
+            read()
+        assert time.perf_counter() - started < 0.05
+        assert err.value.reason == "malformed" and "(not decoded)" in str(err.value)
+
+
+async def test_a_query_payload_of_more_than_a_few_kilobytes_is_refused_undecoded() -> None:
+    from hobs.node.memory import MemoryBus
+    from hobs.protocol.control import RollCall
+
+    bus = MemoryBus()
+    agent = bus.port(Wire("demo", 4, [1, 1, 1], 45, 30), "agent", 2)
+    seen = []
+    agent.queryable("hobs/demo/agent/2/z/*/*", lambda r: seen.append(r.error), kinds=RollCall)
+    asker = bus.port(Wire("demo", 4, [1, 1, 1], 45, 30), "agent", 1)
+    started = time.perf_counter()
+    await asker.transport.get("hobs/demo/agent/2/z/1/0", BOMB, timeout=0.5)
+    assert time.perf_counter() - started < 0.3
+    assert [str(e) for e in seen] == ["malformed: a query of 5000005 bytes"]
+    assert agent.rejected == {"malformed": 1}

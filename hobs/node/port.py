@@ -36,6 +36,9 @@ log = logging.getLogger("hobs")
 
 DRAIN_TIMEOUT = 0.3
 """Seconds a process leaving gives the recorder to confirm what it sent last (``drain``)."""
+QUERY_BYTES = 4096
+"""The most bytes a query's payload may have (a roll call or a request is about 150): a
+larger one is refused before it is decoded."""
 RECOUNT_AFTER = (2.0, 2.0, 4.0, 8.0, 15.0)
 """Seconds between the looks ``watch`` takes at the tokens alive (a liveliness query), the
 last repeated for as long as the process lives: Zenoh can fail to announce a token to a
@@ -339,7 +342,10 @@ class Port:
 
         def on_query(query: TransportQuery) -> None:
             message, error = None, None
-            if query.payload is not None and kinds is not None:
+            if query.payload is not None and len(query.payload) > QUERY_BYTES:
+                error = Rejected("malformed", f"a query of {len(query.payload)} bytes")
+                self.reject(query.key, error)
+            elif query.payload is not None and kinds is not None:
                 try:
                     message = self.decode(kinds, query.key, query.payload)
                 except Rejected as exc:

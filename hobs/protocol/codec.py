@@ -19,6 +19,10 @@ import numpy as np
 
 VERSION = 1
 FLOAT = "<f8"
+MAX_BYTES = 1 << 20
+"""The most bytes a message may have unless its kind says otherwise, refused before it is
+decoded: msgpack takes time and memory in proportion (a 5 MB array of nils, 0.3-0.6 s and
+200 MB, stalled agents past their lease)."""
 
 
 class Rejected(Exception):
@@ -59,10 +63,16 @@ def encode(kind: str, swarm: str, sender: str, t: float, **fields: Any) -> bytes
 
 
 def decode(
-    payload: bytes, kind: str | None, swarm: str, sender: str | None = None
+    payload: bytes,
+    kind: str | None,
+    swarm: str,
+    sender: str | None = None,
+    limit: int = MAX_BYTES,
 ) -> dict[str, Any]:
-    """The map of a ``kind`` message (any kind: None) from ``sender`` in ``swarm``, checked;
-    raises ``Rejected``."""
+    """The map of a ``kind`` message (any kind: None) from ``sender`` in ``swarm``, checked,
+    of at most ``limit`` bytes; raises ``Rejected``."""
+    if len(payload) > limit:
+        raise Rejected("malformed", f"{len(payload)} bytes: more than {limit} (not decoded)")
     try:
         body = msgpack.unpackb(payload, raw=False, strict_map_key=True)
     except Exception as exc:  # msgpack raises several types for garbage

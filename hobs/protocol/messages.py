@@ -162,7 +162,7 @@ class ControlWire:
 
     def read_graph(self, payload: bytes) -> GraphUpdate:
         """Graph versions and the horizon (sized by the swarm, or by the table itself)."""
-        body = codec.decode(payload, "graph", self.swarm, "topology/0")
+        body = codec.decode(payload, "graph", self.swarm, "topology/0", 64 * codec.MAX_BYTES)
         raw = body.get("versions")
         if not isinstance(raw, list):
             raise Rejected("malformed", "versions")
@@ -206,6 +206,8 @@ class Wire(ControlWire):
         self.events = events
         self._z_from = [f"agent/{i}" for i in range(len(outputs) + 1)]
         self._z_shape = [n]
+        self._small = 1024 + 16 * n
+        """The most bytes a z, an estimate or a true state may have (about 150 for n = 4)."""
 
     @classmethod
     def of(cls, swarm: str, design: Any) -> Wire:
@@ -274,7 +276,7 @@ class Wire(ControlWire):
         return codec.encode("y", self.swarm, "plant/0", t, k0=k0, y=y)
 
     def read_samples(self, agent: int, payload: bytes) -> Samples:
-        body = codec.decode(payload, "y", self.swarm, "plant/0")
+        body = codec.decode(payload, "y", self.swarm, "plant/0", 64 * codec.MAX_BYTES)
         k0 = codec.integer(body, "k0")
         y = codec.unpack_array(body, "y", (None, self.outputs[agent - 1]))
         if not 1 <= y.shape[0] <= MAX_BLOCK:
@@ -285,7 +287,7 @@ class Wire(ControlWire):
         return codec.encode("truth", self.swarm, "plant/0", t, k=k, x=x)
 
     def read_truth(self, payload: bytes) -> Truth:
-        body = codec.decode(payload, "truth", self.swarm, "plant/0")
+        body = codec.decode(payload, "truth", self.swarm, "plant/0", self._small)
         return Truth(codec.integer(body, "k"), body["t"], codec.unpack_array(body, "x", (self.n,)))
 
     def clock(self, c: Clock) -> bytes:
@@ -341,7 +343,7 @@ class Wire(ControlWire):
         agent, j, k = int(chunks[1]), int(chunks[3]), int(chunks[4])
         if not 1 <= agent <= self.m:
             raise Rejected("sender", f"agent {agent}")
-        body = codec.decode(payload, "z", self.swarm, f"agent/{agent}")
+        body = codec.decode(payload, "z", self.swarm, f"agent/{agent}", self._small)
         if codec.integer(body, "j") != j or codec.integer(body, "k") != k:
             raise Rejected(
                 "sender", f"event/iteration {body.get('j')}/{body.get('k')} on key {j}/{k}"
@@ -356,7 +358,7 @@ class Wire(ControlWire):
         """A ``z`` that passes every check of ``read_z``, in a few steps; None for anything
         else, which ``read_z`` then checks one by one to say what is wrong with it."""
         try:
-            if len(chunks) != 5:
+            if len(chunks) != 5 or len(payload) > self._small:
                 return None
             _, label, _, event, iteration = chunks
             digits = label + event + iteration  # each nonempty, or int() below raises
@@ -396,7 +398,7 @@ class Wire(ControlWire):
         return codec.encode("estimate", self.swarm, f"agent/{agent}", t, j=j, x=x)
 
     def read_estimate(self, agent: int, payload: bytes) -> Estimate:
-        body = codec.decode(payload, "estimate", self.swarm, f"agent/{agent}")
+        body = codec.decode(payload, "estimate", self.swarm, f"agent/{agent}", self._small)
         j = codec.integer(body, "j", 1, self.events)
         return Estimate(agent, j, body["t"], codec.unpack_array(body, "x", (self.n,)))
 
