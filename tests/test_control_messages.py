@@ -19,10 +19,10 @@ from hobs.protocol.control import (
     Command,
     FaultRecord,
     HoldFor,
+    Joined,
     LauncherRequest,
     Partition,
     Release,
-    RollCall,
 )
 from hobs.protocol.messages import Numbering, Wire
 
@@ -73,7 +73,7 @@ CASES = [
         KEYS.launcher,
         query=True,
     ),
-    Case(RollCall, RollCall(2, 7), ("agent", 2), ("plant", 0), KEYS.z(1, 7, 0), query=True),
+    Case(Joined, Joined(2, 7), ("agent", 2), ("plant", 0), KEYS.joined(2)),
 ]
 BROKEN_FIELDS = {
     Partition: {"groups": [[1, 99]]},
@@ -82,7 +82,7 @@ BROKEN_FIELDS = {
     FaultRecord: {"detail": 7},
     Command: {"op": "explode"},
     LauncherRequest: {"who": "agent/0"},
-    RollCall: {"agent": 9},
+    Joined: {"agent": 9},
 }
 NONFINITE = {FaultRecord: {"wall": float("nan")}, Command: {"at": float("inf")}}
 
@@ -163,7 +163,7 @@ async def test_a_good_control_message_is_taken_once_and_its_replay_is_stale(case
         assert taken == [case.good]
         assert rejected == Counter({"stale": 1})
         assert errors == (["stale"] if case.query else [])
-    else:  # a roll call is a question, not an order: asking twice is fine
+    else:  # a joiner's word is not an order: hearing it twice is fine
         assert taken == [case.good, case.good]
         assert rejected == Counter() and errors == []
 
@@ -172,7 +172,7 @@ async def test_a_good_control_message_is_taken_once_and_its_replay_is_stale(case
 async def test_each_bad_control_message_is_counted_under_its_own_reason(case: Case) -> None:
     good = encoded(case, case.sender)
     intruder = encoded(case, case.intruder)
-    if case.kind is RollCall:  # a roll call names its agent: another agent cannot send it
+    if case.kind is Joined:  # it names its agent: another agent cannot send it
         intruder = encoded(case, ("agent", 3))
     for reason, payload in variants(case, good, intruder):
         taken, rejected, errors = await deliver(case, [payload])

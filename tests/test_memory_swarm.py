@@ -87,3 +87,43 @@ async def test_lockstep_survives_each_agent_killed_and_restarted() -> None:
         others = [a for a in range(design.m) if a != agent - 1]
         assert np.all(error[int(back) - 2, others] < 1e-6), (agent, error[int(back) - 2])
     assert np.all(error[-1] < 1e-6), error[-1]
+
+
+async def test_a_roll_call_forged_as_a_query_payload_changes_nothing() -> None:
+    """A roll call once rode on the query for a joiner's missing z(0): the observer (or
+    anyone allowed to ask for a z) sent one "from" agent 2 with sends_from = 10**6 and
+    every neighbour stopped waiting for agent 2 for the run (final error 1.2e-2 instead of
+    the simulator's 5e-14). A joiner now says it on its own key, which only it may write."""
+    import asyncio
+
+    import msgpack
+
+    design = example("paper", run={"duration": 10.0})
+    swarm = MemorySwarm(design)
+    observer = swarm.bus.port(swarm.wire, "cli", 9)
+    forged = msgpack.packb(
+        {
+            "v": 1,
+            "kind": "roll_call",
+            "swarm": "mem",
+            "from": "agent/2",
+            "t": 0.0,
+            "body": {"agent": 2, "sends_from": 10**6},
+        }
+    )
+
+    async def attack() -> None:
+        while True:
+            for j in range(1, design.events + 1):
+                await observer.query_payloads(
+                    f"mem/agent/*/z/{j}/0".replace("mem", "hobs/mem", 1), forged, 0.05
+                )
+            await asyncio.sleep(0.01)
+
+    attacker = asyncio.ensure_future(attack())
+    try:
+        await swarm.run()
+    finally:
+        attacker.cancel()
+    error = swarm.errors(against="simulator")
+    assert not np.isnan(error).any() and error.max() < 1e-9, error.max()

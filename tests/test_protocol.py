@@ -452,15 +452,14 @@ def test_a_payload_larger_than_its_kind_may_be_is_refused_before_it_is_decoded(
 
 async def test_a_query_payload_of_more_than_a_few_kilobytes_is_refused_undecoded() -> None:
     from hobs.node.memory import MemoryBus
-    from hobs.protocol.control import RollCall
 
     bus = MemoryBus()
     agent = bus.port(Wire("demo", 4, [1, 1, 1], 45, 30), "agent", 2)
     seen = []
-    agent.queryable("hobs/demo/agent/2/z/*/*", lambda r: seen.append(r.error), kinds=RollCall)
+    agent.queryable("hobs/demo/agent/2/estimate", lambda r: seen.append(r.error), kinds=Command)
     asker = bus.port(Wire("demo", 4, [1, 1, 1], 45, 30), "agent", 1)
     started = time.perf_counter()
-    await asker.transport.get("hobs/demo/agent/2/z/1/0", BOMB, timeout=0.5)
+    await asker.transport.get("hobs/demo/agent/2/estimate", BOMB, timeout=0.5)
     assert time.perf_counter() - started < 0.3
     assert [str(e) for e in seen] == ["malformed: a query of 5000005 bytes"]
     assert agent.rejected == {"malformed": 1}

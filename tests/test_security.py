@@ -80,6 +80,7 @@ def test_each_agent_writes_only_its_own_subtree_and_reads_only_its_own_samples()
         assert _allowed(4, agent, "ingress", "put") == {
             f"hobs/s/agent/{i}/z/*/*",
             f"hobs/s/agent/{i}/estimate",
+            f"hobs/s/agent/{i}/joined",
         }
         assert _allowed(4, agent, "ingress", "declare_queryable") == {
             f"hobs/s/agent/{i}/z/*/*",
@@ -93,7 +94,12 @@ def test_each_agent_writes_only_its_own_subtree_and_reads_only_its_own_samples()
         assert "hobs/s/plant/truth" not in reads and "hobs/s/plant/truth" not in _allowed(
             4, agent, "egress", "put"
         )
-        assert {"hobs/s/agent/*/z/*/*", "hobs/s/agent/*/estimate", "hobs/s/topology/graph"} <= reads
+        assert {
+            "hobs/s/agent/*/z/*/*",
+            "hobs/s/agent/*/estimate",
+            "hobs/s/agent/*/joined",
+            "hobs/s/topology/graph",
+        } <= reads
         assert "hobs/s/plant/clock" in reads
         assert not _allowed(4, agent, "ingress", "query") & {
             "hobs/s/control/launcher",

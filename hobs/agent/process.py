@@ -34,7 +34,7 @@ from hobs.node.port import Port, Request, cpu_seconds, memory_kb
 from hobs.node.runtime import EXIT_REJOIN, HEARTBEAT
 from hobs.node.session import LEASE_MS
 from hobs.protocol.codec import Rejected
-from hobs.protocol.control import AgentStatus, ClockSeen, LastZ, Partition, PlantStatus, RollCall
+from hobs.protocol.control import AgentStatus, ClockSeen, Joined, LastZ, Partition, PlantStatus
 from hobs.protocol.messages import Clock, Estimate, GraphUpdate, Samples, Z
 
 log = logging.getLogger("hobs")
@@ -228,6 +228,11 @@ class AgentShell:
         with self.port.lock:
             self._schedule_slot()
 
+    def on_joined(self, msg: Joined) -> None:
+        """A joiner said from which event it sends its z: wait for it from there."""
+        if msg.agent != self.id:
+            self.node.expect(msg.agent, msg.sends_from)
+
     def on_graph(self, update: GraphUpdate) -> None:
         if not self.node.on_graph(update):
             self.node.counts["graph_repeated"] += 1  # as the answer to our query, or a replay
@@ -269,20 +274,17 @@ class AgentShell:
         if not self.lockstep and self.clock is not None:
             self._schedule_slot()
         if self.node.roll_call:
+            self.port.publish(self.keys.joined(self.id), Joined(self.id, self.node.speaks_from))
             self.port.spawn(self._roll_call(self.node.event))
 
     async def _roll_call(self, j: int) -> None:
         """Lockstep, on joining: the ``z(0)`` of event ``j`` every neighbour sent before this
-        agent was there (so that it waits for each of them from this event on). The query
-        says from which event this agent sends its own z, so that every neighbour waits for
-        it from that event on, whenever its first z arrives (one that only listens first
-        would otherwise be waited for from wherever each neighbour happened to be)."""
-        replies = await self.port.query(
-            f"{self.keys.prefix}/agent/*/z/{j}/0",
-            Z,
-            RollCall(self.id, self.node.speaks_from),
-            timeout=0.5,
-        )
+        agent was there (so that it waits for each of them from this event on). Just before,
+        ``Joined`` on its own key told them from which event it sends its own z, so that every
+        neighbour waits for it from that event on, whenever its first z arrives (one that
+        only listens first would otherwise be waited for from wherever each neighbour
+        happened to be)."""
+        replies = await self.port.query(f"{self.keys.prefix}/agent/*/z/{j}/0", Z, timeout=0.5)
         with self.port.lock:
             for msg in replies:
                 self.on_z(msg)
@@ -460,9 +462,6 @@ class AgentShell:
 
     def on_z_query(self, request: Request) -> None:
         chunks = self.keys.parse(request.key) or ()
-        plan = request.message
-        if isinstance(plan, RollCall) and plan.agent != self.id:
-            self.node.expect(plan.agent, plan.sends_from)  # a joiner: from when to wait for it
         for (j, k), payload in self.history.items():
             if len(chunks) == 5 and chunks[3] in ("*", str(j)) and chunks[4] in ("*", str(k)):
                 request.reply_payload(self.keys.z(self.id, j, k), payload)
@@ -639,7 +638,8 @@ class AgentShell:
         port.subscribe(keys.y(self.id), Samples, self.on_y, sender=0)
         port.subscribe(keys.graph, GraphUpdate, self.on_graph)
         port.subscribe(keys.clock, Clock, self.on_clock)
-        port.queryable(keys.z_of(self.id), self.on_z_query, kinds=RollCall)
+        port.queryable(keys.z_of(self.id), self.on_z_query)
+        port.subscribe(keys.joins, Joined, self.on_joined)
         port.queryable(keys.estimate(self.id), self.on_estimate_query)
         port.serve_status(self.status)
         while not self.graph_ready.is_set():  # until the controller is reachable and answers

@@ -61,6 +61,7 @@ TABLE: tuple[Row, ...] = (
     Row("plant/clock", (PUT,), "plant", (AGENTS, "topology", *_ALL_READ, *HUMANS)),
     Row("agent/{i}/z/*/*", (PUT, QUERYABLE), OWN_AGENT, (AGENTS, *_ALL_READ, *HUMANS)),
     Row("agent/{i}/estimate", (PUT, QUERYABLE), OWN_AGENT, (AGENTS, "plant", *_ALL_READ, *HUMANS)),
+    Row("agent/{i}/joined", (PUT,), OWN_AGENT, (AGENTS, *_ALL_READ, *HUMANS)),
     Row("topology/graph", (PUT, QUERYABLE), "topology", (AGENTS, *_ALL_READ, *HUMANS)),
     Row("topology/command", (QUERYABLE,), "topology", ("operator",)),
     Row("alive/{member}", (TOKEN,), OWN_MEMBER, (EVERYONE,)),

@@ -160,21 +160,25 @@ class FaultRecord:
 
 
 @dataclass(frozen=True)
-class RollCall:
-    """A joining agent's query for its neighbours' ``z(0)``: it sends its own ``z`` from
-    event ``sends_from`` on (wait for it from there)."""
+class Joined:
+    """``agent/<i>/joined``: a joining agent sends its own ``z`` from event ``sends_from`` on
+    (wait for it from there). On a key only agent ``i`` may write: said as a query's
+    payload, as it once was, it could be forged by anyone allowed to ask for a ``z`` (the
+    observer switched every agent's neighbours off for the run with ``sends_from`` 10**6)."""
 
-    KIND: ClassVar[str] = "roll_call"
+    KIND: ClassVar[str] = "joined"
     SENDERS: ClassVar[tuple[str, ...]] = ("agent",)
     agent: int
     sends_from: int
 
     def check(self, m: int) -> None:
         check_labels([self.agent], m, "agent")
+        if self.sends_from < 1:
+            raise Rejected("malformed", f"sends from event {self.sends_from}")
 
     def check_sender(self, sender: str) -> None:
         if sender != f"agent/{self.agent}":
-            raise Rejected("sender", f"a roll call of agent {self.agent} from {sender}")
+            raise Rejected("sender", f"agent {self.agent} joined, said by {sender}")
 
 
 # -- status ---------------------------------------------------------------------------

@@ -62,6 +62,14 @@ class Keys:
         """Every z of one agent: what a neighbour subscribes to."""
         return f"{self.prefix}/agent/{agent}/z/*/*"
 
+    def joined(self, agent: int) -> str:
+        """Where agent ``agent`` says, joining, from which event it sends its z."""
+        return f"{self.prefix}/agent/{agent}/joined"
+
+    @property
+    def joins(self) -> str:
+        return f"{self.prefix}/agent/*/joined"
+
     def estimate(self, agent: int) -> str:
         return f"{self.prefix}/agent/{agent}/estimate"
 

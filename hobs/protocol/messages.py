@@ -17,7 +17,7 @@ import numpy as np
 
 from hobs.protocol import codec, schema
 from hobs.protocol.codec import Rejected
-from hobs.protocol.control import STATUS_OF_ROLE, ProcessStatus
+from hobs.protocol.control import STATUS_OF_ROLE, Joined, ProcessStatus
 from hobs.protocol.keys import Keys
 
 MAX_BLOCK = 100_000
@@ -257,6 +257,9 @@ class Wire(ControlWire):
             return Envelope(msg, "plant/0", None, msg.t)
         if kinds is GraphUpdate:
             return Envelope(self.read_graph(payload), "topology/0", None, 0.0)
+        if kinds is Joined:  # from the agent its key names, and no other
+            agent = self._label(key, ("agent", None, "joined"))
+            return self.read_control(Joined, payload, f"agent/{agent}")
         return super().decode(kinds, key, payload)
 
     def _label(self, key: str, pattern: tuple[str | None, ...]) -> int:
