@@ -484,6 +484,23 @@ async def test_a_kill_request_kills_the_member_and_is_recorded(launch) -> None:
     assert (await rig.request("kill", "agent/2")) == LauncherReply(False, "agent/2 is not running")
 
 
+async def test_in_realtime_a_fault_is_at_the_wall_clocks_time_though_the_plant_is_still(
+    launch,
+) -> None:
+    """The plant stopped at t = 0.8 s and was continued at t = 13: the summary said 't = 0 s:
+    cont plant/0' (the plant's last clock). Simulated time is the wall clock's here."""
+    import time
+
+    rig = await launch("realtime")
+    rig.fake("plant/0").port.publish(
+        rig.cli.keys.clock, Clock(800, 0.8, "realtime", 1.0, time.time() - 5.0)
+    )  # its first and last clock: it started 5 s ago
+    await until(lambda: rig.swarm.clock.heard)
+    await rig.request("kill", "agent/2")
+    ((_, record),) = rig.published(FaultRecord, rig.cli.keys.fault)
+    assert 5.0 <= record.message.t < 6.0, record.message.t
+
+
 async def test_a_replayed_request_is_answered_stale_and_counted(launch) -> None:
     rig = await launch()
     key = rig.cli.keys.launcher

@@ -1213,7 +1213,7 @@ class FaultClock:
 
     def __init__(self, mode: str, speed: float) -> None:
         self.mode, self.speed = mode, speed
-        self.t = 0.0
+        self._t = 0.0
         self.k = 0
         """The plant's sample index (lockstep faults are placed by sample)."""
         self.wall0: float | None = None
@@ -1223,11 +1223,20 @@ class FaultClock:
         """Whether a clock of the plant's has come: its stream has started."""
         self._changed = asyncio.Event()
 
+    @property
+    def t(self) -> float:
+        """Simulated time now: in realtime the wall clock's (times ``speed``) from the plant's
+        start, whatever the plant does since (a fault on a stopped or dead plant happens at
+        the time it happens, not at the plant's last clock); in lockstep the plant's."""
+        if self.mode == "realtime" and self.wall0 is not None:
+            return max(self._t, (time.time() - self.wall0) * self.speed)
+        return self._t
+
     def on_clock(self, t: float, wall0: float, k: int = 0) -> None:
         self.heard = True
-        if t > self.t or self.moved_at is None:
+        if t > self._t or self.moved_at is None:
             self.moved_at = time.monotonic()
-        self.t = max(self.t, t)
+        self._t = max(self._t, t)
         self.k = max(self.k, k)
         if self.mode == "realtime" and wall0:
             self.wall0 = wall0
@@ -1243,5 +1252,3 @@ class FaultClock:
         if self.wall0 is not None:
             timeout = max(0.0, self.wall0 + at / self.speed - time.time())
         await wait_event(self._changed, timeout)
-        if self.wall0 is not None:
-            self.t = max(self.t, (time.time() - self.wall0) * self.speed)
