@@ -246,12 +246,16 @@ async def launch(tmp_path: Path, paper: Design) -> AsyncIterator[Callable[..., A
     rigs: list[Rig] = []
 
     async def start(
-        mode: str = "realtime", scripted: list[Fault] | None = None, fail: dict | None = None
+        mode: str = "realtime",
+        scripted: list[Fault] | None = None,
+        fail: dict | None = None,
+        network: dict | None = None,
     ) -> Rig:
         bus = MemoryBus()
         wire = Wire.of(SWARM, paper)
         plan = Plan(EXAMPLES / "paper.toml", paper, SWARM, mode, 1.0, tmp_path / "run")
         plan.scripted = list(scripted or [])
+        plan.network = dict(network or {})
         plan.prepare()
         port = bus.port(wire, "launcher", 0, mode="")
         spawner = FakeSpawner(bus, wire, mode, fail or {})
@@ -453,6 +457,23 @@ async def test_lockstep_agents_that_stop_iterating_after_the_stream_are_hung(
     rig.fake("plant/0").exit(0)
     outcome = await rig.end()
     assert [w["kind"] for w in outcome.warnings] == ["member_hung"] * 3
+
+
+async def test_injected_network_faults_are_a_warning_of_the_run(launch) -> None:
+    """--drop 1.0: every y and z dropped, a final error of 1.0, warnings []."""
+    rig = await launch(network={"drop": 1.0, "delay": 0.002, "seed": 3, "links": [{"from": 1}]})
+    rig.interrupted.set()
+    outcome = await rig.end()
+    assert outcome.warnings[0] == {
+        "kind": "network_faults",
+        "t": 0.0,
+        "message": "network faults were injected on what the members receive (drop 1, delay "
+        "0.002 s, 1 link of their own): the numbers are those of that network, not the "
+        "simulator's",
+    }
+    clean = await launch(network={"drop": 0.0, "seed": 3, "links": []})
+    clean.interrupted.set()
+    assert [w["kind"] for w in (await clean.end()).warnings] == ["interrupted"]
 
 
 async def test_a_member_that_fails_at_start_is_a_failed_start_up(launch) -> None:

@@ -127,6 +127,7 @@ async def run(
                             helpers.append(tg.create_task(refresh(monitor, VIEW_PERIOD)))
                         if on_up is not None:
                             on_up(up_at - started)
+                        swarm.warn_network_faults()
                         helpers.append(tg.create_task(swarm.run_faults(swarm.plan.scripted)))
                         ended = await swarm.wait_finished(interrupted)
                 finally:

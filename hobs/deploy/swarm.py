@@ -996,6 +996,26 @@ class Swarm:
         plant = self.members["plant/0"]
         return plant.running and not plant.stopped
 
+    def warn_network_faults(self) -> None:
+        """Say in the summary that injected network faults shaped the numbers (``--drop 1.0``
+        gave a final error of 1.0 and no word: the run looked like any other)."""
+        net = self.plan.network
+        parts = [
+            f"{name} {net[name]:g}" + (" s" if name in ("delay", "jitter") else "")
+            for name in ("drop", "delay", "jitter", "duplicate", "reorder")
+            if net.get(name)
+        ]
+        links = net.get("links") or []
+        if links:
+            parts.append(f"{len(links)} link{'s' if len(links) > 1 else ''} of their own")
+        if parts:
+            self.warn(
+                "network_faults",
+                f"network faults were injected on what the members receive ({', '.join(parts)}): "
+                "the numbers are those of that network, not the simulator's",
+                0.0,
+            )
+
     async def run_faults(self, faults: list[Fault]) -> None:
         """Each fault when simulated time (``self.clock``) reaches its ``at``.
 
