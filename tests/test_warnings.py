@@ -486,3 +486,17 @@ def test_true_states_missing_in_between_are_a_gap(tmp_path, sim) -> None:
             "its instants): x(t) drawn or exported has a hole there",
         }
     ]
+
+
+def test_events_without_their_true_state_are_not_said_to_lack_estimates(tmp_path, sim) -> None:
+    """A plant down from 3.2 s to 12.2 s with every estimate recorded: the warning said 'no
+    estimates for t = 4 s to 13 s'. The events' errors are unknown for want of the truth."""
+    run = make_run(tmp_path / "run", sim)
+    E = sim[0].event_samples
+    with sqlite3.connect(run / "recording.db") as conn:
+        conn.execute("DELETE FROM truth WHERE k >= ? AND k <= ?", (4 * E, 6 * E))
+    gaps = [w["message"] for w in warnings_of(run) if w["kind"] == "recording_gap"]
+    assert gaps[0] == (
+        "the recording has no true state at the event times for t = 4 s to 6 s (3 events): "
+        "those events are not in this summary"
+    )

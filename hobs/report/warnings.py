@@ -306,19 +306,24 @@ def recording_warnings(facts: Facts) -> list[dict[str, Any]]:
             )
         )
     truth = set(rec.truth_k.tolist())
-    present = {j for j, _, _, _ in rec.estimates if j * E in truth}
+    estimated = {j for j, _, _, _ in rec.estimates}
+    present = {j for j in estimated if j * E in truth}
     missing = [j for j in range(1, last_event + 1) if j not in present and j * E <= rec.truth_k[-1]]
-    if missing:
-        count = len(missing)
-        out.append(
-            warning(
-                "recording_gap",
-                missing[0] * T,
-                f"the recording has no estimates for {ranges(missing, T)} ({count} "
-                f"event{'s' if count > 1 else ''}): {'those events are' if count > 1 else 'that event is'}"
-                " not in this summary",
+    for which, why in (
+        ([j for j in missing if j not in estimated], "no estimates"),
+        ([j for j in missing if j in estimated], "no true state at the event times"),
+    ):
+        if which:
+            count = len(which)
+            out.append(
+                warning(
+                    "recording_gap",
+                    which[0] * T,
+                    f"the recording has {why} for {ranges(which, T)} ({count} "
+                    f"event{'s' if count > 1 else ''}): "
+                    f"{'those events are' if count > 1 else 'that event is'} not in this summary",
+                )
             )
-        )
     out += agent_holes(facts, sorted(present))
     out += truth_holes(facts)
     return out
