@@ -268,3 +268,39 @@ async def test_a_block_overtaken_just_before_a_look_is_waited_for_not_predicted_
     node.on_samples(200, y)  # 150..199 lost for good
     shell._watch((node.event, node.done, node.next_sample, (200,)))  # the same gap, a look later
     assert node.next_sample == 250 and node.counts["samples_missing"] == 50
+
+
+async def test_in_lockstep_a_block_overtaking_the_first_is_no_join_when_no_clock_came_yet() -> None:
+    """Lockstep with reordered messages (--reorder 0.3): agent 1's first y block was the
+    one from sample 250 (block 0 overtaken), before any clock, and it took itself for an
+    agent joining a running swarm: it listened until event 12 and the run was 1.3 off the
+    simulator (once in a suite run). Which it is, the first clock says."""
+    from hobs.agent.process import AgentSettings, AgentShell
+    from hobs.node.memory import MemoryBus
+    from hobs.protocol.messages import Clock, Samples, Wire
+
+    design = example("paper", run={"duration": 3.0})
+    port = MemoryBus().port(Wire.of("demo", design), "agent", 1, mode="lockstep")
+    shell = AgentShell(port, design, AgentSettings(1))
+    y = np.zeros((250, 1))
+    shell.on_y(Samples(1, 250, y))  # overtook block 0
+    assert shell.node.joined_at is None and not shell.node.started
+    shell.on_clock(Clock(0, 0.0, "lockstep", 1.0, 0.0, False, [1, 2, 3]))
+    shell.on_y(Samples(1, 0, y))
+    assert shell.node.started and shell.node.joined_at is None
+    assert shell.node.speaks_from == 1 and shell.node.next_sample == 500
+
+
+async def test_in_lockstep_blocks_before_a_first_clock_of_a_running_swarm_are_a_join() -> None:
+    """A restarted agent's first block (the plant's hold sample) before any clock: it
+    joins at that block once the clock says the swarm is running, as it did at once."""
+    from hobs.agent.process import AgentSettings, AgentShell
+    from hobs.node.memory import MemoryBus
+    from hobs.protocol.messages import Clock, Samples, Wire
+
+    design = example("paper", run={"duration": 6.0})
+    port = MemoryBus().port(Wire.of("demo", design), "agent", 2, mode="lockstep")
+    shell = AgentShell(port, design, AgentSettings(2))
+    shell.on_y(Samples(2, 2000, np.zeros((250, 1))))
+    shell.on_clock(Clock(2250, 2.25, "lockstep", 1.0, 0.0, False, [1, 2, 3]))
+    assert shell.node.joined_at == 2000 and shell.node.next_sample == 2250

@@ -188,7 +188,10 @@ class AgentShell:
             self.port.reject(self.keys.y(self.id), Rejected("future", f"samples from {msg.k0}"))
             return
         if not self.node.started and self.node.next_sample == 0:
-            if msg.k0 > 0:
+            if msg.k0 > 0 and self.lockstep and self.clock is None:
+                pass  # the stream's start with its first block overtaken, or a join: the
+                # first clock says which; the block waits with the node's reordered ones
+            elif msg.k0 > 0:
                 self._join(msg.k0)  # our first sample is not the stream's first: join it
             elif self.clock is not None or not self.lockstep:
                 # the stream's first sample, before (or without) its first clock
@@ -245,9 +248,14 @@ class AgentShell:
             self.port.reject(self.keys.clock, Rejected("stale", f"clock at sample {clock.k}"))
             return
         self.clock = clock
-        early = self.lockstep and self.node.next_sample > 0 and self.node.joined_at is None
-        if first and not self.node.started and (clock.k == 0 or early):
-            self.node.start(clock.members)
+        node = self.node
+        early = self.lockstep and node.next_sample > 0 and node.joined_at is None
+        if first and not node.started and (clock.k == 0 or early):
+            node.start(clock.members)
+        elif first and self.lockstep and not node.started and node.pending and clock.k > 0:
+            k0 = min(node.pending)  # blocks came before any clock: the swarm was running
+            self._join(k0)
+            node.on_samples(k0, node.pending.pop(k0))
         if first and not self.lockstep and self.node.started:
             self._schedule_slot()
         if not self.lockstep and self.node.started and not self.clock_dropped:
@@ -538,7 +546,8 @@ class AgentShell:
                 for s in node.waiting_for():
                     node.counts["fetched"] += 1
                     self.port.spawn(self._fetch_one(s, node.event, node.done))
-                node.skip_gap()
+                if node.started or node.next_sample > 0:  # else the first clock says where
+                    node.skip_gap()  # the samples start (a block may have overtaken the first)
         self.loop.call_later(FETCH_AFTER, self._watch, state)
 
     async def _fetch_one(self, s: int, j: int, k: int) -> None:
