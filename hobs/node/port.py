@@ -37,8 +37,8 @@ log = logging.getLogger("hobs")
 DRAIN_TIMEOUT = 0.3
 """Seconds a process leaving gives the recorder to confirm what it sent last (``drain``)."""
 QUERY_BYTES = 4096
-"""The most bytes a query's payload may have (a roll call or a request is about 150): a
-larger one is refused before it is decoded."""
+"""The most bytes a query's payload may have (a command or a launcher request is about
+150): a larger one is refused before it is decoded."""
 RECOUNT_AFTER = (2.0, 2.0, 4.0, 8.0, 15.0)
 """Seconds between the looks ``watch`` takes at the tokens alive (a liveliness query), the
 last repeated for as long as the process lives: Zenoh can fail to announce a token to a
