@@ -359,6 +359,25 @@ async def test_a_recorder_behind_at_the_end_is_given_time_and_then_a_warning(
     assert rig.fake("recorder/0").asked >= 2  # it was asked again while it was behind
 
 
+async def test_a_member_still_stopped_at_the_deadline_is_said_to_be(launch, monkeypatch) -> None:
+    """pause 2, then pause plant, no resume: the deadline ended the run and the summary said
+    agent 2 was lost but not that it had been stopped to the end (the stream's end says so)."""
+    import time
+
+    from hobs.deploy import swarm as swarm_module
+
+    monkeypatch.setattr(swarm_module, "END_GRACE", 0.2)
+    rig = await launch()
+    assert (await rig.request("stop", "plant/0")).ok
+    rig.swarm.clock.on_clock(1.0, time.time() - rig.plan.design.duration / rig.plan.speed, 1)
+    outcome = await rig.end()
+    assert [w["kind"] for w in outcome.warnings] == ["deadline", "member_stopped"]
+    assert outcome.warnings[1]["message"] == (
+        "plant/0 was still stopped by a fault at the deadline (no cont came after the stop): "
+        "stopped"
+    )
+
+
 async def test_a_plant_frozen_past_the_agents_end_is_named_as_hung_not_cut_by_the_deadline(
     launch, monkeypatch
 ) -> None:
@@ -482,6 +501,18 @@ async def test_a_member_that_fails_at_start_is_a_failed_start_up(launch) -> None
     assert (outcome.code, outcome.ended, outcome.missing) == (1, "startup_failed", ["topology/0"])
     assert [m.name for m in rig.plan.failed_early()] == ["topology/0"]
     assert all(f.returncode == 0 for n, f in rig.spawner.now.items() if n != "topology/0")
+
+
+async def test_pausing_a_paused_member_is_refused_not_recorded_twice(launch) -> None:
+    """It answered ok and recorded a second stop."""
+    rig = await launch()
+    assert (await rig.request("stop", "agent/2")).ok
+    assert (await rig.request("stop", "agent/2")) == LauncherReply(
+        False, "agent/2 is already stopped"
+    )
+    records = [e.message for _, e in rig.published(FaultRecord, rig.cli.keys.fault)]
+    assert [(r.action, r.target) for r in records] == [("stop", "agent/2")]
+    assert (await rig.request("cont", "agent/2")).ok
 
 
 async def test_a_kill_request_kills_the_member_and_is_recorded(launch) -> None:

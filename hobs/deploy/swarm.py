@@ -829,6 +829,14 @@ class Swarm:
                     f"(still running: {names}): stopped",
                     duration,
                 )
+                for member in self.running():
+                    if member.stopped:  # as at the end of the stream: it could not finish
+                        self.warn(
+                            "member_stopped",
+                            f"{member.name} was still stopped by a fault at the deadline (no "
+                            "cont came after the stop): stopped",
+                            duration,
+                        )
                 return "deadline"
         if self.mode == "lockstep" and clock.moved_at is not None and not in_grace:
             idle = time.monotonic() - clock.moved_at
@@ -908,6 +916,8 @@ class Swarm:
             elif fault.action in ("stop", "cont"):
                 if not member.running:
                     return Acted(False, self._not_running(member))
+                if fault.action == "stop" and member.stopped:  # a second stop would be recorded
+                    return Acted(False, f"{member.name} is already stopped")
                 self.signal(member, signal.SIGSTOP if fault.action == "stop" else signal.SIGCONT)
                 member.stopped = fault.action == "stop"
                 done = f"{fault.action} {member.name} ({member.process})"
