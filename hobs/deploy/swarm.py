@@ -745,12 +745,7 @@ class Swarm:
                     ended = "stream" if streamed else "last agent"
                     for member in left:
                         if member.stopped:  # it cannot finish: waiting for it is no use
-                            self.warn(
-                                "member_stopped",
-                                f"{member.name} was still stopped by a fault when the "
-                                f"{ended} ended (no cont came after the stop): stopped",
-                                self.clock.t,
-                            )
+                            self.warn_stopped(member, f"when the {ended} ended", self.clock.t)
                             continue
                         self.warn(
                             "member_hung",
@@ -831,12 +826,7 @@ class Swarm:
                 )
                 for member in self.running():
                     if member.stopped:  # as at the end of the stream: it could not finish
-                        self.warn(
-                            "member_stopped",
-                            f"{member.name} was still stopped by a fault at the deadline (no "
-                            "cont came after the stop): stopped",
-                            duration,
-                        )
+                        self.warn_stopped(member, "at the deadline", duration)
                 return "deadline"
         if self.mode == "lockstep" and clock.moved_at is not None and not in_grace:
             idle = time.monotonic() - clock.moved_at
@@ -853,6 +843,15 @@ class Swarm:
                 )
                 return "stalled"
         return None
+
+    def warn_stopped(self, member: Member, when: str, t: float) -> None:
+        """``member`` was still stopped by a fault ``when`` the run ended (it is stopped)."""
+        self.warn(
+            "member_stopped",
+            f"{member.name} was still stopped by a fault {when} (no cont came after the stop): "
+            "stopped",
+            t,
+        )
 
     async def unstarted(self, up_at: float) -> str | None:
         """``"not_started"`` when no clock has come ``START_TIMEOUT`` seconds after every
