@@ -32,3 +32,67 @@ def write_atomic(path: str | Path, data: str | bytes) -> None:
             os.fsync(dirfd)
         finally:
             os.close(dirfd)
+
+
+class Locked(Exception):
+    """The lock is held by another process; ``note`` is what that process wrote in it (empty
+    when it had not yet)."""
+
+    def __init__(self, path: Path, note: dict[str, object]) -> None:
+        super().__init__(f"{path} is locked by another process")
+        self.path = path
+        self.note = note
+
+
+_HELD: dict[Path, int] = {}
+"""The locks this process holds, by path, with their open descriptors (closing one would
+release it)."""
+
+
+def hold(path: str | Path, note: dict[str, object]) -> None:
+    """Take the exclusive lock of ``path`` (created 0600) for as long as this process lives,
+    and write ``note`` (JSON) in it for whoever is refused. Raises ``Locked`` with the
+    holder's note if another process holds it, ``OSError`` if it cannot be made.
+
+    An ``flock``: atomic, released by the kernel when the holder dies however it dies
+    (``kill -9`` too), and never inherited by a program it starts (descriptors are closed
+    on exec), so a stale lock cannot outlive its holder."""
+    import fcntl
+    import json
+
+    path = Path(path).absolute()
+    if path in _HELD:
+        return
+    fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o600)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        try:
+            text = os.pread(fd, 4096, 0).decode(errors="replace")
+        finally:
+            os.close(fd)
+        try:
+            found = json.loads(text)
+        except ValueError:
+            found = {}
+        raise Locked(path, found if isinstance(found, dict) else {}) from None
+    except BaseException:
+        os.close(fd)
+        raise
+    payload = json.dumps(note).encode()
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, payload, 0)
+    _HELD[path] = fd
+
+
+def release(path: str | Path) -> None:
+    """Give up a lock ``hold`` took (nothing if this process does not hold it)."""
+    fd = _HELD.pop(Path(path).absolute(), None)
+    if fd is not None:
+        os.close(fd)
+
+
+def release_all() -> None:
+    """Give up every lock this process holds."""
+    for path in list(_HELD):
+        release(path)

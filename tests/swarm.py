@@ -114,15 +114,22 @@ def _niced(niceness: int):
 
 @contextlib.contextmanager
 def swarm_up(
-    config: Path, tmp_path: Path, *args: str, figures: bool = False, nice: int | None = None
+    config: Path,
+    tmp_path: Path,
+    *args: str,
+    figures: bool = False,
+    nice: int | None = None,
+    name: str | None = None,
+    out: Path | None = None,
 ) -> Iterator[SwarmRun]:
     """``hobs swarm up CONFIG`` in the background; stopped and every child reaped afterwards.
     Without ``figures`` it draws none (2 s a run that a test checking numbers does not need);
-    ``nice``: its niceness (default: ``HOBS_TEST_NICE``, set for ``exact`` tests)."""
-    name = f"t{uuid.uuid4().hex[:10]}"
+    ``nice``: its niceness (default: ``HOBS_TEST_NICE``, set for ``exact`` tests); ``name``
+    and ``out``: its swarm name and run directory (default: unique ones)."""
+    name = name or f"t{uuid.uuid4().hex[:10]}"
     niceness = int(os.environ.get("HOBS_TEST_NICE", "0")) if nice is None else nice
     env = {**os.environ, "HOBS_RUNTIME_DIR": str(tmp_path / "registry"), "PYTHONUNBUFFERED": "1"}
-    out = tmp_path / "run"
+    out = out or tmp_path / "run"
     process = subprocess.Popen(
         [
             sys.executable,

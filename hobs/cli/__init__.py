@@ -65,8 +65,15 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run the command line; returns the exit status (2 for any bad input)."""
-    code = _main(argv)
+    """Run the command line; returns the exit status (2 for any bad input). The locks a
+    command took (its run directory, its swarm's name: ``hobs.files.hold``) are given up
+    when it returns."""
+    from hobs.files import release_all
+
+    try:
+        code = _main(argv)
+    finally:
+        release_all()
     link = sys.modules.get("hobs.node.bridge")  # loaded only by commands that joined a swarm
     if argv is None and link is not None and any(t.is_alive() for t in link.UNFINISHED_CLOSES):
         # a Zenoh close still waits on a frozen peer: leave without waiting for it

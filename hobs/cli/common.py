@@ -125,7 +125,8 @@ def output_dir(out: str | None, design: Design, force: bool = False) -> Path:
     ``runs/<name>/<time>`` (``hobs.rundir``), created."""
     from hobs import rundir
 
-    return rundir.claim(out, force) if out else rundir.new(design.name)
+    user = "hobs simulate"
+    return rundir.claim(out, force, user=user) if out else rundir.new(design.name, user=user)
 
 
 def fmt(value: float | None, digits: int = 6) -> str:

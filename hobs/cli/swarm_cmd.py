@@ -279,10 +279,9 @@ def run_up(args: argparse.Namespace) -> int:
         check_swarm(name)
     except ValueError as exc:
         raise HobsError(f"--swarm: {exc}") from None
-    if registry.lookup(name) is not None:
-        raise HobsError(f"a swarm named {name!r} is already running here; give --swarm NAME")
-    if args.out:
-        rundir.refuse_previous(args.out, args.force)  # before anything is made or started
+    registry.claim(name)  # held until this process ends: a second swarm up of NAME is refused
+    if args.out:  # before anything is made or started
+        rundir.refuse_previous(args.out, args.force, user=_user(name), swarm=name)
     if args.foxglove is not None:
         from hobs.recorder import live
 
@@ -326,7 +325,12 @@ async def up(
         raise HobsError(
             "--links hub: a deployment file places its routers itself (router = true on a host)"
         )
-    out = rundir.claim(args.out, args.force) if args.out else rundir.new(name)
+    user = _user(name)
+    out = (
+        rundir.claim(args.out, args.force, user=user, swarm=name)
+        if args.out
+        else rundir.new(name, user=user, swarm=name)
+    )
     plan = Plan(Path(args.config), design, name, args.mode, args.speed, out, network, scripted)
     plan.secure = not args.insecure
     plan.deployment = deployed
@@ -392,6 +396,11 @@ async def up(
     return _finish(
         plan, design, constants, out, outcome, figures=not args.no_figures, as_json=args.json
     )
+
+
+def _user(name: str) -> str:
+    """Who holds a swarm's run directory, as its refusal names it."""
+    return f"the running swarm {name!r}"
 
 
 def links_of(asked: str, m: int, deployed: bool) -> str:

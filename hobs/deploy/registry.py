@@ -4,6 +4,10 @@
 it when the swarm stops; ``<dir>`` is ``$HOBS_RUNTIME_DIR``, else ``$XDG_RUNTIME_DIR/hobs``,
 else ``/tmp/hobs-<uid>``. An entry whose launcher is no longer alive is ignored.
 
+A name is claimed atomically: ``claim`` holds ``<dir>/<swarm>.lock`` (an ``flock``, see
+``hobs.files.hold``) for as long as the launcher lives, so of two ``swarm up`` of one name
+started at the same moment exactly one runs, and the other is told which.
+
 The directory is made with mode 0700; one that is not this user's own, or that others
 may write to, is refused (another local user who made ``/tmp/hobs-<uid>`` first could
 otherwise point every swarm command at endpoints and files of theirs).
@@ -18,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from hobs.errors import HobsError
+from hobs.files import Locked, hold
 
 
 def directory() -> Path:
@@ -60,6 +65,27 @@ def _alive(pid: int) -> bool:
     except PermissionError:
         return True
     return True
+
+
+def claim(swarm: str) -> None:
+    """Make this process the only one that runs a swarm named ``swarm`` on this machine,
+    for as long as it lives; raises ``HobsError`` naming the launcher that has the name."""
+    try:
+        hold(directory() / f"{swarm}.lock", {"pid": os.getpid()})
+    except Locked as exc:
+        pid = exc.note.get("pid")
+        entry = _read(directory() / f"{swarm}.json") or {}
+        where = (
+            f", run directory {entry['run']}"
+            if entry.get("pid") == pid and entry.get("run")
+            else ""
+        )
+        by = f" (launcher pid {pid}{where})" if pid else ""
+        raise HobsError(
+            f"a swarm named {swarm!r} is already running here{by}; give --swarm NAME"
+        ) from None
+    except OSError as exc:
+        raise HobsError(f"runtime directory {directory()}: {exc.strerror}") from None
 
 
 def register(swarm: str, entry: dict[str, Any]) -> Path:
