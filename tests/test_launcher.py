@@ -76,6 +76,11 @@ class Fake:
         """A plant's: the members it has not seen yet."""
         self.iterations = 0
         """An agent's: iterations done (its status's counts)."""
+        self.on_term = 0
+        """The exit status SIGTERM ends it with."""
+        self.leaves: dict[str, Any] | None = None
+        """A recorder's: the fields of the final status it leaves as it exits (closed), as
+        ``hobs.node.runtime.write_final_status`` does; None: it leaves none."""
         self.port = bus.port(wire, member.role, member.ident, mode=mode)
         keys = self.port.keys
         self.port.watch(self._on_member)
@@ -139,9 +144,22 @@ class Fake:
     def exit(self, code: int) -> None:
         """The process ends with ``code`` (its token goes with it)."""
         if self.returncode is None:
+            if self.leaves is not None:
+                self._leave_status()
             self.bus.kill(self.port)
             self.returncode = code
             self.ended.set()
+
+    def _leave_status(self) -> None:
+        from hobs.deploy.member import final_status_file
+        from hobs.protocol import schema
+
+        run = Path(self.argv[self.argv.index("--run") + 1])
+        common = {**self.port.common_status(), "pid": self.pid}
+        fields = {"t": self.t, "written": 12, "closed": True, **(self.leaves or {})}
+        path = final_status_file(run, self.role, self.ident)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(schema.pack(recorder_status(common, **fields))))
 
     # the launcher's side (``hobs.deploy.swarm.Running``)
     async def wait(self) -> int:
@@ -154,7 +172,7 @@ class Fake:
         if sig == signal.SIGKILL:
             self.exit(-signal.SIGKILL)
         elif sig == signal.SIGTERM:
-            self.exit(0)
+            self.exit(self.on_term)
 
 
 class FakeSpawner:
@@ -340,6 +358,83 @@ async def test_a_run_whose_plant_and_agents_finish_ends_with_the_recorders_statu
     assert outcome.startup_s is not None and outcome.run_wall_s is not None
     assert set(outcome.wall) == {"startup_s", "run_wall_s"} and outcome.warnings == []
     assert rig.fake("recorder/0").returncode == 0 and rig.fake("topology/0").returncode == 0
+
+
+FULL = "database or disk is full"
+
+
+async def test_rows_not_written_when_the_run_ends_first_make_the_recording_incomplete(
+    launch,
+) -> None:
+    """A 30 s lockstep run on a 450 KiB tmpfs ended before the recorder's 5 s of retries
+    ran out: its log said "9727 rows not written", yet the launcher, which had asked the
+    recorder for its status while it still retried, exited 0 (the summary warned only that
+    the recording stops at t = 2 s). It goes by the recorder's final status: the error line
+    says how many rows are missing, the summary gets that status, and the exit status is 74."""
+    rig = await launch("lockstep")
+    recorder = rig.fake("recorder/0")
+    recorder.recorded = {str(a.ident): rig.plan.design.events for a in rig.agents}
+    recorder.on_term = 74  # its last write fails too
+    recorder.leaves = {"unwritten": 9727, "degraded": True, "write_errors": 9}
+    recorder.leaves |= {"last_write_error": FULL, "path": str(rig.plan.out / "recording.db")}
+    for fake in [rig.fake("plant/0"), *rig.agents]:
+        fake.exit(0)
+    outcome = await rig.end()
+    db = rig.plan.out / "recording.db"
+    assert (outcome.code, outcome.ended) == (74, None)
+    assert outcome.error == f"cannot write {db}: {FULL}; 9727 rows not written"
+    assert isinstance(outcome.recorder, RecorderStatus) and outcome.recorder.closed
+    assert (outcome.recorder.unwritten, outcome.recorder.pid) == (9727, recorder.pid)
+    assert outcome.warnings == []  # the summary's recorder_failed comes from its status
+
+
+async def test_a_recorder_that_gives_up_stops_the_run_with_its_account(launch) -> None:
+    """The recorder gave up while the run went on: the launcher read the reason from its
+    log and exited 1. The count and the reason come from its final status now, and the exit
+    status is 74, as when the run ends first."""
+    rig = await launch("lockstep")
+    recorder = rig.fake("recorder/0")
+    recorder.leaves = {"unwritten": 2500, "lost": 10, "degraded": True, "write_errors": 12}
+    recorder.leaves |= {"last_write_error": FULL, "path": str(rig.plan.out / "recording.db")}
+    recorder.exit(74)
+    outcome = await rig.end()
+    db = rig.plan.out / "recording.db"
+    said = f"cannot write {db}: {FULL}; 2510 rows not written"
+    assert (outcome.code, outcome.ended) == (74, "cannot_write")
+    assert outcome.error == f"{said}; the run was stopped at t = 0 s"
+    assert outcome.warnings == [
+        {
+            "kind": "recorder_failed",
+            "t": 0.0,
+            "message": f"the recorder stopped: {said}; the run was stopped at t = 0 s",
+        }
+    ]
+
+
+async def test_a_recorder_that_exits_74_without_an_account_is_said_to_be(launch) -> None:
+    """No final status (or one of an earlier process of it): the count is not known, and
+    the run is incomplete all the same."""
+    rig = await launch("lockstep")
+    recorder = rig.fake("recorder/0")
+    recorder.leaves = {"unwritten": 1, "degraded": True, "write_errors": 1}
+    recorder._leave_status()
+    recorder.pid += 1  # that status is another process's
+    recorder.leaves = None
+    recorder.recorded = {str(a.ident): rig.plan.design.events for a in rig.agents}
+    recorder.on_term = 74
+    for fake in [rig.fake("plant/0"), *rig.agents]:
+        fake.exit(0)
+    outcome = await rig.end()
+    log = rig.plan.members["recorder/0"].log
+    said = (
+        f"cannot write {rig.plan.out / 'recording.db'}: the recorder exited with status 74 and "
+        f"left no account of what it wrote (see {log}): how many rows are missing is not known"
+    )
+    assert (outcome.code, outcome.error) == (74, said)
+    assert outcome.recorder is not None and not outcome.recorder.closed  # its last live one
+    assert outcome.warnings == [
+        {"kind": "recorder_failed", "t": None, "message": f"the recorder stopped: {said}"}
+    ]
 
 
 async def test_a_recorder_behind_at_the_end_is_given_time_and_then_a_warning(

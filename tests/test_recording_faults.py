@@ -5,13 +5,17 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import errno
+import json
 import logging
 import os
+import re
 import signal
 import sqlite3
 import subprocess
 import sys
+import time
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -21,13 +25,15 @@ import pytest
 from hobs import cli
 from hobs.node.memory import MemoryBus
 from hobs.node.port import Port
-from hobs.node.runtime import EXIT_CANNOT_WRITE
+from hobs.node.runtime import EXIT_CANNOT_WRITE, read_final_status, reserve, write_final_status
 from hobs.node.session import endpoint, free_ports
 from hobs.protocol.control import RecorderStatus
 from hobs.protocol.keys import Keys
 from hobs.protocol.messages import Truth, Wire
 from hobs.recorder import process as recorder
 from hobs.recorder.store import Recording, Store, recent_faults, vector
+from hobs.report.warnings import recorder_warnings
+from tests.memswarm import until
 
 ROOT = Path(__file__).resolve().parent.parent
 SWARM = "demo"
@@ -207,6 +213,116 @@ def test_on_stop_with_the_disk_still_full_the_unwritten_rows_are_counted(disk) -
         assert str(failure.value) == f"cannot write {db}: {REASON}; 2500 rows not written"
 
     asyncio.run(scenario())
+
+
+def test_stopped_on_a_full_disk_the_recorder_leaves_its_account_there_all_the_same(
+    disk,
+) -> None:
+    """A 30 s lockstep run on a 450 KiB tmpfs ended before the recorder's 5 s of retries: its
+    log said "9727 rows not written", but its final status could not be written on the full
+    disk, the launcher had nothing to go by, and the summary said only that the recording
+    stops at t = 2 s. The status is written into space set aside at the start, closed, with
+    the rows not written; the summary says so with the count."""
+    out = disk.path / "run"
+    path = out / "logs" / "recorder-0.status.json"
+    spare = reserve(path)
+
+    async def scenario() -> recorder.Recorder:
+        port, shell, task = await started(out)
+        disk.fill()
+        feed(shell, range(2500))
+        await until(lambda: status_of(shell).degraded)
+        port.stop()
+        with pytest.raises(recorder.CannotWrite):
+            await task
+        assert os.statvfs(disk.path).f_bavail == 0  # still full
+        write_final_status(port, path, spare)
+        return shell
+
+    shell = asyncio.run(scenario())
+    final = read_final_status(path)
+    assert isinstance(final, RecorderStatus)
+    assert (final.closed, final.unwritten, final.lost, final.last_write_error) == (
+        True,
+        2500,
+        0,
+        REASON,
+    )
+    assert final.pid == os.getpid() and final.written == status_of(shell).written
+    assert sorted(p.name for p in path.parent.iterdir()) == [path.name]  # no reserve left
+    assert recorder_warnings(dataclasses.asdict(final)) == [
+        {
+            "kind": "recorder_failed",
+            "t": None,
+            "message": f"the recorder could not write everything: {final.write_errors} writes "
+            f"failed (the last: {REASON}), 2500 rows were not written; the recording is "
+            "incomplete",
+        }
+    ]
+
+
+def test_without_space_set_aside_a_full_disk_has_no_room_for_the_final_status(disk) -> None:
+    """What the reserve is for: the same status, written on the full disk without it."""
+    out = disk.path / "run"
+    path = out / "logs" / "recorder-0.status.json"
+    path.parent.mkdir(parents=True)
+
+    async def scenario() -> None:
+        port, _, task = await started(out)
+        disk.fill()
+        port.stop()
+        await task
+        assert os.statvfs(disk.path).f_bavail == 0
+        write_final_status(port, path)
+
+    asyncio.run(scenario())
+    assert not path.exists()
+
+
+@pytest.mark.exact
+def test_a_run_on_a_disk_that_fills_says_how_many_rows_were_not_written(big_disk, tmp_path) -> None:
+    """Before, a lockstep run that ended before the recorder's 5 s of retries ran out
+    exited 0 or 1, printed "wrote .../recording.db" and warned only that the recording
+    stops early. Whether the recorder gives up first (the run is stopped) or the run ends
+    first (the last write fails), the rows not written are a recorder_failed warning with
+    the count, from the recorder's final status, the error line says how many, and the
+    exit status is 74: the recording is incomplete."""
+    from tests.swarm import swarm_up
+
+    out = big_disk.path / "run"
+    db = out / "recording.db"
+    paper = ROOT / "examples" / "paper.toml"
+    with swarm_up(paper, tmp_path, "--mode", "lockstep", "--json", out=out) as run:
+        run.wait_ready()
+        deadline = time.monotonic() + 30
+        while not recorded(db, "truth"):
+            assert time.monotonic() < deadline, "nothing recorded"
+            time.sleep(0.05)
+        big_disk.fill()
+        code = run.wait(timeout=90)
+    stderr = "".join(run.stderr)
+    assert code == 74, stderr
+    assert "Traceback" not in stderr
+    final = run.final_status("recorder/0")  # left on the full disk
+    big_disk.free()
+    assert isinstance(final, RecorderStatus) and final.closed
+    missing = final.unwritten + final.lost
+    assert missing > 0
+    said = [line for line in stderr.splitlines() if line.startswith("hobs: error: cannot write")]
+    assert len(said) == 1, stderr
+    assert re.fullmatch(
+        rf"hobs: error: cannot write {re.escape(str(db))}: {REASON}; {missing} rows not "
+        r"written(; the run was stopped at t = \S+ s)?",
+        said[0],
+    ), said[0]
+    warnings = json.loads(run.stdout)["warnings"]
+    assert {
+        "kind": "recorder_failed",
+        "t": None,
+        "message": f"the recorder could not write everything: {final.write_errors} writes "
+        f"failed (the last: {REASON}), {final.unwritten} rows were not written; the recording "
+        "is incomplete",
+    } in warnings, warnings
 
 
 def test_messages_after_close_are_ignored_and_counted(tmp_path) -> None:

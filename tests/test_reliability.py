@@ -221,8 +221,9 @@ def test_a_disk_already_full_is_one_line_and_starts_nothing(
 
 def test_a_disk_that_fills_during_the_run_ends_it_cleanly_with_the_reason(big_disk) -> None:
     """The recorder keeps what it cannot write and retries; when the disk stays full it
-    gives up (status 74) and the launcher stops the run with its reason: exit status 1,
-    no traceback, every process gone; what was recorded before stays readable."""
+    gives up (status 74) and the launcher stops the run with its reason: exit status 74
+    (the recording is incomplete), no traceback, every process gone; what was recorded
+    before stays readable."""
     from hobs.recorder.store import Recording
 
     with swarm_up(
@@ -234,7 +235,7 @@ def test_a_disk_that_fills_during_the_run_ends_it_cleanly_with_the_reason(big_di
         big_disk.fill()
         code = run.wait(timeout=60)
         left = wait_gone(pids, within=3.0)
-    assert code == 1, "".join(run.stderr)
+    assert code == 74, "".join(run.stderr)
     stderr = "".join(run.stderr)
     assert "Traceback" not in stderr
     assert f"hobs: error: cannot write {run.out / 'recording.db'}" in stderr

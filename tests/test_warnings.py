@@ -307,6 +307,16 @@ def test_a_failing_recorder_is_a_warning(tmp_path, sim) -> None:
             "kind": "recorder_failed",
             "t": None,
             "message": "the recorder could not write everything: 3 writes failed (the last: "
+            "database or disk is full), 120 rows were not written when it last answered (it "
+            "left no final account); the recording may be incomplete",
+        }
+    ]
+    final = {**status, "closed": True}
+    assert warnings_of(run, extra={"recorder": final}) == [
+        {
+            "kind": "recorder_failed",
+            "t": None,
+            "message": "the recorder could not write everything: 3 writes failed (the last: "
             "database or disk is full), 120 rows were not written; the recording is incomplete",
         }
     ]

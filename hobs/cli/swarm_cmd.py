@@ -529,8 +529,17 @@ def _show(summary: dict, out: Path, written: list[Path], timing: dict) -> None:
         stdout.print(f"  {fault}")
     for line in warning_lines(summary):
         stdout.print(line, markup=False, soft_wrap=True)
-    for path in [out / "recording.db", *written, out / "logs"]:
+    stdout.print(f"wrote {out / 'recording.db'}{_incomplete(summary.get('recorder'))}")
+    for path in [*written, out / "logs"]:
         stdout.print(f"wrote {path}")
+
+
+def _incomplete(recorder: object) -> str:
+    """`` (incomplete: N rows not written)`` when the recorder's final account says so."""
+    if not isinstance(recorder, dict) or recorder.get("closed") is not True:
+        return ""
+    missing = sum(v for k in ("unwritten", "lost") if isinstance(v := recorder.get(k), int))
+    return f" (incomplete: {missing} rows not written)" if missing else ""
 
 
 async def run_watch(args: argparse.Namespace) -> int:

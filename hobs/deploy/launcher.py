@@ -24,9 +24,12 @@ from pathlib import Path
 from typing import Any
 
 from hobs.deploy.faults import Fault
+from hobs.deploy.member import final_status_file
 from hobs.deploy.monitor import Monitor, refresh
-from hobs.deploy.swarm import Swarm, wait_event
+from hobs.deploy.swarm import Member, Swarm, wait_event
 from hobs.node.port import Port, Request
+from hobs.node.runtime import EXIT_CANNOT_WRITE, read_final_status, reserve_path
+from hobs.protocol.codec import Rejected
 from hobs.protocol.control import LauncherReply, LauncherRequest, LauncherStatus, RecorderStatus
 from hobs.protocol.messages import Clock
 
@@ -42,14 +45,19 @@ RECORDER_QUERY = 0.5
 CANCEL_AGAIN = 0.1
 """Seconds after which a task that is still running is cancelled again (see ``cancel``)."""
 
+EXIT_INCOMPLETE = EXIT_CANNOT_WRITE
+"""The launcher's exit status when the recording is incomplete (the recorder could not
+write rows: ``recorder_failed``), whether that cut the run short or not, unless it was
+interrupted: 74, as the recorder's own (``EX_IOERR``)."""
+
 EXIT_CODES = {
     "interrupted": 130,
     "startup_failed": 1,
-    "cannot_write": 1,
+    "cannot_write": EXIT_INCOMPLETE,
     "stalled": 1,
     "not_started": 1,
 }
-"""The launcher's exit status by why the run ended (0 otherwise)."""
+"""The launcher's exit status by why the run ended (0 otherwise; see ``EXIT_INCOMPLETE``)."""
 
 
 @dataclass(frozen=True)
@@ -57,8 +65,8 @@ class Outcome:
     """How a run went, for the summary and the exit status."""
 
     code: int
-    """0, 1 (it did not come up or start, stalled, or the recorder could not write), 130
-    (interrupted)."""
+    """0, 1 (it did not come up or start, or stalled), 74 (the recording is incomplete:
+    ``EXIT_INCOMPLETE``), 130 (interrupted)."""
     ended: str | None
     """Why it ended before its end: None (it did not), ``interrupted``, ``startup_failed``,
     ``cannot_write``, ``stalled``, ``not_started`` or ``deadline``."""
@@ -67,13 +75,14 @@ class Outcome:
     run_wall_s: float | None
     """Wall seconds from then until the run was over."""
     recorder: RecorderStatus | None
-    """The recorder's last status (None: it did not answer)."""
+    """The recorder's account: the status it left as it exited (``closed``), else the last
+    it gave while running (None: neither)."""
     warnings: list[dict[str, Any]] = field(default_factory=list)
     faults_done: list[str] = field(default_factory=list)
     missing: list[str] = field(default_factory=list)
     """Members never seen, when the swarm did not come up."""
     error: str | None = None
-    """The one line to print as an error (the recorder's reason it could not write)."""
+    """The one line to print as an error (what the recorder could not write, and why)."""
 
     @property
     def wall(self) -> dict[str, float]:
@@ -158,9 +167,13 @@ async def run(
         except OSError as exc:
             out = swarm.plan.out / "processes.json"
             swarm.warn("not_written", f"could not write {out}: {exc.strerror}")
-    error = _cannot_write(swarm) if ended == "cannot_write" else None
+    recorder = final_recorder_status(swarm.plan.out, swarm.members["recorder/0"], recorder)
+    error = recording_incomplete(swarm, recorder, cut_short=ended == "cannot_write")
+    code = EXIT_CODES.get(ended or "", 0)
+    if error is not None and ended != "interrupted":
+        code = EXIT_INCOMPLETE
     return Outcome(
-        code=EXIT_CODES.get(ended or "", 0),
+        code=code,
         ended=ended,
         startup_s=None if up_at is None else up_at - started,
         run_wall_s=None if up_at is None else over_at - up_at,
@@ -245,24 +258,60 @@ async def _come_up(swarm: Swarm, interrupted: asyncio.Event, timeout: float) -> 
         await wait_event(change, left)
 
 
-def _cannot_write(swarm: Swarm) -> str:
-    """The recorder's reason (its log's last word on it) as a warning and an error line."""
-    recorder = swarm.members["recorder/0"]
-    why = last_line_with(recorder.log, "cannot write") or (
-        f"cannot write {swarm.plan.out / 'recording.db'} (the recorder exited with status "
-        f"{recorder.exit_code})"
-    )
-    t = swarm.clock.t
-    swarm.warn(
-        "recorder_failed", f"the recorder stopped: {why}; the run was stopped at t = {t:.6g} s", t
-    )
-    return f"{why}; the run was stopped at t = {t:.6g} s"
-
-
-def last_line_with(path: Path, text: str) -> str | None:
-    """The end of the last line of the log at ``path`` that contains ``text``, from it on."""
+def final_recorder_status(
+    out: Path, recorder: Member, live: RecorderStatus | None
+) -> RecorderStatus | None:
+    """The recorder's account of the run once it is gone: the status its last process left
+    as it exited (``RUN/logs/recorder-0.status.json``, written even on a full disk: see
+    ``hobs.node.runtime.reserve``), else ``live``, the last it gave while running. A file
+    of an earlier process of it (restarted, its last one killed before it could leave one)
+    is not its account. The space a killed one had set aside is given back."""
+    path = final_status_file(out, "recorder", 0)
     with contextlib.suppress(OSError):
-        for line in reversed(path.read_text(errors="replace").splitlines()):
-            if text in line:
-                return line[line.index(text) :]
-    return None
+        reserve_path(path).unlink()
+    try:
+        found = read_final_status(path)
+    except (OSError, ValueError, KeyError, TypeError, Rejected):
+        return live
+    if not isinstance(found, RecorderStatus):
+        return live
+    if recorder.remote is None and recorder.pid is not None and found.pid != recorder.pid:
+        return live
+    return found
+
+
+def recording_incomplete(
+    swarm: Swarm, status: RecorderStatus | None, cut_short: bool
+) -> str | None:
+    """The error line when the recorder could not write everything (None: it wrote
+    everything it was given, as far as anything says), from its typed account: the rows it
+    did not write and why. A recorder that ``cut_short`` the run (it gave up) is also the
+    launcher's ``recorder_failed`` warning, with when the run was stopped; otherwise the
+    recorder's account in the summary says it (``recorder_warnings``). One that exited
+    with ``EXIT_CANNOT_WRITE`` without an account is a warning that the count is unknown."""
+    member = swarm.members["recorder/0"]
+    out = swarm.plan.out / "recording.db"
+    t = swarm.clock.t
+    stopped = f"; the run was stopped at t = {t:.6g} s"
+    if status is not None and status.closed:
+        missing = status.unwritten + status.lost
+        if not missing and not cut_short:
+            return None
+        reason = status.last_write_error or "it gave up"
+        why = f"cannot write {status.path}: {reason}; {missing} rows not written"
+        if not cut_short:
+            return why
+    elif cut_short or member.exit_code == EXIT_CANNOT_WRITE:
+        why = (
+            f"cannot write {out}: the recorder exited with status {member.exit_code} and left "
+            f"no account of what it wrote (see {member.log}): how many rows are missing is not "
+            "known"
+        )
+    else:
+        return None
+    swarm.warn(
+        "recorder_failed",
+        f"the recorder stopped: {why}" + (stopped if cut_short else ""),
+        t if cut_short else None,
+    )
+    return why + (stopped if cut_short else "")

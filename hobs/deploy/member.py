@@ -257,6 +257,7 @@ def start(
         final_status=final_status_file(Path(args.run), role, ident) if args.run else None,
         security=secured,
         zenoh_mode="router" if role == "router" else "client" if args.client else "peer",
+        reserve_status=role == "recorder",  # its account of a full disk must survive one
     )
 
 

@@ -13,6 +13,7 @@ meanwhile (SIGSTOP, or a starved machine), and a pause of ``FREEZE_NOTICE`` or m
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import logging
 import os
@@ -45,6 +46,11 @@ connected to every member (EX_TEMPFAIL: try again)."""
 EXIT_CANNOT_WRITE = 74
 """Exit status of a member that cannot write what it must keep (the recorder's recording;
 EX_IOERR): the launcher ends the run with the reason."""
+
+STATUS_RESERVE = 8192
+"""Bytes set aside from the start for the final status of a process that must leave one on
+a full disk (the recorder, whose status counts the rows it could not write): some four
+times the recorder's status, two pages of tmpfs."""
 
 Body = Callable[[Port], Coroutine[Any, Any, Any]]
 
@@ -84,15 +90,69 @@ async def supervise(port: Port, body: Coroutine[Any, Any, Any], beat: bool = Tru
     return port.exit_status
 
 
-def write_final_status(port: Port, path: Path) -> None:
-    """The process's status as it leaves, for whoever reads the run afterwards."""
-    status = port.status()
-    if status is None:
-        return
+def reserve_path(path: Path) -> Path:
+    """The hidden file beside a final status file that holds its space (``reserve``)."""
+    return path.with_name(f".{path.name}.reserve")
+
+
+def reserve(path: Path, size: int = STATUS_RESERVE) -> Path | None:
+    """Set ``size`` bytes aside now for the final status at ``path``: a hidden file beside
+    it, written (and synced, so that its blocks are the file's) for ``write_final_status``
+    to overwrite in place and rename over ``path`` if by then the disk is full. Neither
+    needs a free block on a file system that overwrites in place (tmpfs, ext4, xfs; not
+    btrfs or zfs). None, with a warning, if the space is not there to begin with."""
+    spare = reserve_path(path)
     try:
-        write_atomic(path, json.dumps(schema.pack(status), indent=1) + "\n")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open(spare, "wb") as f:
+            f.write(b" " * size)
+            f.flush()
+            os.fsync(f.fileno())
     except OSError as exc:
-        log.warning("could not write the final status to %s: %s", path, exc)
+        log.warning("could not set space aside for the final status at %s: %s", path, exc)
+        with contextlib.suppress(OSError):
+            spare.unlink()
+        return None
+    return spare
+
+
+def _into_reserve(spare: Path, path: Path, payload: bytes) -> bool:
+    """``payload`` written over the start of ``spare``, cut to its length and renamed over
+    ``path``: whether that worked."""
+    try:
+        fd = os.open(spare, os.O_WRONLY)
+        try:
+            done = 0
+            while done < len(payload):
+                done += os.pwrite(fd, payload[done:], done)
+            os.ftruncate(fd, len(payload))
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        os.replace(spare, path)
+    except OSError:
+        return False
+    return True
+
+
+def write_final_status(port: Port, path: Path, spare: Path | None = None) -> None:
+    """The process's status as it leaves, for whoever reads the run afterwards; written
+    into the space ``spare`` holds (``reserve``) when the disk has none left, and ``spare``
+    removed either way."""
+    status = port.status()
+    try:
+        if status is None:
+            return
+        payload = (json.dumps(schema.pack(status), indent=1) + "\n").encode()
+        try:
+            write_atomic(path, payload)
+        except OSError as exc:
+            if spare is None or not _into_reserve(spare, path, payload):
+                log.warning("could not write the final status to %s: %s", path, exc)
+    finally:
+        if spare is not None:
+            with contextlib.suppress(OSError):
+                spare.unlink()
 
 
 def read_final_status(path: Path) -> ProcessStatus:
@@ -115,12 +175,15 @@ def serve(
     final_status: Path | None = None,
     security: session.Security | None = None,
     zenoh_mode: str = "peer",
+    reserve_status: bool = False,
 ) -> int:
     """Process ``role/ident``: ``body(port)`` on a Zenoh session (``zenoh_mode``: a peer, a
     router, or a client of the router in ``connect``) listening on ``listen`` and connecting
     to ``connect`` (with ``security``: over mutual TLS, under its access policy), stopped by
     SIGTERM, SIGINT or SIGHUP. Its last status goes to ``final_status`` (JSON) on the way
-    out, whatever ended it."""
+    out, whatever ended it; with ``reserve_status``, even on a disk that fills meanwhile
+    (``reserve``)."""
+    spare = reserve(final_status) if final_status is not None and reserve_status else None
 
     async def main() -> int:
         conf = session.config(listen, connect, security=security, mode=zenoh_mode)
@@ -137,7 +200,7 @@ def serve(
                 code = await supervise(port, body(port))
             finally:
                 if final_status is not None:
-                    write_final_status(port, final_status)
+                    write_final_status(port, final_status, spare)
             if role != "recorder" and not await port.drain():
                 log.warning(
                     "the recorder did not confirm within %g s what this process sent last: "

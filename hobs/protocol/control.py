@@ -334,6 +334,9 @@ class RecorderStatus(ProcessStatus):
     """Rows refused because too many waited."""
     after_close: int
     """Messages that came after the recording was closed."""
+    closed: bool = False
+    """The recording is closed: the counts are final (the status a recorder leaves as it
+    exits), and rows counted ``unwritten`` are not in the file and never will be."""
 
 
 @dataclass(frozen=True)

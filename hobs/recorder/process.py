@@ -170,6 +170,7 @@ class Recorder:
             unwritten=len(store) if store.degraded else 0,
             lost=store.lost,
             after_close=store.after_close,
+            closed=store.closed,
         )
 
     # -- writing -------------------------------------------------------------------------

@@ -24,7 +24,13 @@ from hobs.core.theory import Constants
 from hobs.files import write_atomic
 from hobs.recorder.store import Recording
 from hobs.report.summary import build_summary, jsonable, warning
-from hobs.report.warnings import FROM_RECORDING, missed_samples, read_processes, run_warnings
+from hobs.report.warnings import (
+    FROM_RECORDING,
+    from_recorder_status,
+    missed_samples,
+    read_processes,
+    run_warnings,
+)
 from hobs.sim.simulator import Trajectory
 
 
@@ -282,14 +288,17 @@ def read_summary(run: Path) -> dict[str, Any]:
 
 def launcher_facts(old: dict[str, Any]) -> dict[str, Any]:
     """The ``extra`` that rebuilds ``old`` with the launcher's facts: its recorder status and
-    the warnings the recording does not settle (those it does are found again)."""
+    the warnings neither the recording nor that status settle (those they do are found
+    again)."""
     extra: dict[str, Any] = {}
     if isinstance(old.get("recorder"), dict):
         extra["recorder"] = old["recorder"]
     kept = [
         w
         for w in old.get("warnings") or []
-        if isinstance(w, dict) and w.get("kind") not in FROM_RECORDING
+        if isinstance(w, dict)
+        and w.get("kind") not in FROM_RECORDING
+        and not from_recorder_status(w)
     ]
     if kept:
         extra["warnings"] = kept

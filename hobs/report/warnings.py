@@ -40,6 +40,22 @@ FROM_RECORDING = frozenset(
 warning of another kind (the launcher's: a stalled run, a recorder that stopped) is a fact
 only its author had."""
 
+FROM_STATUS = ("the recorder could not write everything",)
+"""How the warnings ``recorder_warnings`` makes of the recorder's status begin: a summary
+rebuilt from that status makes them anew (and drops those an older hobs made of it)."""
+
+
+def from_recorder_status(w: dict[str, Any]) -> bool:
+    """Whether the warning ``w`` is one ``recorder_warnings`` made (not the launcher's own
+    ``recorder_failed``, a recorder that stopped the run)."""
+    message = w.get("message")
+    return (
+        w.get("kind") == "recorder_failed"
+        and isinstance(message, str)
+        and message.startswith(FROM_STATUS)
+    )
+
+
 ORDER = {"member_lost": 0, "not_observable": 1, "not_strongly_connected": 2}
 """At the same time, a loss comes before what it does to the survivors."""
 
@@ -387,7 +403,9 @@ def agent_holes(facts: Facts, present: list[int]) -> list[dict[str, Any]]:
 
 
 def recorder_warnings(status: dict[str, Any] | None) -> list[dict[str, Any]]:
-    """The recorder's own account (its last status, as the launcher passes it on)."""
+    """The recorder's own account (its last status, as the launcher passes it on): write
+    errors, and rows it did not write, with the count. Only a final status (``closed``: the
+    one a recorder leaves as it exits) says for certain that they are not in the file."""
     status = status if isinstance(status, dict) else {}
 
     def count(key: str) -> int:
@@ -395,15 +413,19 @@ def recorder_warnings(status: dict[str, Any] | None) -> list[dict[str, Any]]:
         return value if isinstance(value, int) and not isinstance(value, bool) else 0
 
     errors, unwritten, lost = count("write_errors"), count("unwritten"), count("lost")
+    closed = status.get("closed") is True
+    last = status.get("last_write_error")
     parts = []
     if errors:
-        last = status.get("last_write_error")
         parts.append(
             f"{errors} write{'s' if errors > 1 else ''} failed"
-            + (f" (the last: {last})" if last else "")
+            + (f" (the last: {last})" if isinstance(last, str) and last else "")
         )
     if unwritten:
-        parts.append(f"{unwritten} rows were not written")
+        parts.append(
+            f"{unwritten} rows were not written"
+            + ("" if closed else " when it last answered (it left no final account)")
+        )
     if lost:
         parts.append(f"{lost} rows were lost")
     if not parts:
@@ -412,8 +434,8 @@ def recorder_warnings(status: dict[str, Any] | None) -> list[dict[str, Any]]:
         warning(
             "recorder_failed",
             None,
-            f"the recorder could not write everything: {', '.join(parts)}; the recording is "
-            "incomplete",
+            f"the recorder could not write everything: {', '.join(parts)}; the recording "
+            + ("may be incomplete" if unwritten and not (closed or lost) else "is incomplete"),
         )
     ]
 
