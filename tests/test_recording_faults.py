@@ -325,6 +325,42 @@ def test_a_run_on_a_disk_that_fills_says_how_many_rows_were_not_written(big_disk
     } in warnings, warnings
 
 
+def test_a_disk_freed_in_time_is_degraded_for_so_long_and_nothing_lost(disk) -> None:
+    """Filled mid-run and freed 2-3 s later, every row was written, yet the summary warned
+    `recorder_failed: ... the recording is incomplete`. The final status says how long the
+    writes failed, and the summary that nothing was lost (``recorder_degraded``)."""
+    db = disk.path / "run" / "recording.db"
+
+    async def scenario() -> tuple[RecorderStatus, float]:
+        port, shell, task = await started(disk.path / "run")
+        disk.fill()
+        filled = time.monotonic()
+        feed(shell, range(2500))
+        await until(lambda: status_of(shell).write_errors >= 2)
+        disk.free()
+        await until(lambda: not status_of(shell).degraded)
+        spell = time.monotonic() - filled
+        feed(shell, range(2500, 2600))
+        port.stop()
+        await task
+        return status_of(shell), spell
+
+    final, spell = asyncio.run(scenario())
+    assert [k for k, _, _ in recorded_truth(db)] == list(range(2600))
+    assert final.closed and (final.unwritten, final.lost) == (0, 0) and final.write_errors >= 2
+    assert 0 < final.degraded_s <= spell  # from the first failure to the write that went through
+    assert recorder_warnings(dataclasses.asdict(final)) == [
+        {
+            "kind": "recorder_degraded",
+            "t": None,
+            "message": f"writes to the recording failed for {final.degraded_s:.3g} s "
+            f"({final.write_errors} failed attempts, the last: {REASON}): the recorder held "
+            "the rows in memory and wrote every one of them once the disk took them again: "
+            "nothing was lost",
+        }
+    ]
+
+
 def test_messages_after_close_are_ignored_and_counted(tmp_path) -> None:
     errors: list[dict] = []
 

@@ -311,13 +311,23 @@ def test_a_failing_recorder_is_a_warning(tmp_path, sim) -> None:
             "left no final account); the recording may be incomplete",
         }
     ]
-    final = {**status, "closed": True}
+    final = {**status, "closed": True, "degraded_s": 6.25}
     assert warnings_of(run, extra={"recorder": final}) == [
         {
             "kind": "recorder_failed",
             "t": None,
             "message": "the recorder could not write everything: 3 writes failed (the last: "
             "database or disk is full), 120 rows were not written; the recording is incomplete",
+        }
+    ]
+    freed = {"write_errors": 3, "last_write_error": "database or disk is full", "unwritten": 0}
+    assert warnings_of(run, extra={"recorder": {**freed, "closed": True, "degraded_s": 2.5}}) == [
+        {
+            "kind": "recorder_degraded",
+            "t": None,
+            "message": "writes to the recording failed for 2.5 s (3 failed attempts, the last: "
+            "database or disk is full): the recorder held the rows in memory and wrote every "
+            "one of them once the disk took them again: nothing was lost",
         }
     ]
     assert warnings_of(run, extra={"recorder": {"lost": 5}})[0]["message"] == (
@@ -362,6 +372,15 @@ RECORDER_FAILED = {
     "message": "the recorder could not write everything: 2 writes failed (the last: disk I/O "
     "error); the recording is incomplete",
 }
+"""What an older hobs made of ``RECORDER``, though it counts no row unwritten."""
+RECORDER_DEGRADED = {
+    "kind": "recorder_degraded",
+    "t": None,
+    "message": "writes to the recording failed (2 failed attempts, the last: disk I/O error): "
+    "the recorder held the rows in memory and wrote those it held once the disk took them "
+    "again",
+}
+"""What is made of it now (a live status: it does not say that nothing was lost after)."""
 LAUNCHERS = {
     "name": "resilient4",
     "faults_injected": ["t = 12 s: kill agent/2 (pid 1)", "t = 12 s: kill agent/3 (pid 2)"],
@@ -381,7 +400,7 @@ FOUND = [
     lost(2, 12.0),
     lost(3, 12.0),
     {"kind": "not_strongly_connected", "t": 12.0, "message": NOT_CONNECTED},
-    RECORDER_FAILED,
+    RECORDER_DEGRADED,
 ]
 
 

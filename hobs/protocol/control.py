@@ -334,6 +334,9 @@ class RecorderStatus(ProcessStatus):
     """Rows refused because too many waited."""
     after_close: int
     """Messages that came after the recording was closed."""
+    degraded_s: float = 0.0
+    """Wall seconds writes failed in all, the rows waiting in memory meanwhile (0 when no
+    write failed; a status of an older recorder has none)."""
     closed: bool = False
     """The recording is closed: the counts are final (the status a recorder leaves as it
     exits), and rows counted ``unwritten`` are not in the file and never will be."""

@@ -98,6 +98,8 @@ class Recorder:
         self.timer: asyncio.TimerHandle | None = None
         self.failing_since: float | None = None
         self.failed_attempts = 0
+        self.degraded_before = 0.0
+        """Wall seconds writes failed in the spells of failing writes that ended."""
         self.backoff = RETRY_FIRST
         self.gave_up: str | None = None
         self.given_up = asyncio.Event()
@@ -170,8 +172,16 @@ class Recorder:
             unwritten=len(store) if store.degraded else 0,
             lost=store.lost,
             after_close=store.after_close,
+            degraded_s=self.degraded_s(),
             closed=store.closed,
         )
+
+    def degraded_s(self) -> float:
+        """Wall seconds writes have failed, in all (up to now while they still fail; up to
+        the close once closed)."""
+        if self.failing_since is None:
+            return self.degraded_before
+        return self.degraded_before + time.monotonic() - self.failing_since
 
     # -- writing -------------------------------------------------------------------------
     def _add(self, table: str, row: tuple) -> None:
@@ -222,9 +232,16 @@ class Recorder:
                 self.store.last_error,
                 count,
             )
-            self.failing_since = None
-            self.failed_attempts = 0
-            self.backoff = RETRY_FIRST
+            self._end_spell()
+
+    def _end_spell(self) -> None:
+        """A write went through, or the recording is closed: a spell of failing writes
+        ends, and its seconds are added up."""
+        if self.failing_since is not None:
+            self.degraded_before += time.monotonic() - self.failing_since
+        self.failing_since = None
+        self.failed_attempts = 0
+        self.backoff = RETRY_FIRST
 
     def _failed(self) -> None:
         now = time.monotonic()
@@ -250,7 +267,9 @@ class Recorder:
             self.given_up.set()
 
     def close(self) -> None:
-        """The last write, then close; ``CannotWrite`` if any row was not written."""
+        """The last write, then close; ``CannotWrite`` if any row was not written. The
+        seconds writes failed stop counting here: a last write that fails is the end of the
+        spell, and one that goes through ends it too."""
         if self.timer is not None:
             self.timer.cancel()
             self.timer = None
@@ -259,6 +278,7 @@ class Recorder:
             self.store.close()
         except (sqlite3.Error, OSError):
             reason = self.store.last_error
+        self._end_spell()
         if reason is None and not self.store.lost:
             log.info("recorded %d rows to %s", self.store.written, self.store.path)
             return

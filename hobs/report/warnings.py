@@ -40,7 +40,7 @@ FROM_RECORDING = frozenset(
 warning of another kind (the launcher's: a stalled run, a recorder that stopped) is a fact
 only its author had."""
 
-FROM_STATUS = ("the recorder could not write everything",)
+FROM_STATUS = ("the recorder could not write everything", "writes to the recording failed")
 """How the warnings ``recorder_warnings`` makes of the recorder's status begin: a summary
 rebuilt from that status makes them anew (and drops those an older hobs made of it)."""
 
@@ -50,7 +50,7 @@ def from_recorder_status(w: dict[str, Any]) -> bool:
     ``recorder_failed``, a recorder that stopped the run)."""
     message = w.get("message")
     return (
-        w.get("kind") == "recorder_failed"
+        w.get("kind") in ("recorder_failed", "recorder_degraded")
         and isinstance(message, str)
         and message.startswith(FROM_STATUS)
     )
@@ -403,9 +403,11 @@ def agent_holes(facts: Facts, present: list[int]) -> list[dict[str, Any]]:
 
 
 def recorder_warnings(status: dict[str, Any] | None) -> list[dict[str, Any]]:
-    """The recorder's own account (its last status, as the launcher passes it on): write
-    errors, and rows it did not write, with the count. Only a final status (``closed``: the
-    one a recorder leaves as it exits) says for certain that they are not in the file."""
+    """The recorder's own account (its last status, as the launcher passes it on): rows it
+    did not write are ``recorder_failed``, with the count; writes that failed for a while
+    before the disk took every row again are ``recorder_degraded``, with the seconds. Only
+    a final status (``closed``: the one a recorder leaves as it exits) says for certain
+    that nothing was lost."""
     status = status if isinstance(status, dict) else {}
 
     def count(key: str) -> int:
@@ -415,27 +417,51 @@ def recorder_warnings(status: dict[str, Any] | None) -> list[dict[str, Any]]:
     errors, unwritten, lost = count("write_errors"), count("unwritten"), count("lost")
     closed = status.get("closed") is True
     last = status.get("last_write_error")
-    parts = []
-    if errors:
-        parts.append(
-            f"{errors} write{'s' if errors > 1 else ''} failed"
-            + (f" (the last: {last})" if isinstance(last, str) and last else "")
-        )
-    if unwritten:
-        parts.append(
-            f"{unwritten} rows were not written"
-            + ("" if closed else " when it last answered (it left no final account)")
-        )
-    if lost:
-        parts.append(f"{lost} rows were lost")
-    if not parts:
+    failed = (
+        f"{errors} write{'s' if errors > 1 else ''} failed"
+        + (f" (the last: {last})" if isinstance(last, str) and last else "")
+        if errors
+        else ""
+    )
+    if unwritten or lost:
+        parts = [failed] if failed else []
+        if unwritten:
+            parts.append(
+                f"{unwritten} rows were not written"
+                + ("" if closed else " when it last answered (it left no final account)")
+            )
+        if lost:
+            parts.append(f"{lost} rows were lost")
+        return [
+            warning(
+                "recorder_failed",
+                None,
+                f"the recorder could not write everything: {', '.join(parts)}; the recording "
+                + ("is incomplete" if closed or lost else "may be incomplete"),
+            )
+        ]
+    if not errors:
         return []
+    seconds = status.get("degraded_s")
+    spell = (
+        f" for {seconds:.3g} s"
+        if isinstance(seconds, int | float) and not isinstance(seconds, bool) and seconds > 0
+        else ""
+    )
+    after = (
+        "wrote every one of them once the disk took them again: nothing was lost"
+        if closed
+        else "wrote those it held once the disk took them again"
+    )
+    attempts = f"{errors} failed attempt{'s' if errors > 1 else ''}" + (
+        f", the last: {last}" if isinstance(last, str) and last else ""
+    )
     return [
         warning(
-            "recorder_failed",
+            "recorder_degraded",
             None,
-            f"the recorder could not write everything: {', '.join(parts)}; the recording "
-            + ("may be incomplete" if unwritten and not (closed or lost) else "is incomplete"),
+            f"writes to the recording failed{spell} ({attempts}): the recorder held the rows "
+            f"in memory and {after}",
         )
     ]
 
