@@ -48,10 +48,13 @@ def status_of(shell: recorder.Recorder) -> RecorderStatus:
     return shell.status(shell.port.common_status())
 
 
-async def started(out: Path) -> tuple[Port, recorder.Recorder, asyncio.Task]:
+async def started(
+    out: Path, before: RecorderStatus | None = None
+) -> tuple[Port, recorder.Recorder, asyncio.Task]:
     port = MemoryBus().port(Wire(SWARM, N, [1, 1, 1], q=5, events=10), "recorder", 0)
     design = SimpleNamespace(name=SWARM, m=3, n=N, duration=30.0)
-    shell = recorder.Recorder(port, design, recorder.RecorderSettings(out, "name = 'demo'\n"))
+    settings = recorder.RecorderSettings(out, "name = 'demo'\n", before=before)
+    shell = recorder.Recorder(port, design, settings)
     task = asyncio.create_task(shell.run())
     async with asyncio.timeout(5):
         while status_of(shell).written < 8:  # the meta rows and its own arrival (membership)
@@ -359,6 +362,51 @@ def test_a_disk_freed_in_time_is_degraded_for_so_long_and_nothing_lost(disk) -> 
             "nothing was lost",
         }
     ]
+
+
+def test_a_recorder_started_again_goes_on_from_the_account_of_the_one_before(disk) -> None:
+    """A recorder cut off under load after a spell of failing writes was started again, and
+    the run's account was the new process's alone: no write error, no recorder_degraded.
+    The new one goes on from the final status its predecessor left (``previous_account``)."""
+    from hobs.cli.process_cmds import previous_account
+    from hobs.deploy.member import final_status_file
+
+    out = disk.path / "run"
+    path = final_status_file(out, "recorder", 0)
+    path.parent.mkdir(parents=True)
+    assert previous_account(out) is None  # the first one
+
+    async def first() -> RecorderStatus:
+        port, shell, task = await started(out)
+        disk.fill()
+        feed(shell, range(2500))
+        await until(lambda: status_of(shell).write_errors >= 1)
+        disk.free()
+        await until(lambda: not status_of(shell).degraded)
+        port.stop()
+        await task
+        write_final_status(port, path)
+        return status_of(shell)
+
+    async def second(before: RecorderStatus) -> RecorderStatus:
+        port, shell, task = await started(out, before)
+        feed(shell, range(2500, 2510))
+        port.stop()
+        await task
+        return status_of(shell)
+
+    one = asyncio.run(first())
+    before = previous_account(out)
+    assert before is not None and before.closed and before.degraded_s == one.degraded_s > 0
+    two = asyncio.run(second(before))
+    assert [k for k, _, _ in recorded_truth(out / "recording.db")] == list(range(2510))
+    assert (two.write_errors, two.last_write_error, two.degraded_s) == (
+        one.write_errors,
+        REASON,
+        one.degraded_s,
+    )
+    assert two.written == one.written + 8 + 10  # its meta rows, its own arrival, the truth
+    assert [w["kind"] for w in recorder_warnings(dataclasses.asdict(two))] == ["recorder_degraded"]
 
 
 def test_messages_after_close_are_ignored_and_counted(tmp_path) -> None:

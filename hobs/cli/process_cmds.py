@@ -6,10 +6,14 @@ import argparse
 import logging
 import math
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from hobs.cli.common import add_command
 from hobs.deploy import member
 from hobs.recorder.live import DEFAULT_HOST, DEFAULT_PORT
+
+if TYPE_CHECKING:
+    from hobs.protocol.control import RecorderStatus
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -126,6 +130,21 @@ def run_topology(args: argparse.Namespace) -> int:
     return member.start("topology", 0, args, run)
 
 
+def previous_account(run: Path) -> RecorderStatus | None:
+    """The final status the recorder before this one left in ``run`` (this one is started
+    again: cut off, or restarted), or None: the first, or one killed before it left one."""
+    from hobs.deploy.member import final_status_file
+    from hobs.node.runtime import read_final_status
+    from hobs.protocol.codec import Rejected
+    from hobs.protocol.control import RecorderStatus
+
+    try:
+        found = read_final_status(final_status_file(run, "recorder", 0))
+    except (OSError, ValueError, KeyError, TypeError, Rejected):
+        return None
+    return found if isinstance(found, RecorderStatus) and found.closed else None
+
+
 def run_record(args: argparse.Namespace) -> int:
     """Exit status 74 (``EXIT_CANNOT_WRITE``) when the recording cannot be written. With
     ``--foxglove`` the live view listens before the recorder joins the swarm, so that a port
@@ -134,6 +153,7 @@ def run_record(args: argparse.Namespace) -> int:
     from hobs.recorder.process import CannotWrite, RecorderSettings, run
 
     text = Path(args.config).read_text()
+    before = previous_account(Path(args.run)) if args.run else None
     live = None
     if args.foxglove is not None:
         from hobs.recorder.live import FoxgloveSink, address
@@ -149,7 +169,7 @@ def run_record(args: argparse.Namespace) -> int:
             lambda port, design: run(
                 port,
                 design,
-                RecorderSettings(Path(args.out), text, args.speed, args.parent is not None),
+                RecorderSettings(Path(args.out), text, args.speed, args.parent is not None, before),
                 live,
             ),
         )

@@ -312,6 +312,10 @@ class Plan:
         (out / "logs").mkdir(parents=True, exist_ok=True)
         for stale in ("recording.db", "recording.db-wal", "recording.db-shm", "summary.json"):
             (out / stale).unlink(missing_ok=True)
+        # a previous run's last statuses are not this run's (a recorder started again goes on
+        # from the account its predecessor left there)
+        for stale in [*(out / "logs").glob("*.status.json"), *(out / "logs").glob(".*.reserve")]:
+            stale.unlink(missing_ok=True)
         designs.write(self.design, self.config.read_text(), out)
         d = self.deployment
         hosts = (*creds.HOSTS, *(d.addresses if d else ()))

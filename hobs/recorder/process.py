@@ -62,12 +62,15 @@ class CannotWrite(HobsError):
 class RecorderSettings:
     """What ``hobs record`` is told besides the design: where the run directory is, the
     config's text (kept in the recording) and the realtime speed; ``supervised``: started by
-    a launcher, which starts it again when it exits with ``EXIT_REJOIN``."""
+    a launcher, which starts it again when it exits with ``EXIT_REJOIN``; ``before``: the
+    final status of the recorder this one takes over from in the same run, whose counts
+    its status goes on from (the run's account is one, however often it was restarted)."""
 
     out: Path
     config_text: str
     speed: float = 1.0
     supervised: bool = False
+    before: RecorderStatus | None = None
 
 
 class Recorder:
@@ -157,22 +160,24 @@ class Recorder:
                 )
 
     def status(self, common: dict[str, Any]) -> RecorderStatus:
-        """``status/recorder/0``: what was written, what waits, and whether writes fail."""
+        """``status/recorder/0``: what was written, what waits, and whether writes fail;
+        the counts of the recorders before this one in the run included (``before``)."""
         store = self.store
+        before = self.settings.before
         return RecorderStatus(
             **common,
             t=self.now,
-            written=store.written,
+            written=store.written + (before.written if before else 0),
             pending=len(store),
             path=str(store.path),
             estimates={str(a): j for a, j in self.last_estimate.items()},
             degraded=store.degraded,
-            write_errors=store.write_errors,
-            last_write_error=store.last_error,
+            write_errors=store.write_errors + (before.write_errors if before else 0),
+            last_write_error=store.last_error or (before.last_write_error if before else None),
             unwritten=len(store) if store.degraded else 0,
-            lost=store.lost,
-            after_close=store.after_close,
-            degraded_s=self.degraded_s(),
+            lost=store.lost + (before.lost if before else 0),
+            after_close=store.after_close + (before.after_close if before else 0),
+            degraded_s=self.degraded_s() + (before.degraded_s if before else 0.0),
             closed=store.closed,
         )
 
