@@ -202,7 +202,9 @@ def _checked_duration(duration: object, d: Design) -> float:
 def open_run(path: str | Path) -> Run:
     """A run directory, a swarm's or one ``hobs simulate --out`` wrote (both have
     ``recording.db``; a simulation's trajectory is read from its ``trajectory.npz``);
-    ``runs/NAME`` is its latest run."""
+    ``runs/NAME`` is its latest run. Every row of the recording is checked against its
+    checksum (``RecordingError`` naming the table and the row); one without checksums is
+    read, with an ``unverified`` warning in the summary."""
     from hobs import rundir
     from hobs.core import theory
     from hobs.recorder.store import Recording
@@ -213,6 +215,7 @@ def open_run(path: str | Path) -> Run:
         run_summary,
         source_of,
     )
+    from hobs.report.warnings import unverified
     from hobs.sim.simulator import Trajectory
 
     run = rundir.resolve(path)
@@ -225,6 +228,9 @@ def open_run(path: str | Path) -> Run:
         summary = read_summary(run)
         if not summary:
             summary = run_summary(d, theory.analyze(d), traj, source=source_of(rec))
+        said = [w for w in unverified(rec) if w not in summary.get("warnings", [])]
+        if said:  # an older hobs's recording: its summary.json does not say so
+            summary = {**summary, "warnings": [*summary.get("warnings", []), *said]}
         return Run(d, summary, traj, run)
     if simulated:
         d = load_run_design(run)

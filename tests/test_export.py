@@ -19,7 +19,7 @@ from hobs.cli import main
 from hobs.node.runtime import supervise
 from hobs.protocol.control import FaultRecord
 from hobs.recorder import process as recorder
-from hobs.recorder.store import Recording
+from hobs.recorder.store import COLUMNS, Recording
 from hobs.report import channels
 from tests.conftest import EXAMPLES, example
 from tests.memswarm import MemorySwarm
@@ -74,10 +74,11 @@ def run(request: pytest.FixtureRequest) -> Path:
 
 
 def rows(run: Path, table: str, order: str) -> list[tuple]:
-    """A table as SQLite gives it, vectors decoded."""
+    """A table as SQLite gives it (its columns but the checksum), vectors decoded."""
+    columns = ", ".join(name for name, _ in COLUMNS[table])
     conn = sqlite3.connect(run / "recording.db")
     try:
-        found = conn.execute(f"SELECT * FROM {table} ORDER BY {order}").fetchall()
+        found = conn.execute(f"SELECT {columns} FROM {table} ORDER BY {order}").fetchall()
     finally:
         conn.close()
     return [

@@ -22,7 +22,7 @@ from hobs.node.port import Port
 from hobs.protocol.control import FaultRecord, RecorderStatus
 from hobs.protocol.messages import Clock, Estimate, GraphUpdate, GraphVersion, Truth, Wire
 from hobs.recorder import process as recorder
-from hobs.recorder.store import Recording
+from hobs.recorder.store import COLUMNS, Recording
 from hobs.report import channels
 from tests.conftest import example
 
@@ -66,8 +66,9 @@ class Run:
         return await self.status()
 
     def rows(self, table: str) -> list[tuple]:
+        columns = ", ".join(name for name, _ in COLUMNS[table])  # not the checksum
         with contextlib.closing(sqlite3.connect(self.out / "recording.db")) as conn:
-            return conn.execute(f"SELECT * FROM {table} ORDER BY rowid").fetchall()
+            return conn.execute(f"SELECT {columns} FROM {table} ORDER BY rowid").fetchall()
 
 
 @dataclass

@@ -15,6 +15,7 @@ import signal
 import sqlite3
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 from types import SimpleNamespace
@@ -22,7 +23,9 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
+import hobs
 from hobs import cli
+from hobs.errors import RecordingError
 from hobs.node.memory import MemoryBus
 from hobs.node.port import Port
 from hobs.node.runtime import EXIT_CANNOT_WRITE, read_final_status, reserve, write_final_status
@@ -584,19 +587,137 @@ def test_a_database_without_the_tables_or_rows_of_a_recording_says_so(tmp_path, 
 
 
 def test_a_recording_with_an_estimate_that_is_not_finite_is_refused(tmp_path, capsys) -> None:
-    """No agent sends one and the recorder takes none: a NaN estimate in the file was put
-    there by something else. Before, hobs report left it out of the errors and said
-    nothing."""
+    """No agent sends one and the recorder takes none: a NaN estimate in the file, with
+    its checksum, was put there by something else. Before, hobs report left it out of the
+    errors and said nothing."""
     run = tmp_path / "run"
     db = a_recording(run)
-    with contextlib.closing(sqlite3.connect(db)) as conn, conn:
-        (j, agent, x) = conn.execute("SELECT j, agent, x FROM estimates LIMIT 1").fetchone()
-        nan = np.full(len(x) // 8, np.nan).tobytes()
-        conn.execute("UPDATE estimates SET x = ? WHERE j = ? AND agent = ?", (nan, j, agent))
+    j, agent = 1, 1
+    store = Store(db)
+    store.add("estimates", (j, agent, float(j), np.full(N, np.nan).tobytes(), 0.0))
+    store.close()
     assert report(run, capsys) == (
         2,
         f"hobs: error: {db}: not a readable recording (agent {agent}'s estimate of event {j} "
         "is not finite)\n",
+    )
+
+
+def simulated(run: Path) -> Path:
+    """``hobs simulate --out RUN`` of a 10 s paper run: a recording in the swarm's format."""
+    paper = ROOT / "examples" / "paper.toml"
+    assert cli.main(["simulate", str(paper), "--duration", "10", "--out", str(run)]) == 0
+    assert not (run / "recording.db-wal").exists()  # every row is in the file itself
+    return run / "recording.db"
+
+
+def flip_bit(db: Path, j: int, agent: int) -> None:
+    """Flip one bit of agent ``agent``'s estimate of event ``j`` where it lies in the file,
+    as a bit rots on disk: SQLite keeps no checksum and does not notice."""
+    with contextlib.closing(sqlite3.connect(f"file:{db}?mode=ro", uri=True)) as conn:
+        (x,) = conn.execute(
+            "SELECT x FROM estimates WHERE j = ? AND agent = ?", (j, agent)
+        ).fetchone()
+    data = bytearray(db.read_bytes())
+    at = data.find(x)
+    assert at >= 0 and data.find(x, at + 1) < 0
+    data[at + 6] ^= 1 << 6  # a high bit of the first component's mantissa
+    db.write_bytes(bytes(data))
+
+
+def test_a_flipped_bit_in_a_recorded_estimate_is_refused_in_one_line(tmp_path, capsys) -> None:
+    """SQLite keeps no checksums: one bit flipped in agent 1's estimate of the last event,
+    and hobs report gave a final relative error of 4.7 instead of 3.4e-14, with no
+    warning. Every row carries a checksum that report, export and open_run verify: one
+    line naming the table and the row, exit status 2 from the command line."""
+    run = tmp_path / "run"
+    db = simulated(run)
+    flip_bit(db, 10, 1)
+    line = (
+        f"{db}: not a readable recording (estimates row j = 10, agent = 1 does not match its "
+        "checksum: it was changed after it was written, by a flipped bit or an edit)"
+    )
+    assert report(run, capsys) == (2, f"hobs: error: {line}\n")
+    assert cli.main(["export", str(run), "--format", "csv"]) == 2
+    assert capsys.readouterr().err == f"hobs: error: {line}\n"
+    assert not (run / "csv").exists()
+    with pytest.raises(RecordingError) as refused:
+        hobs.open_run(run)
+    assert str(refused.value) == line
+
+
+def test_an_edited_row_of_a_table_without_a_key_is_named_by_its_rowid(tmp_path, capsys) -> None:
+    run = tmp_path / "run"
+    db = a_recording(run)
+    with contextlib.closing(sqlite3.connect(db)) as conn, conn:
+        conn.execute("UPDATE faults SET detail = 'agent/3' WHERE kind = 'kill'")
+    assert report(run, capsys) == (
+        2,
+        f"hobs: error: {db}: not a readable recording (faults row 1 (by rowid) does not match "
+        "its checksum: it was changed after it was written, by a flipped bit or an edit)\n",
+    )
+
+
+def test_every_row_a_store_writes_reads_back_verified() -> None:
+    """No false alarm: values SQLite gives back otherwise than they went in (an int in a
+    real column, NaN, -0.0) are checksummed as they come back."""
+    from hobs.recorder.store import COLUMNS, sealed
+
+    rows = {
+        "meta": [("name", "é ∞ demo"), ("none", None)],
+        "truth": [(0, 0, vector(np.zeros(N))), (1, -0.0, vector(np.full(N, -0.0)))],
+        "estimates": [(1, 2, 1.0, vector(np.ones(N)), None), (2, 2, 2, vector(np.ones(N)), 1.5)],
+        "graph": [(1, 0.0, "[[1, 2], [2]]", None, "config"), (2, 3, "[]", "[2]", None)],
+        "membership": [(1.5, None, "agent", 2, 1), (2, float("nan"), "plant", 0, 0)],
+        "faults": [(3.0, -0.0, "kill", None), (4.0, 1e300, "graph", "x" * 1000)],
+    }
+    with tempfile.TemporaryDirectory() as tmp:
+        store = Store(Path(tmp) / "recording.db")
+        for table, found in rows.items():
+            for row in found:
+                store.add(table, row)
+        store.close()
+        rec = Recording(tmp)
+        with contextlib.closing(sqlite3.connect(Path(tmp) / "recording.db")) as conn:
+            for table, found in rows.items():
+                columns = ", ".join(name for name, _ in COLUMNS[table])
+                back = conn.execute(f"SELECT {columns} FROM {table} ORDER BY rowid").fetchall()
+                assert back == [sealed(table, row)[:-1] for row in found], table
+    assert rec.unverified == [] and rec.membership[1][1] is None  # NaN: NULL, as SQLite keeps it
+
+
+def test_a_recording_without_checksums_is_read_with_a_warning(tmp_path, capsys) -> None:
+    """A recording an older hobs wrote has no crc column: report, export and open_run read
+    it as it is and say that it cannot be verified; a recorder does not append to it."""
+    run = tmp_path / "run"
+    db = simulated(run)
+    with contextlib.closing(sqlite3.connect(db)) as conn, conn:
+        for table in ("meta", "truth", "estimates", "graph", "membership", "faults"):
+            conn.execute(f"ALTER TABLE {table} DROP COLUMN crc")
+    said = (
+        "the recording cannot be verified: none of its tables has checksums (an older hobs "
+        "wrote it), so a row changed after it was written, by a flipped bit or an edit, is read "
+        "as it is"
+    )
+    warned = {"kind": "unverified", "t": None, "message": said}
+    capsys.readouterr()
+    assert cli.main(["report", str(run), "--json"]) == 0
+    assert warned in json.loads(capsys.readouterr().out)["warnings"]
+    assert cli.main(["export", str(run), "--format", "csv"]) == 0
+    assert capsys.readouterr().err == f"warning: {said}\n"
+    assert warned in hobs.open_run(run).summary["warnings"]
+    assert len(Recording(run).estimates) == 30
+
+    async def append() -> None:
+        port = MemoryBus().port(Wire(SWARM, N, [1, 1, 1], q=5, events=10), "recorder", 0)
+        design = SimpleNamespace(name=SWARM, m=3, n=N, duration=30.0)
+        recorder.Recorder(port, design, recorder.RecorderSettings(run, ""))
+
+    with pytest.raises(recorder.CannotWrite) as refused:
+        asyncio.run(append())
+    assert str(refused.value) == (
+        f"cannot open {db}: written by an older hobs, without checksums: hobs appends only to "
+        "a recording with them"
     )
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import sys
 from pathlib import Path
 
 from hobs.cli.common import add_command
@@ -85,9 +86,12 @@ def run(args: argparse.Namespace) -> int:
     from hobs.recorder.store import Recording
     from hobs.report import export
     from hobs.report.runs import load_run_design
+    from hobs.report.warnings import unverified
 
     design = load_run_design(path)
     rec = Recording(path)
+    for found in unverified(rec):
+        print(f"warning: {found['message']}", file=sys.stderr)
     try:
         if args.fmt == "mcap":
             counts = export.write_mcap(design, rec, out)

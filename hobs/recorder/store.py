@@ -12,6 +12,11 @@ seconds, ``wall`` Unix seconds):
 ``faults``      ``wall``, ``t``, ``kind``, ``detail``: injected faults and runtime changes
 ==============  =================================================================
 
+Every row ends with ``crc``, its checksum (``checksum``: CRC-32 of the table's name and the
+row's values, canonically encoded), which ``Recording`` verifies: SQLite keeps none of
+its own, and a flipped bit in an estimate is read as a number like any other. A recording
+without the column (written by an older hobs) is read, as ``unverified``.
+
 Each batch is one transaction, and with WAL a killed writer loses at most the batch in
 flight: what was committed stays readable. A restarted recorder appends. A batch the disk
 refuses stays queued for the next write; a file that cannot be read back is a
@@ -22,7 +27,11 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import sqlite3
+import struct
+import zlib
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -31,41 +40,175 @@ import numpy as np
 from hobs.errors import RecordingError
 
 SCHEMA = """
-CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT);
-CREATE TABLE IF NOT EXISTS truth (k INTEGER PRIMARY KEY, t REAL NOT NULL, x BLOB NOT NULL);
+CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT, crc INTEGER NOT NULL);
+CREATE TABLE IF NOT EXISTS truth (
+    k INTEGER PRIMARY KEY, t REAL NOT NULL, x BLOB NOT NULL, crc INTEGER NOT NULL);
 CREATE TABLE IF NOT EXISTS estimates (
     j INTEGER NOT NULL, agent INTEGER NOT NULL, t REAL NOT NULL, x BLOB NOT NULL, wall REAL,
-    PRIMARY KEY (j, agent));
+    crc INTEGER NOT NULL, PRIMARY KEY (j, agent));
 CREATE TABLE IF NOT EXISTS graph (
-    version INTEGER PRIMARY KEY, at REAL NOT NULL, neighbors TEXT NOT NULL, absent TEXT, reason TEXT);
+    version INTEGER PRIMARY KEY, at REAL NOT NULL, neighbors TEXT NOT NULL, absent TEXT,
+    reason TEXT, crc INTEGER NOT NULL);
 CREATE TABLE IF NOT EXISTS membership (
-    wall REAL NOT NULL, t REAL, role TEXT NOT NULL, id INTEGER NOT NULL, alive INTEGER NOT NULL);
-CREATE TABLE IF NOT EXISTS faults (wall REAL NOT NULL, t REAL, kind TEXT NOT NULL, detail TEXT);
+    wall REAL NOT NULL, t REAL, role TEXT NOT NULL, id INTEGER NOT NULL, alive INTEGER NOT NULL,
+    crc INTEGER NOT NULL);
+CREATE TABLE IF NOT EXISTS faults (
+    wall REAL NOT NULL, t REAL, kind TEXT NOT NULL, detail TEXT, crc INTEGER NOT NULL);
 """
 
+COLUMNS: dict[str, tuple[tuple[str, str], ...]] = {
+    "meta": (("key", "text"), ("value", "text")),
+    "truth": (("k", "int"), ("t", "real"), ("x", "blob")),
+    "estimates": (("j", "int"), ("agent", "int"), ("t", "real"), ("x", "blob"), ("wall", "real")),
+    "graph": (
+        ("version", "int"),
+        ("at", "real"),
+        ("neighbors", "text"),
+        ("absent", "text"),
+        ("reason", "text"),
+    ),
+    "membership": (
+        ("wall", "real"),
+        ("t", "real"),
+        ("role", "text"),
+        ("id", "int"),
+        ("alive", "int"),
+    ),
+    "faults": (("wall", "real"), ("t", "real"), ("kind", "text"), ("detail", "text")),
+}
+"""Each table's columns before ``crc``, and the kind of value each holds."""
+
+KEYS = {"meta": ("key",), "truth": ("k",), "estimates": ("j", "agent"), "graph": ("version",)}
+"""The columns that name a row of each table in an error (the others: its rowid)."""
+
 INSERTS = {
-    "truth": "INSERT OR REPLACE INTO truth VALUES (?, ?, ?)",
-    "estimates": "INSERT OR REPLACE INTO estimates VALUES (?, ?, ?, ?, ?)",
-    "graph": "INSERT OR REPLACE INTO graph VALUES (?, ?, ?, ?, ?)",
-    "membership": "INSERT INTO membership VALUES (?, ?, ?, ?, ?)",
-    "faults": "INSERT INTO faults VALUES (?, ?, ?, ?)",
-    "meta": "INSERT OR REPLACE INTO meta VALUES (?, ?)",
+    table: f"INSERT {'' if table in ('membership', 'faults') else 'OR REPLACE '}INTO {table} "
+    f"VALUES ({', '.join('?' * (len(columns) + 1))})"
+    for table, columns in COLUMNS.items()
 }
 
 FILENAME = "recording.db"
 
 
+NULL_LENGTH = 0xFFFF_FFFF
+"""The length a NULL text or blob is encoded with (no value has it)."""
+
+
+def _codec_source(kinds: tuple[str, ...]) -> str:
+    """The source of one table's ``checksum(row)`` and ``sealed(row)`` (see ``checksum``),
+    written out for its columns: as generic loops they cost four times as much, about what
+    SQLite takes to insert the row."""
+    names = [f"v{i}" for i in range(len(kinds))]
+    unpack = f"    {', '.join(names)}, = row"
+    numbers = [
+        f"NAN if {n} is None else {n}" if k == "real" else n
+        for n, k in zip(names, kinds, strict=True)
+        if k in ("int", "real")
+    ]
+    lines = [
+        "def checksum(row):",
+        unpack,
+        "    try:",
+        f"        crc = crc32(PACK({', '.join(numbers)}), SEED)",
+        "    except struct.error as exc:",
+        "        raise ValueError(str(exc)) from None",
+    ]
+    for n, k in zip(names, kinds, strict=True):
+        if k not in ("text", "blob"):
+            continue
+        kind = "str" if k == "text" else "bytes"
+        data = f"{n}.encode()" if k == "text" else n
+        lines += [
+            f"    if {n} is None:",
+            "        crc = crc32(NULL, crc)",
+            f"    elif isinstance({n}, {kind}):",
+            f"        d = {data}",
+            "        crc = crc32(d, crc32(LENGTH(len(d)), crc))",
+            "    else:",
+            f"        raise ValueError(type({n}).__name__ + ' where {k} belongs')",
+        ]
+    lines += ["    return crc", "", "def sealed(row):", unpack]
+    for n, k in zip(names, kinds, strict=True):
+        if k == "real":
+            lines += [
+                f"    if {n} is not None:",
+                f"        {n} = float({n})",
+                f"        {n} = None if {n} != {n} else {n} + 0.0",  # NaN; -0.0 + 0.0 is 0.0
+            ]
+    lines.append(f"    return ({', '.join(names)}, checksum(({', '.join(names)},)))")
+    return "\n".join(lines) + "\n"
+
+
+class RowCodec:
+    """How the rows of one table are made canonical and checksummed (see ``checksum``):
+    ``checksum(row)`` of a row as SQLite gives it back (``ValueError`` for a value of
+    another kind than its column's), and ``sealed(row)``, the row as it is written, its
+    values as they will be read back (a ``real`` column returns a float, an int put there
+    too, NULL for NaN and 0.0 for -0.0), then its checksum."""
+
+    def __init__(self, table: str, kinds: tuple[str, ...]) -> None:
+        self.source = _codec_source(kinds)
+        numbers = "".join({"int": "q", "real": "d"}.get(k, "") for k in kinds)
+        scope: dict[str, Any] = {
+            "crc32": zlib.crc32,
+            "struct": struct,
+            "PACK": struct.Struct("<" + numbers).pack,
+            "LENGTH": struct.Struct("<I").pack,
+            "NULL": struct.Struct("<I").pack(NULL_LENGTH),
+            "NAN": math.nan,
+            "SEED": zlib.crc32(table.encode() + b"\0"),
+        }
+        exec(compile(self.source, f"<checksum of {table}>", "exec"), scope)
+        self.checksum: Callable[[tuple], int] = scope["checksum"]
+        self.sealed: Callable[[tuple], tuple] = scope["sealed"]
+
+
+CODECS = {t: RowCodec(t, tuple(k for _, k in columns)) for t, columns in COLUMNS.items()}
+
+
+def checksum(table: str, row: tuple) -> int:
+    """The ``crc`` of ``row`` (its values as SQLite gives them back) in ``table``: CRC-32
+    of the table's name and a zero byte, then the row's numbers (integers as 8 bytes, reals
+    as IEEE 754 doubles, little-endian, in column order; a NULL real as NaN, which no
+    stored real is), then each text (UTF-8) and blob, in column order, after its length in
+    4 bytes (``NULL_LENGTH`` for NULL). CRC-32 because it is cheap (``zlib.crc32``, in C,
+    over some 70 bytes a row) and sure to catch any flipped bit, and any burst of up to 32;
+    it is no seal against forgery: whoever edits a row can compute its checksum."""
+    return CODECS[table].checksum(row)
+
+
+def sealed(table: str, row: tuple) -> tuple:
+    """``row`` as it is written: its values as they will be read back, then its checksum."""
+    return CODECS[table].sealed(row)
+
+
 def connect(path: str | Path) -> sqlite3.Connection:
-    """Open (or create) a recording for writing, in WAL mode, with its tables."""
+    """Open (or create) a recording for writing, in WAL mode, with its tables. Raises
+    ``sqlite3.DatabaseError`` for a recording an older hobs wrote, without checksums:
+    rows appended to it could not be told from its unverified ones."""
     conn = sqlite3.connect(str(path), timeout=10.0)
     try:
         conn.execute("PRAGMA journal_mode=WAL")
         conn.execute("PRAGMA synchronous=NORMAL")
         conn.executescript(SCHEMA)
+        if unverified_tables(conn):
+            raise sqlite3.DatabaseError(
+                "written by an older hobs, without checksums: hobs appends only to a recording "
+                "with them"
+            )
     except BaseException:
         conn.close()
         raise
     return conn
+
+
+def unverified_tables(conn: sqlite3.Connection) -> list[str]:
+    """The tables of the recording on ``conn`` without a ``crc`` column."""
+    return [
+        table
+        for table in COLUMNS
+        if "crc" not in {row[1] for row in conn.execute(f"PRAGMA table_info({table})")}
+    ]
 
 
 def describe(exc: BaseException) -> str:
@@ -146,7 +289,7 @@ class Store:
         try:
             with self.conn:
                 for table, rows in batch.items():
-                    self.conn.executemany(INSERTS[table], rows)
+                    self.conn.executemany(INSERTS[table], map(CODECS[table].sealed, rows))
         except (sqlite3.Error, OSError) as exc:
             for table, rows in self.pending.items():
                 batch.setdefault(table, []).extend(rows)
@@ -178,6 +321,17 @@ def vector(x: np.ndarray) -> bytes:
 TABLES = ("meta", "truth", "estimates", "graph", "membership", "faults")
 
 
+def mismatch(table: str, rowid: int, values: dict[str, Any]) -> str:
+    """Why a row is refused: ``estimates row j = 6, agent = 2 does not match its checksum
+    ...``; a row of a table without a key is named by its rowid."""
+    keys = KEYS.get(table)
+    which = ", ".join(f"{k} = {values[k]!r}" for k in keys) if keys else f"{rowid} (by rowid)"
+    return (
+        f"{table} row {which} does not match its checksum: it was changed after it was "
+        "written, by a flipped bit or an edit"
+    )
+
+
 def unreadable(exc: sqlite3.Error) -> str:
     """Why SQLite cannot read a file, in words: ``file is not a database``."""
     text = str(exc)
@@ -187,11 +341,14 @@ def unreadable(exc: sqlite3.Error) -> str:
 
 
 class Recording:
-    """A recording read back (also while it is still being written).
+    """A recording read back (also while it is still being written), every row checked
+    against its checksum.
 
     Raises ``FileNotFoundError`` if there is none, and ``RecordingError`` (one line: the path
-    and why) if the file is not a database, is truncated or corrupt, or lacks the tables,
-    rows or vectors a recorder writes.
+    and why) if the file is not a database, is truncated or corrupt, lacks the tables,
+    rows or vectors a recorder writes, or holds a row that does not match its checksum
+    (naming the table and the row). ``unverified`` lists the tables without checksums (a
+    recording of an older hobs: read as it is).
     """
 
     def __init__(self, path: str | Path) -> None:
@@ -214,6 +371,29 @@ class Recording:
         finally:
             conn.close()
 
+    def _rows(self, conn: sqlite3.Connection, table: str, order: str) -> list[tuple]:
+        """The rows of ``table`` (its ``COLUMNS``) in ``order``, each checked against its
+        checksum unless the table has none."""
+        names = [name for name, _ in COLUMNS[table]]
+        if table in self.unverified:
+            return conn.execute(
+                f"SELECT {', '.join(names)} FROM {table} ORDER BY {order}"
+            ).fetchall()
+        found = conn.execute(
+            f"SELECT rowid, {', '.join(names)}, crc FROM {table} ORDER BY {order}"
+        ).fetchall()
+        check = CODECS[table].checksum
+        for rowid, *values, crc in found:
+            try:
+                same = crc == check(tuple(values))
+            except ValueError:  # a value of another kind than the column's
+                same = False
+            if not same:
+                raise RecordingError(
+                    self.path, mismatch(table, rowid, dict(zip(names, values, strict=True)))
+                )
+        return [tuple(r[1:-1]) for r in found]
+
     def _read(self, conn: sqlite3.Connection) -> None:
         tables = {name for (name,) in conn.execute("SELECT name FROM sqlite_master")}
         missing = [t for t in TABLES if t not in tables]
@@ -222,18 +402,30 @@ class Recording:
             raise RecordingError(
                 self.path, f"no table{plural} {', '.join(missing)}: not a hobs recording"
             )
-        self.meta = dict(conn.execute("SELECT key, value FROM meta"))
+        self.unverified = unverified_tables(conn)
+        """Tables without checksums (written by an older hobs), whose rows are not checked."""
+        rows = {
+            table: self._rows(conn, table, order)
+            for table, order in (
+                ("meta", "rowid"),
+                ("truth", "k"),
+                ("estimates", "j, agent"),
+                ("graph", "version"),
+                ("membership", "wall"),
+                ("faults", "wall"),
+            )
+        }
+        self.meta = dict(rows["meta"])
         if not self.meta:
             raise RecordingError(self.path, "no meta rows: the recorder never wrote a batch")
-        truth = conn.execute("SELECT k, t, x FROM truth ORDER BY k").fetchall()
+        truth = rows["truth"]
         self.truth_k = np.array([r[0] for r in truth], dtype=int)
         self.truth_t = np.array([r[1] for r in truth], dtype=float)
         self.truth_x = np.array([np.frombuffer(r[2], "<f8") for r in truth])
-        rows = conn.execute("SELECT j, agent, t, x, wall FROM estimates ORDER BY j, agent")
         self.estimates = []
         self.estimate_wall: list[float | None] = []
         """When each of ``estimates`` was recorded (Unix seconds; None: a simulator's)."""
-        for j, agent, t, x, wall in rows:
+        for j, agent, t, x, wall in rows["estimates"]:
             self.estimates.append((j, agent, t, x))
             self.estimate_wall.append(wall)
         width = {len(r[2]) for r in truth} | {len(r[3]) for r in self.estimates}
@@ -255,10 +447,10 @@ class Recording:
                 "absent": json.loads(ab or "[]"),
                 "reason": reason,
             }
-            for v, at, nb, ab, reason in conn.execute("SELECT * FROM graph ORDER BY version")
+            for v, at, nb, ab, reason in rows["graph"]
         ]
-        self.membership = conn.execute("SELECT * FROM membership ORDER BY wall").fetchall()
-        self.faults = conn.execute("SELECT * FROM faults ORDER BY wall").fetchall()
+        self.membership = rows["membership"]
+        self.faults = rows["faults"]
 
     def counts(self) -> dict[str, Any]:
         return {

@@ -20,7 +20,7 @@ import numpy as np
 from hobs.core.design import Design
 from hobs.core.plant import record_stride
 from hobs.core.resilience import check_loss, disconnection_between
-from hobs.recorder.store import Recording
+from hobs.recorder.store import COLUMNS, Recording
 from hobs.report.summary import warning
 
 FROM_RECORDING = frozenset(
@@ -34,6 +34,7 @@ FROM_RECORDING = frozenset(
         "samples_missing",
         "slow_observers",
         "large_gain",
+        "unverified",
     }
 )
 """Kinds the recording (with ``processes.json``) settles whenever a summary is rebuilt; a
@@ -117,7 +118,7 @@ def run_warnings(
     give, by simulated time (those without a time last)."""
     facts = Facts.of(design, rec, processes or {})
     found = lost_members(facts) + absences(facts) + recording_warnings(facts)
-    found += recorder_warnings(recorder)
+    found += recorder_warnings(recorder) + unverified(rec)
     return sorted(
         found,
         key=lambda w: (w["t"] is None, w["t"] or 0.0, ORDER.get(w["kind"], len(ORDER))),
@@ -343,6 +344,26 @@ def recording_warnings(facts: Facts) -> list[dict[str, Any]]:
     out += agent_holes(facts, sorted(present))
     out += truth_holes(facts)
     return out
+
+
+def unverified(rec: Recording) -> list[dict[str, Any]]:
+    """A recording without checksums (an older hobs wrote it) is read as it is, and says so:
+    a changed row would not be noticed."""
+    if not rec.unverified:
+        return []
+    which = (
+        "none of its tables has"
+        if len(rec.unverified) == len(COLUMNS)
+        else f"{and_list(rec.unverified)} {'have' if len(rec.unverified) > 1 else 'has'}"
+    )
+    return [
+        warning(
+            "unverified",
+            None,
+            f"the recording cannot be verified: {which} checksums (an older hobs wrote it), so "
+            "a row changed after it was written, by a flipped bit or an edit, is read as it is",
+        )
+    ]
 
 
 def truth_holes(facts: Facts) -> list[dict[str, Any]]:

@@ -4,7 +4,7 @@ The rows are those a lockstep swarm of the same design records: the true state a
 instants the simulator keeps and at every event (the plant's ``plant/truth``), every
 agent's estimate ``x_i(t_j)`` at every event (``wall`` NULL: no process sent it), and the
 graph versions the topology controller would publish for the design's schedule (reason
-``config``). There is no membership (no process came or went) and no fault. ``meta`` has
+``config``), each with its checksum (written by the same ``Store``). There is no membership (no process came or went) and no fault. ``meta`` has
 the config's text, ``mode = "simulator"``, the name, the start time and hobs' version.
 So ``hobs report``, ``hobs export`` and ``hobs.open_run`` read a simulation as they read a
 swarm's run.
