@@ -222,7 +222,8 @@ def test_a_forced_simulation_replaces_the_recording(tmp_path: Path) -> None:
     rec = Recording(out)
     assert max(j for j, *_ in rec.estimates) == 2
     assert rec.truth_t[-1] == 2.0
-    assert [p.name for p in out.iterdir() if p.name.startswith(".")] == []
+    left = [p.name for p in out.iterdir() if p.name.startswith(".")]
+    assert left == [".lock"]  # the directory's lock (hobs.rundir.take), and no partial file
 
 
 # -- MCAP --------------------------------------------------------------------------------
