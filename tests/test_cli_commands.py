@@ -48,3 +48,43 @@ def test_a_run_stopped_before_anything_was_recorded_says_so(tmp_path, paper, cap
         f"hobs: error: no summary of the run: {tmp_path / 'recording.db'} was never written "
         "(the run ended before the recorder wrote anything)\n"
     )
+
+
+def test_a_recording_that_lost_rows_is_written_as_incomplete(tmp_path, paper, capsys) -> None:
+    """The summary of a run whose recorder could not write 5097 rows said "wrote
+    RUN/recording.db" as after any other run; it says there that it is incomplete."""
+    import asyncio
+    from types import SimpleNamespace
+
+    from hobs.cli import main
+    from hobs.cli.swarm_cmd import _finish
+    from hobs.core.theory import analyze
+    from hobs.deploy.launcher import Outcome
+    from hobs.node.memory import MemoryBus
+    from hobs.protocol.messages import Wire
+    from tests.conftest import EXAMPLES
+    from tests.fakes import recorder_status
+
+    out = tmp_path / "run"
+    assert main(["simulate", str(EXAMPLES / "paper.toml"), "--out", str(out)]) == 0
+
+    async def common_status() -> dict:
+        return MemoryBus().port(Wire.of("w", paper), "recorder", 0).common_status()
+
+    common = asyncio.run(common_status())
+    status = recorder_status(
+        common,
+        closed=True,
+        unwritten=5097,
+        degraded=True,
+        write_errors=8,
+        last_write_error="database or disk is full",
+    )
+    capsys.readouterr()
+    plan = SimpleNamespace(links="mesh")
+    outcome = Outcome(74, None, 1.0, 5.0, status)
+    code = _finish(plan, paper, analyze(paper), out, outcome, figures=False)  # type: ignore[arg-type]
+    printed = " ".join(capsys.readouterr().out.split())  # as printed, unwrapped
+    assert code == 74
+    assert f"wrote {out / 'recording.db'} (incomplete: 5097 rows not written)" in printed
+    assert "5097 rows were not written; the recording is incomplete" in printed
