@@ -102,3 +102,107 @@ def test_two_swarm_ups_of_one_name_at_the_same_moment_one_runs(tmp_path, secure)
         assert [(e["swarm"], e["pid"]) for e in listed] == [(name, winner.process.pid)]
         assert winner.hobs("swarm", "down", name).returncode == 0
         assert winner.wait(timeout=30) == 130
+
+
+def with_schedule(name: str, duration: float, schedule: list[tuple[float, list[list[int]]]]):
+    """The example ``name``'s design with its graph given as ``schedule``."""
+    from hobs import config
+    from hobs.core.design import build
+
+    data = json.loads(json.dumps(config.load(EXAMPLES / f"{name}.toml").model_dump()))
+    data["graph"] = {"schedule": [{"at": at, "neighbors": nb} for at, nb in schedule]}
+    data["run"]["duration"] = duration
+    return build(config.parse(data))
+
+
+RESILIENT4 = [[1, 2, 3], [1, 2, 3, 4], [1, 2, 3, 4], [2, 3, 4]]
+
+
+@pytest.mark.exact
+def test_a_topology_controller_restarted_from_the_cli_in_lockstep_keeps_the_graph(
+    tmp_path, monkeypatch, capsys
+) -> None:
+    """``hobs swarm restart topology`` in lockstep, between a change accepted for later and
+    one made afterwards: the new controller takes up the graph the swarm runs on (the old
+    one's versions, its accepted change, its horizon), so the run neither stalls nor loses
+    a change, the recording keeps every version as published, and the estimates equal the
+    simulator's under that graph schedule."""
+    from hobs.cli import main
+    from tests.test_swarm import recorded_vs_simulated
+
+    with swarm_up(
+        EXAMPLES / "resilient4.toml", tmp_path, "--mode", "lockstep", "--duration", "80"
+    ) as run:
+        run.wait_ready()
+        # in this process: a new one takes longer to start than lockstep time takes to run
+        monkeypatch.setenv("HOBS_RUNTIME_DIR", run.env["HOBS_RUNTIME_DIR"])
+        swarm = ["--swarm", run.name]
+        assert main(["topology", "set", "1", "--neighbors", "1,2", "--at", "40", *swarm]) == 0
+        assert main(["swarm", "restart", "topology", *swarm]) == 0
+        assert main(["topology", "set", "4", "--neighbors", "3,4", "--at", "60", *swarm]) == 0
+        capsys.readouterr()
+        assert run.wait(timeout=90) == 0, "".join(run.stderr)
+    summary = json.loads((run.out / "summary.json").read_text())
+    assert not [w for w in summary["warnings"] if w["kind"] in ("stalled", "graph_conflict")]
+    changed = [[1, 2], RESILIENT4[1], RESILIENT4[2], RESILIENT4[3]]
+    schedule = [(0.0, RESILIENT4), (40.0, changed), (60.0, [*changed[:3], [3, 4]])]
+    rec = Recording(run.out)
+    assert [(g["version"], g["at"], g["neighbors"]) for g in rec.graph] == [
+        (1, 0.0, RESILIENT4),
+        (2, 40.0, changed),
+        (3, 60.0, schedule[2][1]),
+    ]
+    assert [(t, d) for _, t, kind, d in rec.faults if kind == "graph"] == [
+        (40.0, "set N_1 = [1, 2]"),
+        (60.0, "set N_4 = [3, 4]"),
+    ]
+    assert recorded_vs_simulated(run.out, with_schedule("resilient4", 80.0, schedule)) < 1e-9
+
+
+def test_a_topology_controller_restarted_from_the_cli_in_realtime_keeps_the_graph(
+    tmp_path, monkeypatch, capsys
+) -> None:
+    """The same in realtime: a change accepted before the restart and one after both reach
+    every agent (their last statuses hold version 3), and the recording has both."""
+    from hobs.cli import main
+
+    with swarm_up(
+        EXAMPLES / "resilient4.toml", tmp_path, "--speed", "2", "--duration", "24"
+    ) as run:
+        run.wait_ready()
+        monkeypatch.setenv("HOBS_RUNTIME_DIR", run.env["HOBS_RUNTIME_DIR"])
+        swarm = ["--swarm", run.name]
+        assert main(["topology", "set", "1", "--neighbors", "1,2", "--at", "12", *swarm]) == 0
+        assert main(["swarm", "restart", "topology", *swarm]) == 0
+        assert main(["topology", "set", "4", "--neighbors", "3,4", "--at", "18", *swarm]) == 0
+        capsys.readouterr()
+        assert run.wait(timeout=60) == 0, "".join(run.stderr)
+    changed = [[1, 2], RESILIENT4[1], RESILIENT4[2], RESILIENT4[3]]
+    assert [(g["version"], g["at"], g["neighbors"]) for g in Recording(run.out).graph] == [
+        (1, 0.0, RESILIENT4),
+        (2, 12.0, changed),
+        (3, 18.0, [*changed[:3], [3, 4]]),
+    ]
+    assert run.final_status("topology/0").taken_up == str(run.out / "topology.journal")
+    for agent in (1, 2, 3, 4):
+        assert run.final_status(f"agent/{agent}").graph_latest == 3
+
+
+@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+def test_a_scripted_restart_of_the_topology_controller_keeps_the_graph(tmp_path, mode) -> None:
+    """``--kill 2@2 --restart topology@5``: the controller restarted after agent 2 died keeps
+    it out of the graph (a controller started from the config put it back among everyone's
+    neighbours), and each version is recorded once under its own number."""
+    args = ["--mode", mode, "--kill", "2@2", "--restart", "topology@5"]
+    if mode == "realtime":
+        args += ["--speed", "2"]
+    with swarm_up(EXAMPLES / "resilient4.toml", tmp_path, *args, "--duration", "10") as run:
+        assert run.wait(timeout=90) == 0, "".join(run.stderr)
+    rec = Recording(run.out)
+    versions = [(g["version"], g["absent"], g["reason"]) for g in rec.graph]
+    assert versions == [(1, [], "config"), (2, [2], "remove agent 2")], versions
+    assert [kind for _, _, kind, _ in rec.faults].count("graph_conflict") == 0
+    topology = run.final_status("topology/0")
+    assert topology.taken_up == str(run.out / "topology.journal")
+    assert [c.split(" from ")[0] for c in topology.changes] == ["remove agent 2"]
+    assert topology.absent == [2] and topology.graph_version == 2

@@ -12,7 +12,7 @@ import pytest
 from hobs.core.design import Design
 from hobs.node.memory import MemoryBus
 from hobs.node.port import Port
-from hobs.protocol.control import Command, CommandReply, TopologyStatus
+from hobs.protocol.control import Command, CommandReply, PlantStatus, TopologyStatus
 from hobs.protocol.messages import Clock, GraphUpdate, Wire
 from hobs.topology import process as topology
 from tests.conftest import example
@@ -222,3 +222,97 @@ async def test_a_command_from_a_member_that_may_not_send_one_is_rejected(swarm: 
     assert not reply.ok and reply.message == "rejected: sender: command from 'agent/3'"
     status = await swarm.status()
     assert status.rejected == {"sender": 1} and status.changes == []
+
+
+async def start(bus: MemoryBus, wire: Wire, design: Design, run_dir) -> tuple[Port, asyncio.Task]:
+    """A topology controller journaling in ``run_dir``, up (its token declared)."""
+    port = bus.port(wire, "topology", 0)
+    task = asyncio.create_task(topology.run(port, design, run_dir))
+    async with asyncio.timeout(BOUND):
+        await port.ready_event.wait()
+    return port, task
+
+
+async def stop(bus: MemoryBus, port: Port, task: asyncio.Task) -> None:
+    """The controller ends as a killed process does: its token and queryables go."""
+    port.stop()
+    async with asyncio.timeout(BOUND):
+        await task
+    bus.kill(port)
+
+
+async def test_a_restarted_controller_goes_on_from_the_swarms_graph_not_the_configs(
+    swarm: Swarm, design: Design, tmp_path
+) -> None:
+    """What a killed controller published and accepted is taken up by the next one: the
+    versions keep their numbers, a change accepted for later still comes, the horizon never
+    goes back, and the stream's position comes from the plant's status, since a lockstep
+    plant that waits for its agents sends no clock (the restarted controller's horizon stood
+    at 2 s while the agents, at event 29, waited for it: the run stalled)."""
+    await stop(swarm.bus, swarm.port, swarm.task)
+    bus, wire = swarm.bus, swarm.wire
+    port, task = await start(bus, wire, design, tmp_path)
+    agents = {label: agent(swarm, label) for label in (1, 2, 3, 4)}
+    async with asyncio.timeout(BOUND):
+        while (await swarm.status()).alive != [1, 2, 3, 4]:
+            pass
+    assert (await swarm.command(Command("set", 1, [1, 2], at=3.0))).ok
+    assert (await swarm.command(Command("set", 1, [1, 3], at=9.0))).ok
+    swarm.clock(2.0)  # horizon 4 s: the first change is published, the second is to come
+    await swarm.graphs.until(lambda u: u.horizon == 4.0)
+    before = await swarm.status()
+    assert (before.versions, before.horizon) == (2, 4.0)
+    await stop(bus, port, task)
+    bus.kill(agents[4])  # dies while there is no controller
+    t_plant = 8.0
+    swarm.plant.serve_status(
+        lambda common: PlantStatus(
+            **common,
+            sample=round(t_plant / design.h),
+            t=t_plant,
+            total=0,
+            waiting_for=[],
+            held_at=None,
+        )
+    )
+    swarm.graphs.updates.clear()
+    port, task = await start(bus, wire, design, tmp_path)
+    try:
+        again = await swarm.graphs.until(lambda u: bool(u.versions))
+        assert [v.version for v in again.versions] == [1, 2] and again.horizon == 4.0
+        # no clock comes: the plant's status says where the stream is
+        caught_up = await swarm.graphs.until(lambda u: u.horizon == t_plant + 2 * design.T)
+        assert [(v.version, v.at, v.reason) for v in caught_up.versions] == [
+            (3, 9.0, "set N_1 = [1, 3]")
+        ]
+        status = await swarm.status()
+        assert status.taken_up == str(tmp_path / "topology.journal")
+        assert status.changes[:2] == before.changes
+        assert status.changes[2:] == ["remove agent 4 from t = 10.5 s (agent 4 died)"]
+        assert status.alive == [1, 2, 3]
+        reply = await swarm.command(Command("set", 2, [1, 2], at=15.0))
+        assert reply == CommandReply(True, "set N_2 = [1, 2] from t = 15 s", 15.0)
+        swarm.clock(14.0)
+        later = await swarm.graphs.until(lambda u: u.horizon == 16.0)
+        assert [(v.version, v.at) for v in later.versions] == [(4, 10.5), (5, 15.0)]
+        (snapshot,) = await swarm.cli.query(wire.keys.graph, GraphUpdate)
+        assert [v.version for v in snapshot.versions] == [1, 2, 3, 4, 5]
+    finally:
+        await stop(bus, port, task)
+    swarm.task = asyncio.create_task(asyncio.sleep(0))  # the fixture's teardown stops nothing
+
+
+def test_a_journal_cut_short_by_a_kill_reads_and_a_corrupt_one_is_named(tmp_path) -> None:
+    from hobs.topology import journal
+
+    path = tmp_path / journal.FILENAME
+    book = journal.Journal(path)
+    book.append(journal.Entry(horizon=2.0), journal.Entry(removed=[3]))
+    book.close()
+    with path.open("ab") as f:
+        f.write(b'{"horizon": 2.')  # the kill came in the middle of a line
+    assert journal.read(path) == [journal.Entry(horizon=2.0), journal.Entry(removed=[3])]
+    path.write_text('{"horizon": 2.0}\n{"horizon": "soon"}\n{"horizon": 3.0}\n')
+    with pytest.raises(journal.JournalError) as exc:
+        journal.read(path)
+    assert str(exc.value) == f"{path}, line 2: malformed: horizon is not a number"

@@ -127,7 +127,7 @@ def run_agent(args: argparse.Namespace) -> int:
 def run_topology(args: argparse.Namespace) -> int:
     from hobs.topology.process import run
 
-    return member.start("topology", 0, args, run)
+    return member.start("topology", 0, args, lambda port, design: run(port, design, args.run_dir))
 
 
 def previous_account(run: Path) -> RecorderStatus | None:

@@ -241,6 +241,7 @@ def start(
 
     swarm = swarm_name(args.swarm, design.name)
     listen, connect, run = endpoints(args, swarm)
+    args.run_dir = run  # the launcher's, or the running swarm's for a process started by hand
     secured = security(args, role, ident, swarm, design.m, session.is_secure(connect), run)
     design = like_the_running_swarm(args, swarm, design)
     check_positive("--speed", args.speed)

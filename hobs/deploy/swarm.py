@@ -110,7 +110,11 @@ SETTLE_TIMEOUT = 5.0
 """Lockstep: wall seconds the launcher waits at most for the swarm to come to rest before a
 scripted fault, or to see its effect after it (then it goes on, and logs a warning)."""
 RESTART_WAIT = 2.0
-"""Seconds a restart waits for the killed process to be gone before starting the new one."""
+"""Seconds a restart waits for the killed process to be gone (and its token with it)
+before starting the new one."""
+RESTART_UP = 30.0
+"""Seconds a restart waits at most for the new process's token (as long as a member has to
+come up at the start); meanwhile the fault is under way, so no stall is declared."""
 COMMANDS = {
     "recorder": "record",
     "topology": "topology",
@@ -310,7 +314,13 @@ class Plan:
         and every member (raises ``OSError``)."""
         out = self.out
         (out / "logs").mkdir(parents=True, exist_ok=True)
-        for stale in ("recording.db", "recording.db-wal", "recording.db-shm", "summary.json"):
+        for stale in (
+            "recording.db",
+            "recording.db-wal",
+            "recording.db-shm",
+            "summary.json",
+            "topology.journal",  # a previous run's graph, which no controller of this one takes up
+        ):
             (out / stale).unlink(missing_ok=True)
         # a previous run's last statuses are not this run's (a recorder started again goes on
         # from the account its predecessor left there)
@@ -933,15 +943,40 @@ class Swarm:
                     with contextlib.suppress(TimeoutError):
                         async with asyncio.timeout(RESTART_WAIT):
                             await member.handle.wait()
+                    await self._token(member.name, False, RESTART_WAIT)
                 await self.spawn(member)
                 self.plan.register()
                 done = f"restart {member.name} ({member.process})"
+                self._keep(self._coming_up(member))
                 if member.role == "recorder":  # the old one is gone: whoever answers is new
                     await self._until(f"{member.name} back", self._recorder_answers)
         self.publish_fault(fault, done, acted)
         self.faults_done.append(f"t = {self.sim_time:.6g} s: {done}")
         log.warning("fault at t = %.6g s: %s", self.sim_time, done)
         return Acted(True, done)
+
+    async def _coming_up(self, member: Member) -> None:
+        """Until a restarted member is up, a fault is under way (``acting``): a lockstep
+        swarm waiting for its new topology controller is not stalled meanwhile."""
+        self.acting += 1
+        try:
+            if not await self._token(member.name, True, RESTART_UP):
+                log.warning("%s: not up within %g s of its restart", member.name, RESTART_UP)
+        finally:
+            self.acting -= 1
+            self.clock.moved_at = time.monotonic()
+            self.changes.notify()
+
+    async def _token(self, name: str, alive: bool, timeout: float) -> bool:
+        """Until ``name``'s liveliness token is ``alive`` (or gone) as the launcher sees it,
+        at most ``timeout`` seconds; returns whether it is."""
+        deadline = time.monotonic() + timeout
+        while bool(self.alive.get(name)) is not alive:
+            left = deadline - time.monotonic()
+            if left <= 0 or self.stopping:
+                return False
+            await wait_event(self.changes.next(), left)
+        return True
 
     @staticmethod
     def _recorder_answers(status: dict[str, ProcessStatus]) -> str | None:
@@ -1162,6 +1197,11 @@ class Swarm:
                 seen = isinstance(topo, TopologyStatus) and int(ident) in topo.alive
                 if seen is not alive:
                     return "the topology controller does not see it"
+            if role == "topology" and alive:
+                if not isinstance(topo, TopologyStatus):
+                    return "it does not answer"
+                if topo.t < self.clock.t - self.design.h / 2:
+                    return f"it has caught up to t = {topo.t:.6g} s only"
             if not (alive and role == "agent"):
                 return None
             s = _agent(status, name)

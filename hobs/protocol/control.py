@@ -307,6 +307,11 @@ class TopologyStatus(ProcessStatus):
     """Commands refused (a malformed or replayed one is counted in ``rejected``)."""
     alive: list[int]
     """The agents whose liveliness token is alive."""
+    taken_up: str | None = None
+    """The journal this controller went on from (``hobs.topology.journal``; None: it
+    started from the config)."""
+    journal_error: str | None = None
+    """Why its journal could not be written (a restarted controller would know less)."""
 
 
 @dataclass(frozen=True)

@@ -93,6 +93,7 @@ class Recorder:
             out.mkdir(parents=True, exist_ok=True)
             self.store = Store(path, MAX_UNWRITTEN)
             seen = self.store.recorded_estimates()
+            self.graph_seen = self.store.recorded_graph()
         except (sqlite3.Error, OSError) as exc:
             verb = "open" if existed else "create"
             raise CannotWrite(f"cannot {verb} {path}: {describe(exc)}") from None
@@ -332,10 +333,24 @@ class Recorder:
             )
 
     def on_graph(self, update: GraphUpdate) -> None:
+        """Each version once (announced again by a restarted controller, asked for by a
+        restarted recorder); a version number that comes back with another graph is kept as
+        first recorded, and the conflict is a fault row (``graph_conflict``)."""
         for v in update.versions:
-            self._add(
-                "graph", (v.version, v.at, json.dumps(v.neighbors), json.dumps(v.absent), v.reason)
-            )
+            row = (v.version, v.at, json.dumps(v.neighbors), json.dumps(v.absent), v.reason)
+            known = self.graph_seen.get(v.version)
+            if known == row:
+                continue
+            if known is not None:
+                detail = (
+                    f"graph version {v.version} came again as {v.neighbors} from t = {v.at:g} s "
+                    f"({v.reason}); kept as first recorded"
+                )
+                log.warning("%s", detail)
+                self._add("faults", (time.time(), v.at, "graph_conflict", detail))
+                continue
+            self.graph_seen[v.version] = row
+            self._add("graph", row)
             if v.reason != "config":
                 self._add("faults", (time.time(), v.at, "graph", v.reason))
         self._queued()

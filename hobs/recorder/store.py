@@ -81,8 +81,12 @@ COLUMNS: dict[str, tuple[tuple[str, str], ...]] = {
 KEYS = {"meta": ("key",), "truth": ("k",), "estimates": ("j", "agent"), "graph": ("version",)}
 """The columns that name a row of each table in an error (the others: its rowid)."""
 
+VERB = {"membership": "", "faults": "", "graph": "OR IGNORE "}
+"""How a row whose key is already there is taken: a version of the graph stays as first
+recorded (a restarted controller announces it again); the other keyed rows are replaced."""
+
 INSERTS = {
-    table: f"INSERT {'' if table in ('membership', 'faults') else 'OR REPLACE '}INTO {table} "
+    table: f"INSERT {VERB.get(table, 'OR REPLACE ')}INTO {table} "
     f"VALUES ({', '.join('?' * (len(columns) + 1))})"
     for table, columns in COLUMNS.items()
 }
@@ -255,6 +259,13 @@ class Store:
         for j, agent in self.conn.execute("SELECT j, agent FROM estimates"):
             out.setdefault(int(agent), set()).add(int(j))
         return out
+
+    def recorded_graph(self) -> dict[int, tuple]:
+        """The graph versions already in the file, ``version -> row`` (a restarted recorder
+        records each once)."""
+        columns = ", ".join(name for name, _ in COLUMNS["graph"])
+        rows = self.conn.execute(f"SELECT {columns} FROM graph")
+        return {int(row[0]): tuple(row) for row in rows}
 
     def add(self, table: str, row: tuple) -> bool:
         """Queue ``row``; False if it was refused (closed, or ``max_rows`` already held)."""

@@ -35,6 +35,7 @@ FROM_RECORDING = frozenset(
         "slow_observers",
         "large_gain",
         "unverified",
+        "graph_conflict",
     }
 )
 """Kinds the recording (with ``processes.json``) settles whenever a summary is rebuilt; a
@@ -343,6 +344,15 @@ def recording_warnings(facts: Facts) -> list[dict[str, Any]]:
             )
     out += agent_holes(facts, sorted(present))
     out += truth_holes(facts)
+    out += [
+        warning(
+            "graph_conflict",
+            t,
+            f"{detail}: the graph the agents used from then on may not be the recorded one",
+        )
+        for _, t, kind, detail in rec.faults
+        if kind == "graph_conflict"
+    ]
     return out
 
 

@@ -104,6 +104,16 @@ class Controller:
                 points.add(start)
         return sorted(points)
 
+    def take_up(self, versions: list[GraphVersion], changes: list[Change], horizon: float) -> None:
+        """Go on from a predecessor's history (``hobs.topology.journal``): the versions it
+        published, the changes it accepted and its horizon."""
+        self.versions = sorted(versions, key=lambda v: v.version)
+        self.changes = sorted(changes, key=lambda c: c.seq)
+        self.horizon = max(self.horizon, horizon)
+        if self.versions:
+            latest = max(self.versions, key=lambda v: (v.at, v.version))
+            self._last = (latest.neighbors, list(latest.absent))
+
     # -- publishing ----------------------------------------------------------------------
     def advance(self, now: float) -> GraphUpdate | None:
         """The versions up to ``now + lead`` not yet published, and the new horizon."""
