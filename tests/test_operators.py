@@ -206,3 +206,34 @@ def test_a_scripted_restart_of_the_topology_controller_keeps_the_graph(tmp_path,
     assert topology.taken_up == str(run.out / "topology.journal")
     assert [c.split(" from ")[0] for c in topology.changes] == ["remove agent 2"]
     assert topology.absent == [2] and topology.graph_version == 2
+
+
+@pytest.mark.untimed
+def test_a_second_member_of_a_running_ones_name_is_refused(tmp_path) -> None:
+    """``hobs agent CONFIG --id 2`` into a swarm whose agent 2 runs (and ``hobs plant``
+    beside its plant) is refused in one line naming the running one, and joins nothing:
+    the neighbours never see a second agent 2's z (they rejected 361 as duplicates, and
+    the error went from 2.8e-5 to 0.50)."""
+    import socket
+
+    with swarm_up(EXAMPLES / "paper.toml", tmp_path, "--duration", "600") as run:
+        run.wait_ready()
+        pids = run.entry()["pids"]
+        host = socket.gethostname()
+        for command, name, kill, other in (
+            (["agent", PAPER, "--id", "2"], "agent/2", "2", ", or give another --id"),
+            (["plant", PAPER], "plant/0", "plant", ""),
+        ):
+            second = run.hobs(*command, "--swarm", run.name, timeout=60)
+            what = "agent 2" if name == "agent/2" else "plant"
+            assert (second.returncode, second.stderr.splitlines()[-1]) == (
+                2,
+                f"hobs: error: {name} is already running in swarm {run.name!r} (pid "
+                f"{pids[name]} on host {host}): a second {what} would disturb it; end that "
+                f"one first (hobs swarm kill {kill}){other}",
+            )
+        for neighbour in ("1", "3"):
+            status = json.loads(run.hobs("get", neighbour, "--json").stdout)
+            assert "duplicate" not in status["rejected"], status["rejected"]
+        assert run.hobs("swarm", "down", run.name).returncode == 0
+        assert run.wait(timeout=30) == 130

@@ -45,6 +45,12 @@ last repeated for as long as the process lives: Zenoh can fail to announce a tok
 process that is starting among many (a plant of a 30-agent mesh started under load waited
 for agent 1 for ten minutes while everyone else saw it)."""
 
+TWIN_POLL = 0.05
+"""Seconds between two looks at the tokens alive while a starting process checks that none
+has its own name."""
+LEARN_SWARM = 3.0
+"""Seconds a starting process gives its new session at most to learn the swarm's tokens."""
+
 M = TypeVar("M")
 Kinds = type | tuple[type, ...]
 
@@ -486,6 +492,33 @@ class Port:
                         )
                     for w in missed:
                         w.recover(key)
+
+    async def twin(self, within: float) -> str | None:
+        """Another process of this role and id whose token is alive, waited for to go for
+        up to ``within`` seconds (a frozen one goes at the lease, a killed one at once):
+        None when there is none, else who it is (``pid 12 on host vm``, from its status).
+
+        A session just opened knows no tokens yet (they come as its links form): the tokens
+        alive are asked for until two answers in a row agree and name someone (the
+        launcher's is there before any member starts), at most ``LEARN_SWARM`` seconds."""
+        mine = self.keys.alive(self.role, self.ident)
+        began, last = time.monotonic(), None
+        while time.monotonic() - began < LEARN_SWARM:
+            alive = sorted(await self.transport.liveliness_get(self.keys.all_alive, timeout=1.0))
+            if alive and alive == last:
+                break
+            last = alive
+            await asyncio.sleep(TWIN_POLL)
+        deadline = time.monotonic() + within
+        while mine in (last or ()) or await self.transport.liveliness_get(mine, timeout=1.0):
+            last = None
+            if time.monotonic() >= deadline:
+                status = await self.status_of(self.name, timeout=1.0)
+                if status is None:
+                    return "its status does not answer"
+                return f"pid {status.pid} on host {status.host}"
+            await asyncio.sleep(TWIN_POLL)
+        return None
 
     async def alive_now(self, timeout: float = 1.0) -> set[str]:
         """``role/id`` of every member whose token is alive now."""

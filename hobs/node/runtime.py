@@ -23,6 +23,7 @@ from collections.abc import Callable, Coroutine
 from pathlib import Path
 from typing import Any
 
+from hobs.errors import HobsError
 from hobs.files import write_atomic
 from hobs.node import session
 from hobs.node.bridge import UNFINISHED_CLOSES, Link
@@ -88,6 +89,33 @@ async def supervise(port: Port, body: Coroutine[Any, Any, Any], beat: bool = Tru
     except BaseExceptionGroup as group:
         raise group.exceptions[0] from None
     return port.exit_status
+
+
+TWIN_WAIT = session.LEASE_MS / 1000 + 0.5
+"""Seconds a starting member waits for a live token of its own name to go (a member frozen
+past the lease goes then, a killed one at once) before it refuses to run beside it."""
+
+
+class Twin(HobsError):
+    """A member of this role and id is already running in the swarm."""
+
+
+async def refuse_twin(port: Port) -> None:
+    """Raise ``Twin`` (one line: who runs under this name, pid and host) if a member of
+    ``port``'s role and id is alive in the swarm: two agents 2 would send two ``z`` for
+    every iteration, which the neighbours reject as duplicates, and the estimates go wrong
+    without a word (a second agent 2 ran 25 s beside the first: error 2.8e-5 to 0.50)."""
+    who = await port.twin(TWIN_WAIT)
+    if who is None:
+        return
+    agent = port.role == "agent"
+    second = f"agent {port.ident}" if agent else port.role
+    kill = port.ident if agent else port.role
+    other = ", or give another --id" if agent else ""
+    raise Twin(
+        f"{port.name} is already running in swarm {port.keys.swarm!r} ({who}): a second "
+        f"{second} would disturb it; end that one first (hobs swarm kill {kill}){other}"
+    )
 
 
 def reserve_path(path: Path) -> Path:
@@ -196,6 +224,7 @@ def serve(
                 log.info("a client of %s", ", ".join(connect))
             else:
                 log.info("listening on %s, connecting to %s", ", ".join(listen), ", ".join(connect))
+            await refuse_twin(port)
             try:
                 code = await supervise(port, body(port))
             finally:
