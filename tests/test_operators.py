@@ -237,3 +237,29 @@ def test_a_second_member_of_a_running_ones_name_is_refused(tmp_path) -> None:
             assert "duplicate" not in status["rejected"], status["rejected"]
         assert run.hobs("swarm", "down", run.name).returncode == 0
         assert run.wait(timeout=30) == 130
+
+
+@pytest.mark.untimed
+def test_a_run_directory_deleted_under_a_running_swarm_stops_it_and_says_so(tmp_path) -> None:
+    """``rm -rf RUN`` mid-run: the launcher stops the swarm and says what happened in one
+    line (it gave an asyncio traceback and then "recording.db was never written (the run
+    ended before the recorder wrote anything)"), exit status 1, every member gone."""
+    import re
+    import shutil
+
+    from tests.swarm import wait_gone
+
+    with swarm_up(EXAMPLES / "paper.toml", tmp_path, "--duration", "600") as run:
+        run.wait_ready()
+        pids = run.entry()["pids"]
+        shutil.rmtree(run.out)
+        assert run.wait(timeout=30) == 1
+    assert wait_gone(pids, within=5.0) == []
+    lines = [line for line in run.stderr if not line.startswith("swarm ") and line.strip()]
+    assert len(lines) == 1 and "Traceback" not in "".join(run.stderr), run.stderr
+    assert re.fullmatch(
+        rf"hobs: error: the run directory {re.escape(str(run.out))} was deleted while the "
+        r"swarm ran \(at t = [0-9.]+ s\): its recording, logs and credentials went with it; "
+        r"the swarm was stopped\n",
+        lines[0],
+    ), lines

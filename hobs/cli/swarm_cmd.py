@@ -363,7 +363,9 @@ async def up(
             hub = ", a hub: every member a client of router/0" if plan.links == "hub" else ""
             stderr.print(
                 f"swarm {name!r}: {len(plan.members)} processes up in {seconds:.2f} s "
-                f"({args.mode}{speed}{hub}); run directory {out}"
+                f"({args.mode}{speed}{hub}); run directory {out}",
+                markup=False,
+                soft_wrap=True,  # one line, whatever the width: the path is copied from it
             )
         if plan.foxglove is not None:
             stderr.print(_foxglove_line(plan), markup=False, soft_wrap=True)
@@ -456,6 +458,10 @@ def _finish(
     code = outcome.code
     if outcome.ended == "startup_failed":
         _report_startup_failure(plan, outcome.missing)
+        return code
+    if outcome.ended == "run_dir_gone":  # nothing is left to summarize or write into
+        (gone,) = [w for w in outcome.warnings if w["kind"] == "run_dir_gone"]
+        print(f"hobs: error: {gone['message']}", file=sys.stderr)
         return code
     if outcome.error is not None:
         print(f"hobs: error: {outcome.error}", file=sys.stderr)

@@ -207,7 +207,10 @@ class ForkServer:
             if child is not None:
                 child.exited(reply["code"])
         elif "ended" in reply:
-            lines = self.log.read_text(errors="replace").strip().splitlines()
+            try:
+                lines = self.log.read_text(errors="replace").strip().splitlines()
+            except OSError:  # the run directory is gone
+                lines = []
             said = f": {lines[-1]}" if lines else ""
             self.lost = f"it ended with status {reply['ended']}{said}"
             if not self.closing:

@@ -56,6 +56,7 @@ EXIT_CODES = {
     "cannot_write": EXIT_INCOMPLETE,
     "stalled": 1,
     "not_started": 1,
+    "run_dir_gone": 1,
 }
 """The launcher's exit status by why the run ended (0 otherwise; see ``EXIT_INCOMPLETE``)."""
 
@@ -69,7 +70,7 @@ class Outcome:
     ``EXIT_INCOMPLETE``), 130 (interrupted)."""
     ended: str | None
     """Why it ended before its end: None (it did not), ``interrupted``, ``startup_failed``,
-    ``cannot_write``, ``stalled``, ``not_started`` or ``deadline``."""
+    ``cannot_write``, ``stalled``, ``not_started``, ``run_dir_gone`` or ``deadline``."""
     startup_s: float | None
     """Wall seconds until every member was up (None: it never was)."""
     run_wall_s: float | None
@@ -163,7 +164,8 @@ async def run(
     finally:
         await swarm.stop()
         try:
-            swarm.plan.write_manifest()
+            if not swarm.plan.gone():
+                swarm.plan.write_manifest()
         except OSError as exc:
             out = swarm.plan.out / "processes.json"
             swarm.warn("not_written", f"could not write {out}: {exc.strerror}")

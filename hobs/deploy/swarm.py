@@ -301,9 +301,25 @@ class Plan:
     (``router/0``): one link each instead of one to every other member, whose keep-alives
     and routing state cost each process about 1 ms of CPU a second per peer."""
 
+    identity: tuple[int, int] | None = None
+    """``(device, inode)`` of the run directory as laid out (``gone``)."""
+
     @property
     def endpoints(self) -> list[str]:
         return [e for m in self.members.values() for e in m.endpoints]
+
+    def gone(self) -> bool:
+        """Whether the run directory was deleted (or replaced) since it was laid out: what
+        the members write then goes nowhere."""
+        if self.identity is None:
+            return False
+        try:
+            st = os.stat(self.out)
+        except FileNotFoundError:
+            return True
+        except OSError:
+            return False
+        return (st.st_dev, st.st_ino) != self.identity
 
     @property
     def keys(self) -> Keys:
@@ -314,6 +330,8 @@ class Plan:
         and every member (raises ``OSError``)."""
         out = self.out
         (out / "logs").mkdir(parents=True, exist_ok=True)
+        st = os.stat(out)
+        self.identity = (st.st_dev, st.st_ino)
         for stale in (
             "recording.db",
             "recording.db-wal",
@@ -727,13 +745,23 @@ class Swarm:
         done, so does the plant. In realtime the run is over ``END_GRACE`` after its end by
         the wall clock whatever is frozen; in lockstep, after ``STALL`` seconds without
         progress. A recorder that cannot write ends the run (it exits with
-        ``EXIT_CANNOT_WRITE``): ``"cannot_write"``; ``interrupted`` set: ``"interrupted"``."""
+        ``EXIT_CANNOT_WRITE``): ``"cannot_write"``; a run directory deleted under it:
+        ``"run_dir_gone"``; ``interrupted`` set: ``"interrupted"``."""
         over_since: float | None = None
         up_at = time.monotonic()
         while self.running("plant") or self.running("agent") or self.pending_restart:
             change = self.changes.next()
             if interrupted is not None and interrupted.is_set():
                 return "interrupted"
+            if self.plan.gone():
+                self.warn(
+                    "run_dir_gone",
+                    f"the run directory {self.plan.out} was deleted while the swarm ran (at "
+                    f"t = {self.clock.t:.6g} s): its recording, logs and credentials went with "
+                    "it; the swarm was stopped",
+                    self.clock.t,
+                )
+                return "run_dir_gone"
             recorder = self.members["recorder/0"]
             if recorder.exit_code not in (None, 0) and not recorder.running:
                 if recorder.exit_code == EXIT_CANNOT_WRITE:
