@@ -263,3 +263,65 @@ def test_a_run_directory_deleted_under_a_running_swarm_stops_it_and_says_so(tmp_
         r"the swarm was stopped\n",
         lines[0],
     ), lines
+
+
+@pytest.mark.untimed
+def test_a_launcher_stopped_past_the_runs_end_judges_by_what_the_members_did(tmp_path) -> None:
+    """SIGSTOP of ``swarm up`` until its members are done and the run's wall-clock deadline
+    has passed, then SIGCONT: the members that exited 0 are not reported "still running"
+    (the summary said every one of them was, and stopped them), and the run is a normal
+    one. Spawned as new processes, whose exits reach the launcher only once it runs."""
+    import os
+    import signal
+
+    from hobs.deploy.swarm import END_GRACE
+    from tests.swarm import alive
+
+    with swarm_up(EXAMPLES / "paper.toml", tmp_path, "--duration", "3", "--spawn", "exec") as run:
+        run.wait_ready()
+        pids = run.entry()["pids"]
+        os.kill(run.process.pid, signal.SIGSTOP)
+        try:
+            done = [pids[n] for n in ("agent/1", "agent/2", "agent/3", "plant/0")]
+            deadline = time.monotonic() + 60
+            while any(alive(p) for p in done) and time.monotonic() < deadline:
+                time.sleep(0.1)
+            assert not any(alive(p) for p in done), "the members did not finish"
+            wall0 = run.final_status("agent/1").clock.wall0
+            while time.time() < wall0 + 3 + END_GRACE + 1:  # past the run's deadline
+                time.sleep(0.1)
+        finally:
+            os.kill(run.process.pid, signal.SIGCONT)
+        assert run.wait(timeout=60) == 0
+    summary = json.loads((run.out / "summary.json").read_text())
+    assert summary["warnings"] == [], summary["warnings"]
+    exits = {n: e["exit"] for n, e in json.loads((run.out / "processes.json").read_text()).items()}
+    assert all(exits[n] == 0 for n in ("agent/1", "agent/2", "agent/3", "plant/0")), exits
+
+
+@pytest.mark.untimed
+def test_a_lockstep_launcher_stopped_longer_than_the_stall_limit_is_no_stall(tmp_path) -> None:
+    """The neighbouring case: a lockstep launcher stopped mid-run for longer than ``STALL``
+    woke up to "the run stalled at t = 27 s: no progress for 5 s" (its last clock was the
+    one before the stop); it now takes in what came meanwhile first."""
+    import os
+    import signal
+
+    from hobs.deploy.swarm import STALL
+
+    with swarm_up(
+        EXAMPLES / "paper.toml", tmp_path, "--mode", "lockstep", "--duration", "120"
+    ) as run:
+        run.wait_ready()
+        for _ in range(100):  # until the stream runs: the launcher has heard its clock
+            status = run.hobs("get", "plant", "--json", "--swarm", run.name)
+            if status.returncode == 0 and json.loads(status.stdout)["sample"] > 1000:
+                break
+        os.kill(run.process.pid, signal.SIGSTOP)
+        try:
+            time.sleep(STALL + 2)  # the fault itself: a launcher that does not run
+        finally:
+            os.kill(run.process.pid, signal.SIGCONT)
+        assert run.wait(timeout=120) == 0, "".join(run.stderr)
+    summary = json.loads((run.out / "summary.json").read_text())
+    assert summary["warnings"] == [] and len(summary["event_times"]) == 120, summary["warnings"]

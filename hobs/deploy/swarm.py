@@ -101,6 +101,12 @@ a plant still waiting for members then ends the run (``not_started``), naming wh
 CHECK_EVERY = 0.5
 """Wall seconds between looks at the end conditions that are about time (deadlines, stalls);
 exits and faults are looked at as they happen."""
+SELF_PAUSE = 1.0
+"""Seconds by which a look at the end conditions may come late before the launcher takes it
+that it did not run meanwhile (SIGSTOP, a starved machine) and first catches up."""
+CATCH_UP = 2.0
+"""Seconds a launcher that did not run for a while waits at most for the exits of members
+whose processes are gone to be reaped, before it judges the run by the clock."""
 SETTLE_QUERY = 0.3
 """Seconds a status query waits for its answers (a frozen member never answers)."""
 SETTLE_POLL = 0.01
@@ -631,6 +637,7 @@ class Swarm:
         """Lockstep: the scripted holds released so far (in the launcher's status)."""
         self._iterations: dict[str, int] = {}
         self._tasks: set[asyncio.Task] = set()
+        self._deadline_caught_up = False
 
     # -- what the port delivers ----------------------------------------------------------
     def on_member(self, role: str, ident: int, alive: bool) -> None:
@@ -748,9 +755,17 @@ class Swarm:
         ``EXIT_CANNOT_WRITE``): ``"cannot_write"``; a run directory deleted under it:
         ``"run_dir_gone"``; ``interrupted`` set: ``"interrupted"``."""
         over_since: float | None = None
-        up_at = time.monotonic()
+        up_at = looked = time.monotonic()
         while self.running("plant") or self.running("agent") or self.pending_restart:
             change = self.changes.next()
+            if time.monotonic() - looked > CHECK_EVERY + SELF_PAUSE:
+                # this launcher did not run meanwhile (stopped, or starved): what the members
+                # did meanwhile (exits, clocks) is still on its way in; judge by it, not by
+                # the time that passed
+                await self._catch_up()
+                looked = time.monotonic()
+                continue
+            looked = time.monotonic()
             if interrupted is not None and interrupted.is_set():
                 return "interrupted"
             if self.plan.gone():
@@ -806,6 +821,18 @@ class Swarm:
             await wait_event(change, CHECK_EVERY)
         return "interrupted" if interrupted is not None and interrupted.is_set() else None
 
+    async def _catch_up(self) -> None:
+        """After a pause of the launcher itself: until every member whose process is gone
+        has been reaped (at most ``CATCH_UP`` seconds), and the stall clock starts again."""
+        deadline = time.monotonic() + CATCH_UP
+        while time.monotonic() < deadline:
+            change = self.changes.next()
+            if not [m for m in self.running() if m.handle is not None and _gone(m.handle.pid)]:
+                break
+            await wait_event(change, CATCH_UP_POLL)
+        if self.clock.moved_at is not None:
+            self.clock.moved_at = time.monotonic()
+
     async def recorder_caught_up(self, timeout: float | None = None) -> bool:
         """At a normal end: until the recorder has taken everything the run sent (the
         plant's last clock, every finished agent's last estimate, nothing pending), at most
@@ -859,6 +886,10 @@ class Swarm:
         if self.mode == "realtime" and clock.wall0 is not None and not in_grace:
             end = clock.wall0 + duration / self.plan.speed + END_GRACE
             if time.time() > end:
+                if not self._deadline_caught_up:  # exits may still be on their way in
+                    self._deadline_caught_up = True
+                    await self._catch_up()
+                    return None
                 names = ", ".join(m.name for m in self.running()) or "nobody"
                 self.warn(
                     "deadline",
@@ -1301,6 +1332,17 @@ class Swarm:
             for problem in await asyncio.to_thread(self.plan.collect):
                 log.warning("%s", problem)
             registry.unregister(self.plan.swarm, os.getpid())
+
+
+def _gone(pid: int | None) -> bool:
+    """Whether process ``pid`` has exited (it is gone, or a zombie not reaped yet)."""
+    if pid is None:
+        return False
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rpartition(")")[2].split()[0] in ("Z", "X")
+    except (OSError, IndexError):
+        return True
 
 
 def _agent(status: dict[str, ProcessStatus], name: str) -> AgentStatus | None:
