@@ -167,6 +167,9 @@ class Fake:
         assert self.returncode is not None
         return self.returncode
 
+    def gone(self) -> bool:
+        return False  # its exit is delivered when it happens
+
     def send_signal(self, sig: int) -> None:
         self.signals.append(sig)
         if sig == signal.SIGKILL:

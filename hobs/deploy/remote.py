@@ -149,6 +149,9 @@ class RemoteChild:
         self.reap()
         return code
 
+    def gone(self) -> bool:
+        return self.local.gone()
+
     def send_signal(self, sig: int) -> None:
         if self.local.returncode is not None:
             return

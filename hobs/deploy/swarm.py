@@ -143,6 +143,10 @@ class Running(Protocol):
 
     def send_signal(self, sig: int) -> None: ...
 
+    def gone(self) -> bool:
+        """Whether it has exited though its exit has not been reaped yet."""
+        ...
+
 
 class Spawner(Protocol):
     """How members are started (the seam that lets the launcher run without processes)."""
@@ -230,6 +234,9 @@ class Child:
             self._forgotten = True
             self.guardian.remove(self.process.pid)
         return code
+
+    def gone(self) -> bool:
+        return _gone(self.pid)
 
     def send_signal(self, sig: int) -> None:
         if self.process.returncode is None:
@@ -827,7 +834,7 @@ class Swarm:
         deadline = time.monotonic() + CATCH_UP
         while time.monotonic() < deadline:
             change = self.changes.next()
-            if not [m for m in self.running() if m.handle is not None and _gone(m.handle.pid)]:
+            if not [m for m in self.running() if m.handle is not None and m.handle.gone()]:
                 break
             await wait_event(change, CATCH_UP_POLL)
         if self.clock.moved_at is not None:
