@@ -96,6 +96,31 @@ def test_a_deployment_file_with_a_member_twice_or_missing_is_one_line(tmp_path) 
         assert str(exc.value) == message
 
 
+def test_a_deployment_whose_launcher_is_not_here_is_one_line_and_makes_nothing(
+    tmp_path, monkeypatch, capsys
+) -> None:
+    """``--deploy`` with the namespace lab not running: the launcher's address is named,
+    with the way to make it (it said "--out: cannot write the run directory ...: Cannot
+    assign requested address" and left a run directory with credentials behind)."""
+    from hobs.cli import main
+
+    deploy = tmp_path / "deploy.toml"
+    deploy.write_text(
+        'launcher = "192.0.2.254"\n'  # TEST-NET-1: never an address of this machine
+        '[[hosts]]\nname = "a"\naddress = "192.0.2.1"\nstart = "netns"\nnetns = "hobs-t-a"\n'
+        "agents = [1, 2, 3]\nplant = true\ntopology = true\nrecorder = true\n"
+    )
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("HOBS_RUNTIME_DIR", str(tmp_path / "registry"))
+    config = str(EXAMPLES / "paper.toml")
+    assert main(["swarm", "up", config, "--deploy", str(deploy), "--no-figures"]) == 2
+    assert capsys.readouterr().err == (
+        f"hobs: error: --deploy {deploy}: launcher: 192.0.2.254 is not an address of this "
+        f"machine: is the lab running? hobs lab {deploy}\n"
+    )
+    assert not (tmp_path / "runs").exists()
+
+
 def two_subnets(lab: netns.Lab, tmp_path) -> Path:
     """The plant's host (plant, topology controller, recorder) and agent 1 on one subnet,
     agents 2 and 3 on another, a router host with a leg on each: its deployment file."""

@@ -319,6 +319,7 @@ async def up(
 
         try:
             deployed = deployment.load(args.deploy, design.m)
+            deployment.check_here(deployed, args.deploy)  # before anything is made
         except HobsError as exc:
             raise HobsError(f"--deploy {args.deploy}: {exc}") from None
     if deployed is not None and args.links == "hub":

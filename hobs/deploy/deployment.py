@@ -178,6 +178,32 @@ class Deployment(BaseModel):
         return sorted({self.launcher, *(a for h in self.hosts for a in h.addresses)})
 
 
+def check_here(deployment: Deployment, path: str | Path) -> None:
+    """Raise ``ConfigError`` if an address this machine must listen on (the launcher's,
+    a ``local`` host's) is not one of its own: nothing could listen there, and the run
+    would fail half laid out. A file with namespace hosts is most likely missing its lab."""
+    import errno
+    import socket
+
+    here = [("launcher", deployment.launcher)]
+    here += [
+        (f"hosts[{n}].address", address)
+        for n, host in enumerate(deployment.hosts, start=1)
+        if host.start == "local"
+        for address in host.addresses
+    ]
+    for field, address in here:
+        try:
+            with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+                s.bind((address, 0))
+        except OSError as exc:
+            if exc.errno not in (errno.EADDRNOTAVAIL, errno.EINVAL):
+                raise ConfigError(field, f"cannot listen on {address}: {exc.strerror}") from None
+            lab = any(h.start == "netns" for h in deployment.hosts)
+            hint = f": is the lab running? hobs lab {path}" if lab else ""
+            raise ConfigError(field, f"{address} is not an address of this machine{hint}") from None
+
+
 def load(path: str | Path, m: int | None) -> Deployment:
     """Read, validate and check a deployment file for a swarm of ``m`` agents (None: the
     hosts only, not which members run where)."""
