@@ -42,6 +42,7 @@ def take(path: str | Path, user: str, swarm: str | None = None, flag: str = "--o
     path = Path(path)
     note = {"user": user, "swarm": swarm, "pid": os.getpid(), "host": socket.gethostname()}
     try:
+        os.chmod(path, 0o700)  # a directory given with --out may have been made open
         hold(path / LOCK, note)
     except Locked as exc:
         raise HobsError(f"{flag}: {in_use(path, exc.note)}") from None

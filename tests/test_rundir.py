@@ -56,3 +56,33 @@ def test_simulate_plot_twice_keeps_both_runs_and_out_refuses_the_first(
     assert (runs[0] / "summary.json").stat().st_mtime_ns == first
     assert main(["simulate", config, "--duration", "2", "--out", str(runs[0]), "--force"]) == 0
     assert os.readlink(tmp_path / "runs" / "paper" / "latest") == runs[1].name
+
+
+@pytest.mark.exact
+def test_a_run_directory_is_its_owners_only(tmp_path) -> None:
+    """Every file of a swarm's run (the recording holds the true state, which the observer
+    identity may not read), and what report and export write into it, is 0600 and every
+    directory 0700: they were 0644, readable by any local user."""
+    import stat
+    import subprocess
+    import sys
+
+    from tests.swarm import swarm_up
+
+    with swarm_up(
+        EXAMPLES / "paper.toml", tmp_path, "--mode", "lockstep", "--duration", "3"
+    ) as run:
+        assert run.wait(timeout=60) == 0, "".join(run.stderr)
+    for args in (["report", str(run.out), "--plot"], ["export", str(run.out), "--format", "csv"]):
+        done = subprocess.run(
+            [sys.executable, "-m", "hobs", *args], capture_output=True, env=run.env
+        )
+        assert done.returncode == 0, done.stderr
+    paths = [run.out, *run.out.rglob("*")]
+    assert {"recording.db", "summary.json", "figure.png", "truth.csv"} <= {p.name for p in paths}
+    opened = [
+        f"{p.relative_to(tmp_path)} {stat.filemode(p.lstat().st_mode)}"
+        for p in paths
+        if not p.is_symlink() and p.lstat().st_mode & 0o077
+    ]
+    assert opened == []

@@ -65,15 +65,17 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run the command line; returns the exit status (2 for any bad input). The locks a
-    command took (its run directory, its swarm's name: ``hobs.files.hold``) are given up
-    when it returns."""
+    """Run the command line; returns the exit status (2 for any bad input). Everything a
+    command writes is its owner's only (``PRIVATE``); the locks it took (its run directory,
+    its swarm's name: ``hobs.files.hold``) are given up when it returns."""
     from hobs.files import release_all
 
+    umask = os.umask(PRIVATE)
     try:
         code = _main(argv)
     finally:
         release_all()
+        os.umask(umask)
     link = sys.modules.get("hobs.node.bridge")  # loaded only by commands that joined a swarm
     if argv is None and link is not None and any(t.is_alive() for t in link.UNFINISHED_CLOSES):
         # a Zenoh close still waits on a frozen peer: leave without waiting for it
@@ -83,6 +85,11 @@ def main(argv: list[str] | None = None) -> int:
         os._exit(code)
     return code
 
+
+PRIVATE = 0o077
+"""The umask of every command (files 0600, directories 0700): a run directory holds the
+true state, which the observer identity may not read, estimates, logs and credentials, and
+members and exports inherit it (it was 0644: any local user read the recording)."""
 
 MEMBERS = ("plant", "agent", "topology", "record", "router")
 """The commands that are swarm members: their linear algebra is a few small matrices, so
