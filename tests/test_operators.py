@@ -325,3 +325,22 @@ def test_a_lockstep_launcher_stopped_longer_than_the_stall_limit_is_no_stall(tmp
         assert run.wait(timeout=120) == 0, "".join(run.stderr)
     summary = json.loads((run.out / "summary.json").read_text())
     assert summary["warnings"] == [] and len(summary["event_times"]) == 120, summary["warnings"]
+
+
+@pytest.mark.untimed
+def test_an_insecure_swarm_says_it_is_open_where_its_numbers_are(tmp_path) -> None:
+    """``--insecure`` is said at the start line, in the live view (``hobs swarm watch``
+    too) and in the summary: nothing told that anyone who reached a port could read and
+    write everything."""
+    with swarm_up(EXAMPLES / "paper.toml", tmp_path, "--duration", "600", "--insecure") as run:
+        run.wait_ready()
+        start = next(line for line in run.stderr if "processes up in" in line)
+        assert "OPEN (--insecure: plain TCP, no authentication, no access control)" in start
+        watch = run.hobs("swarm", "watch", "--once", "--swarm", run.name, timeout=60)
+        assert watch.returncode == 0, watch.stderr
+        assert f"swarm {run.name} OPEN (--insecure" in watch.stdout
+        assert run.hobs("swarm", "down", run.name).returncode == 0
+        assert run.wait(timeout=30) == 130
+    summary = json.loads((run.out / "summary.json").read_text())
+    (open_,) = [w for w in summary["warnings"] if w["kind"] == "insecure"]
+    assert open_["message"].startswith("the swarm ran with --insecure: plain TCP")

@@ -364,7 +364,7 @@ async def up(
             hub = ", a hub: every member a client of router/0" if plan.links == "hub" else ""
             stderr.print(
                 f"swarm {name!r}: {len(plan.members)} processes up in {seconds:.2f} s "
-                f"({args.mode}{speed}{hub}); run directory {out}",
+                f"({args.mode}{speed}{hub}){_open(plan)}; run directory {out}",
                 markup=False,
                 soft_wrap=True,  # one line, whatever the width: the path is copied from it
             )
@@ -387,7 +387,7 @@ async def up(
         )
         try:
             if monitor is not None:
-                await _live(task, is_up, monitor, f"swarm {name} ({args.mode})")
+                await _live(task, is_up, monitor, f"swarm {name} ({args.mode}){_open(plan)}")
             outcome = await task
         finally:
             if not task.done():  # the view failed: the launcher still stops every member
@@ -399,6 +399,14 @@ async def up(
     return _finish(
         plan, design, constants, out, outcome, figures=not args.no_figures, as_json=args.json
     )
+
+
+OPEN = " OPEN (--insecure: plain TCP, no authentication, no access control)"
+"""What the start line and the live view say of a swarm anyone who reaches it may use."""
+
+
+def _open(plan: Plan) -> str:
+    return "" if plan.secure else OPEN
 
 
 def _user(name: str) -> str:
@@ -589,7 +597,7 @@ async def run_watch(args: argparse.Namespace) -> int:
         seen = await wait_for(port, {"plant/0"}, args.timeout)
         if not seen:
             raise HobsError(f"swarm {swarm!r}: no process answered within {args.timeout:g} s")
-        title = f"swarm {swarm}"
+        title = f"swarm {swarm}" + ("" if not entry or entry.get("secure", True) else OPEN)
         await monitor.poll()
         monitor.settled = True  # from now on, an agent without a token is dead
         if args.once:  # long enough for an estimate of every live agent, and a rate

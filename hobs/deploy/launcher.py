@@ -138,6 +138,7 @@ async def run(
                         if on_up is not None:
                             on_up(up_at - started)
                         swarm.warn_network_faults()
+                        swarm.warn_insecure()
                         helpers.append(tg.create_task(swarm.run_faults(swarm.plan.scripted)))
                         ended = await swarm.wait_finished(interrupted)
                 finally:

@@ -1110,6 +1110,18 @@ class Swarm:
         plant = self.members["plant/0"]
         return plant.running and not plant.stopped
 
+    def warn_insecure(self) -> None:
+        """Say in the summary that the swarm was open (``--insecure``): its numbers are only
+        as trustworthy as everyone who could reach its ports."""
+        if not self.plan.secure:
+            self.warn(
+                "insecure",
+                "the swarm ran with --insecure: plain TCP, no authentication and no access "
+                "control; anyone who could reach its ports could read everything (the true "
+                "state too) and send anything",
+                0.0,
+            )
+
     def warn_network_faults(self) -> None:
         """Say in the summary that injected network faults shaped the numbers (``--drop 1.0``
         gave a final error of 1.0 and no word: the run looked like any other)."""
