@@ -48,6 +48,9 @@ def test_force_never_replaces_the_directory_of_a_running_swarm(tmp_path) -> None
         assert (forced.returncode, forced.stderr) == (2, refusal)
         simulated = hobs(run, "simulate", PAPER, "--out", str(run.out), "--force")
         assert (simulated.returncode, simulated.stderr) == (2, refusal)
+        # nor its credentials, which a restarted member or a command would then lack
+        creds = hobs(run, "creds", "init", str(run.out), "--force")
+        assert (creds.returncode, creds.stderr) == (2, refusal.replace("--out:", "RUN_OR_DIR:"))
         assert run.hobs("swarm", "down", run.name).returncode == 0
         assert run.wait(timeout=30) == 130
     summary = json.loads((run.out / "summary.json").read_text())

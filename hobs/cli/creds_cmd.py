@@ -64,6 +64,10 @@ def run_init(args: argparse.Namespace) -> int:
     else:
         raise HobsError(f"--config: {run} is not a run directory: give the swarm's CONFIG")
     swarm = swarm_name(args.swarm, design.name)
+    if run.is_dir():  # a running swarm's credentials are never replaced under it
+        from hobs import rundir
+
+        rundir.take(run, "hobs creds init", flag="RUN_OR_DIR")
     try:
         root = creds.init(run, swarm, design.m, (*creds.HOSTS, *args.host), force=args.force)
     except OSError as exc:
