@@ -47,7 +47,7 @@ def take(path: str | Path, user: str, swarm: str | None = None, flag: str = "--o
     except Locked as exc:
         raise HobsError(f"{flag}: {in_use(path, exc.note)}") from None
     except OSError as exc:
-        raise HobsError(f"{flag}: cannot use {path}: {exc.strerror}") from None
+        raise HobsError(f"{flag}: cannot write the run directory {path}: {exc.strerror}") from None
 
 
 def in_use(path: Path, note: dict[str, object]) -> str:

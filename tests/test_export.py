@@ -15,6 +15,7 @@ import numpy as np
 import pandas
 import pytest
 
+from hobs import rundir
 from hobs.cli import main
 from hobs.node.runtime import supervise
 from hobs.protocol.control import FaultRecord
@@ -222,8 +223,8 @@ def test_a_forced_simulation_replaces_the_recording(tmp_path: Path) -> None:
     rec = Recording(out)
     assert max(j for j, *_ in rec.estimates) == 2
     assert rec.truth_t[-1] == 2.0
-    left = [p.name for p in out.iterdir() if p.name.startswith(".")]
-    assert left == [".lock"]  # the directory's lock (hobs.rundir.take), and no partial file
+    # no temporary file is left; the lock stays, released when its holder exits
+    assert [p.name for p in out.iterdir() if p.name.startswith(".")] == [rundir.LOCK]
 
 
 # -- MCAP --------------------------------------------------------------------------------
