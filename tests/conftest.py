@@ -11,6 +11,11 @@ from pathlib import Path
 import pytest
 from hypothesis import settings
 
+from hobs.cli import ONE_THREAD  # imports no numpy
+
+for _name in ONE_THREAD:  # as every hobs command does, before numpy loads (see ONE_THREAD)
+    os.environ.setdefault(_name, "1")
+
 from hobs import config
 from hobs.core.design import Design, build
 

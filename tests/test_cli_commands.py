@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import subprocess
 import sys
 
@@ -30,6 +31,22 @@ def test_a_swarm_member_loads_neither_the_live_view_nor_the_figures() -> None:
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
+
+
+def test_every_command_runs_blas_on_one_thread_unless_told_otherwise(tmp_path) -> None:
+    """Not only the members: ``hobs report``'s exponentials took 4.8 s on a loaded machine
+    with OpenBLAS's two threads, 0.03 s with one (``ONE_THREAD``)."""
+    code = (
+        "import os, sys; from hobs.cli import _main; _main(['schema', '--out', sys.argv[1]]); "
+        "import numpy; print(os.environ['OPENBLAS_NUM_THREADS'], os.environ['OMP_NUM_THREADS'])"
+    )
+    env = {k: v for k, v in os.environ.items() if not k.endswith("_NUM_THREADS")}
+    run = [sys.executable, "-c", code, str(tmp_path / "schema.json")]
+    out = subprocess.run(run, capture_output=True, text=True, check=True, env=env)
+    assert out.stdout.splitlines()[-1].split() == ["1", "1"]
+    env["OPENBLAS_NUM_THREADS"] = "2"
+    out = subprocess.run(run, capture_output=True, text=True, check=True, env=env)
+    assert out.stdout.splitlines()[-1].split() == ["2", "1"]
 
 
 def test_a_run_stopped_before_anything_was_recorded_says_so(tmp_path, paper, capsys) -> None:

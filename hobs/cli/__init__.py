@@ -91,17 +91,19 @@ PRIVATE = 0o077
 true state, which the observer identity may not read, estimates, logs and credentials, and
 members and exports inherit it (it was 0644: any local user read the recording)."""
 
-MEMBERS = ("plant", "agent", "topology", "record", "router")
-"""The commands that are swarm members: their linear algebra is a few small matrices, so
-numpy's BLAS runs on one thread (a pool per process costs each member 0.14 s of CPU to
-start, and its threads only compete with the other members for the cores)."""
 ONE_THREAD = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+"""Every command runs numpy's BLAS on one thread unless these say otherwise. hobs's
+matrices are small (n states, n up to a few hundred), and a thread pool only competes with
+the swarm's processes for the cores: a pool costs each member 0.14 s of CPU to start, and
+on a loaded 2-core machine ``hobs report``'s thousand 4 x 4 exponentials took 4.8 s with
+OpenBLAS's two threads against 0.03 s with one, ``hobs design`` of a 200-state plant 51 s
+(23 s of CPU) against 18 s (7 s)."""
 
 
 def _main(argv: list[str] | None) -> int:
     words = sys.argv[1:] if argv is None else argv
     first = words[0] if words else None
-    if first in MEMBERS and "numpy" not in sys.modules:
+    if "numpy" not in sys.modules:
         for name in ONE_THREAD:
             os.environ.setdefault(name, "1")
     args = build_parser(MODULE_OF.get(first)).parse_args(argv)
