@@ -34,6 +34,31 @@ def write_atomic(path: str | Path, data: str | bytes) -> None:
             os.close(dirfd)
 
 
+def keep_earlier(path: Path) -> None:
+    """Before ``path`` is written anew by another process: move what is there aside, to the
+    first free ``NAME.1.json``, ``NAME.2.json``, ... (for ``NAME.json``; ``versions`` lists
+    them). A member's final status is kept so when the member is started again."""
+    if not path.exists():
+        return
+    stem, suffix = path.name.rsplit(".", 1)
+    n = 1
+    while (path.parent / f"{stem}.{n}.{suffix}").exists():
+        n += 1
+    path.replace(path.parent / f"{stem}.{n}.{suffix}")
+
+
+def versions(path: Path) -> list[Path]:
+    """``path``'s versions ``keep_earlier`` kept, the earliest first, then ``path`` itself
+    if it is there."""
+    stem, suffix = path.name.rsplit(".", 1)
+    kept = {}
+    for p in path.parent.glob(f"{stem}.*.{suffix}"):
+        number = p.name[len(stem) + 1 : -len(suffix) - 1]
+        if number.isascii() and number.isdigit():
+            kept[int(number)] = p
+    return [kept[n] for n in sorted(kept)] + ([path] if path.exists() else [])
+
+
 class Locked(Exception):
     """The lock is held by another process; ``note`` is what that process wrote in it (empty
     when it had not yet)."""

@@ -304,3 +304,23 @@ async def test_in_lockstep_blocks_before_a_first_clock_of_a_running_swarm_are_a_
     shell.on_y(Samples(2, 2000, np.zeros((250, 1))))
     shell.on_clock(Clock(2250, 2.25, "lockstep", 1.0, 0.0, False, [1, 2, 3]))
     assert shell.node.joined_at == 2000 and shell.node.next_sample == 2250
+
+
+def test_a_realtime_iteration_counts_the_z_it_awaited_and_went_without_by_neighbour() -> None:
+    """What the summary's misses are made of: every neighbour's ``z`` an iteration waited
+    for (``z_awaited``), those it went without (``missing``, by neighbour), and those that
+    came after it ran (``late``)."""
+    swarm = Swarm()
+    for node in swarm.nodes:
+        node.lockstep = False
+    swarm.stream_to(1000)
+    one, two = swarm.transport.nodes[1], swarm.transport.nodes[2]  # N_1 = {1, 2}
+    one.on_slot(1, 1, deadline=True)  # z_2(0) is in
+    assert (one.counts["z_awaited"], one.counts["missing"]) == (1, 0)
+    one.on_slot(1, 2, deadline=True)  # z_2(1) is not
+    assert (one.counts["z_awaited"], one.counts["missing"], one.counts["late"]) == (2, 1, 0)
+    assert one.missing_from == {2: 1}
+    two.on_slot(1, 1, deadline=True)
+    swarm.pump()  # z_2(1) comes after the iteration that awaited it
+    assert (one.counts["missing"], one.counts["late"]) == (1, 1)
+    assert one.afresh().missing_from == {2: 1}  # a node started afresh keeps its counts

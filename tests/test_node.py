@@ -282,3 +282,31 @@ async def test_a_subscription_through_injected_faults_loses_a_partitioned_sender
 
 def test_a_port_needs_no_zenoh() -> None:
     assert Port.__module__ == "hobs.node.port"
+
+
+async def test_a_final_status_keeps_the_one_a_predecessor_left(tmp_path) -> None:
+    """A member started again (cut off, or restarted) leaves its status where its
+    predecessor did: the earlier one is kept beside it, so that what the member missed
+    before still counts in the summary."""
+    from hobs.files import versions
+    from hobs.node.runtime import read_final_status, write_final_status
+
+    path = tmp_path / "agent-2.status.json"
+    assert versions(path) == []
+    bus = MemoryBus()
+    for n in (1, 2, 3):
+        port = bus.port(WIRE, "plant", 0)
+        port.serve_status(
+            lambda common, n=n: PlantStatus(
+                **common, sample=n, t=0.0, total=100, waiting_for=[], held_at=None
+            )
+        )
+        write_final_status(port, path)
+    (tmp_path / "agent-2.status.x.json").write_text("{}")  # not a kept version
+    kept = versions(path)
+    assert [p.name for p in kept] == [
+        "agent-2.status.1.json",
+        "agent-2.status.2.json",
+        "agent-2.status.json",
+    ]
+    assert [read_final_status(p).sample for p in kept] == [1, 2, 3]

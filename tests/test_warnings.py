@@ -51,16 +51,17 @@ def make_run(
     processes: dict | None = None,
     summary: dict | None = None,
     members: list[tuple[str, int, float]] = (),
+    mode: str = "lockstep",
 ):
     """A RUN directory: agents in ``gone`` leave at their time (and come back at ``back``'s,
     if any), other members leave per ``members`` (role, id, t); with ``cut`` the recording
-    stops there (a killed recorder)."""
+    stops there (a killed recorder); ``mode``: the mode the recording says."""
     design, traj = sim
     gone, back = gone or {}, back or {}
     path.mkdir()
     designs.write(design, CONFIG.read_text(), path)
     store = Store(path / "recording.db")
-    for key, value in {"config": CONFIG.read_text(), "swarm": "w", "mode": "lockstep"}.items():
+    for key, value in {"config": CONFIG.read_text(), "swarm": "w", "mode": mode}.items():
         store.add("meta", (key, value))
     h, T, E = design.h, design.T, design.event_samples
     stop = design.duration if cut is None else cut
@@ -424,6 +425,85 @@ def test_samples_an_agent_never_received_are_a_warning(tmp_path, sim, capsys) ->
             "are not the simulator's",
         }
     ]
+
+
+def agent_statuses(run, **by_agent: list[tuple[int, int, int, int, int]]) -> None:
+    """Final statuses in ``run/logs``: for ``a2=[(awaited, missing, late, samples,
+    predicted), ...]`` one per process of agent 2, the earlier ones kept as a restarted
+    member's are (``agent-2.status.1.json``)."""
+    (run / "logs").mkdir(exist_ok=True)
+    for name, processes in by_agent.items():
+        ident = int(name[1:])
+        for n, (awaited, missing, late, samples, predicted) in enumerate(processes, 1):
+            counts = {"z_awaited": awaited, "samples": samples - predicted}
+            counts |= {"samples_missing": predicted} if predicted else {}
+            status = {"role": "agent", "id": ident, "counts": counts}
+            status |= {"missing": missing, "late": late}
+            last = n == len(processes)
+            where = f"agent-{ident}.status{'' if last else f'.{n}'}.json"
+            (run / "logs" / where).write_text(json.dumps(status))
+
+
+def test_every_agents_misses_are_in_the_summary_and_more_than_one_percent_is_a_warning(
+    tmp_path, sim, capsys
+) -> None:
+    """Realtime at speed 4 under load converged while agents missed up to 1040 z and 4329
+    samples, and only their status files said so. The summary states every agent's misses,
+    summed over its processes (agent 2 was cut off and started again), and warns of those
+    beyond 1%: agent 2 by its z, agent 3 by its samples; agent 1 missed a little, agent 4
+    left no status (killed)."""
+    run = make_run(tmp_path / "run", sim, mode="realtime")
+    agent_statuses(
+        run,
+        a1=[(2700, 20, 3, 30000, 100)],
+        a2=[(1000, 40, 10, 12000, 0), (1700, 1000, 400, 18000, 50)],
+        a3=[(2700, 0, 0, 30000, 4329)],
+    )
+    summary, _ = report_run(run)
+    assert summary["misses"] == {
+        "1": {"z_awaited": 2700, "z_missing": 20, "z_late": 3, "samples": 30000,
+              "samples_predicted": 100, "processes": 1},
+        "2": {"z_awaited": 2700, "z_missing": 1040, "z_late": 410, "samples": 30000,
+              "samples_predicted": 50, "processes": 2},
+        "3": {"z_awaited": 2700, "z_missing": 0, "z_late": 0, "samples": 30000,
+              "samples_predicted": 4329, "processes": 1},
+        "4": None,
+    }  # fmt: skip
+    assert summary["warnings"] == [
+        {
+            "kind": "misses",
+            "t": None,
+            "message": "agents 2 and 3 went without more than 1% of the neighbours' z or the "
+            "samples they awaited (agent 2: 1040 of 2700 z missing (39%, 410 late), 50 of "
+            "30000 samples predicted over (0.17%); agent 3: 0 of 2700 z missing (0%, 0 late), "
+            "4329 of 30000 samples predicted over (14%)): the machine did not keep up, a "
+            "neighbour was frozen or cut off until the lease dropped it, or messages were "
+            "dropped; the numbers are not the simulator's (lockstep, or a lower --speed, "
+            "gives those)",
+        }
+    ]
+    assert main(["report", str(run)]) == 0
+    printed = capsys.readouterr().out.splitlines()
+    assert printed[1] == (
+        "misses: agent 1: 20 of 2700 z missing (3 late), 100 of 30000 samples predicted over; "
+        "agent 2: 1040 of 2700 z missing (410 late), 50 of 30000 samples predicted over; "
+        "agent 3: 0 of 2700 z missing (0 late), 4329 of 30000 samples predicted over; "
+        "agent 4: left no status"
+    )
+    assert printed[2] == f"warning: {summary['warnings'][0]['message']}"
+
+
+def test_one_percent_of_misses_is_no_warning_and_lockstep_has_its_own(tmp_path, sim) -> None:
+    """At 1% exactly nothing is said; in lockstep (whose iterations wait for every z) the
+    samples that never came are ``samples_missing``, as before."""
+    run = make_run(tmp_path / "run", sim, mode="realtime")
+    agent_statuses(run, a1=[(2700, 27, 27, 30000, 300)])
+    assert warnings_of(run) == []
+    still = make_run(tmp_path / "lockstep", sim)
+    agent_statuses(still, a1=[(0, 0, 0, 30000, 300)])
+    summary, _ = report_run(still)
+    assert [w["kind"] for w in summary["warnings"]] == ["samples_missing"]
+    assert summary["misses"]["1"]["samples_predicted"] == 300
 
 
 def test_report_reads_without_writing(tmp_path, sim, capsys) -> None:

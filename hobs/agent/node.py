@@ -82,6 +82,8 @@ class AgentNode:
         self.used: dict[tuple[int, int], list[int]] = {}
         """Whose ``z`` each past iteration of this event and the last averaged."""
         self.counts: Counter[str] = Counter()
+        self.missing_from: Counter[int] = Counter()
+        """Realtime: the ``z`` iterations went without (``counts["missing"]``), by neighbour."""
         self.listening: set[int] = set()
         self.neighbors_used: list[int] = []
         self._neighbor_lists: dict[tuple[int, int], list[int]] = {}
@@ -120,6 +122,7 @@ class AgentNode:
         node.separated = set(self.separated)
         node.counts = Counter(self.counts)
         node.counts["rejoins"] += 1
+        node.missing_from = Counter(self.missing_from)
         return node
 
     # -- inputs --------------------------------------------------------------------------
@@ -367,7 +370,11 @@ class AgentNode:
         box = self.inbox.get((self.event, k - 1), {})
         have = [s for s in neighbors if s in box and s not in self.separated]
         expected = [s for s in neighbors if s != self.id and self._awaited(s)]
-        self.counts["missing"] += sum(1 for s in expected if s not in box)
+        self.counts["z_awaited"] += len(expected)
+        for s in expected:
+            if s not in box:
+                self.counts["missing"] += 1
+                self.missing_from[s] += 1
         return have
 
     def _ready(self, k: int) -> list[int] | None:

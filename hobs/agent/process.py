@@ -588,6 +588,7 @@ class AgentShell:
             estimate=node.est.estimate.tolist(),
             last_z=None if last_z is None else LastZ(last_z[0], last_z[1], last_z[2].tolist()),
             cpu_per_iteration_s=self.cpu_per_iteration(),
+            missing_from={str(s): n for s, n in sorted(node.missing_from.items())},
         )
 
     def cpu_per_iteration(self) -> float | None:

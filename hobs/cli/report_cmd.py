@@ -6,7 +6,7 @@ import argparse
 
 from hobs.cli.common import add_command, fmt, rate, stdout
 from hobs.errors import HobsError
-from hobs.report.summary import dumps, warning_lines
+from hobs.report.summary import dumps, misses_line, warning_lines
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -48,6 +48,9 @@ def run(args: argparse.Namespace) -> int:
         f"error {fmt(summary['final_relative_error'], 3)}; empirical rate {rate(summary['empirical_rate'])}",
         soft_wrap=True,
     )
+    misses = misses_line(summary)
+    if misses is not None:
+        stdout.print(misses, markup=False, soft_wrap=True)
     for line in warning_lines(summary):
         stdout.print(line, markup=False, soft_wrap=True)
     for mark in summary["marks"]:

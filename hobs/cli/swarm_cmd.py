@@ -532,7 +532,7 @@ def _report_startup_failure(plan: Plan, missing: list[str]) -> None:
 
 
 def _show(summary: dict, out: Path, written: list[Path], timing: dict) -> None:
-    from hobs.report.summary import warning_lines
+    from hobs.report.summary import misses_line, warning_lines
 
     stdout.print(
         f"{summary['name']}: {len(summary['event_times'])} events recorded; final relative error "
@@ -542,6 +542,9 @@ def _show(summary: dict, out: Path, written: list[Path], timing: dict) -> None:
     )
     for fault in summary.get("faults_injected", []):
         stdout.print(f"  {fault}")
+    misses = misses_line(summary)
+    if misses is not None:
+        stdout.print(misses, markup=False, soft_wrap=True)
     for line in warning_lines(summary):
         stdout.print(line, markup=False, soft_wrap=True)
     stdout.print(f"wrote {out / 'recording.db'}{_incomplete(summary.get('recorder'))}")

@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from hobs.errors import HobsError
-from hobs.files import write_atomic
+from hobs.files import keep_earlier, write_atomic
 from hobs.node import session
 from hobs.node.bridge import UNFINISHED_CLOSES, Link
 from hobs.node.netfaults import NetFaults
@@ -166,13 +166,15 @@ def _into_reserve(spare: Path, path: Path, payload: bytes) -> bool:
 def write_final_status(port: Port, path: Path, spare: Path | None = None) -> None:
     """The process's status as it leaves, for whoever reads the run afterwards; written
     into the space ``spare`` holds (``reserve``) when the disk has none left, and ``spare``
-    removed either way."""
+    removed either way. A status a predecessor left there (a member started again) is kept
+    beside it (``keep_earlier``): what an agent missed before it was cut off still counts."""
     status = port.status()
     try:
         if status is None:
             return
         payload = (json.dumps(schema.pack(status), indent=1) + "\n").encode()
         try:
+            keep_earlier(path)
             write_atomic(path, payload)
         except OSError as exc:
             if spare is None or not _into_reserve(spare, path, payload):

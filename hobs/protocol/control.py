@@ -12,7 +12,7 @@ with the fields every process has first.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import ClassVar
 
 from hobs.protocol.codec import Rejected
@@ -264,6 +264,8 @@ class AgentStatus(ProcessStatus):
     last_z: LastZ | None
     cpu_per_iteration_s: float | None = None
     """Process CPU per iteration from the first iteration on (start-up excluded)."""
+    missing_from: dict[str, int] = field(default_factory=dict)
+    """Realtime: the ``z`` its iterations went without (``missing``), by neighbour."""
 
 
 @dataclass(frozen=True)

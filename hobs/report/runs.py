@@ -12,6 +12,7 @@ rest from the recording and keeps those.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 from typing import Any
@@ -26,8 +27,10 @@ from hobs.recorder.store import Recording
 from hobs.report.summary import build_summary, jsonable, warning
 from hobs.report.warnings import (
     FROM_RECORDING,
+    agent_misses,
     from_recorder_status,
     missed_samples,
+    misses_warning,
     read_processes,
     run_warnings,
 )
@@ -256,8 +259,15 @@ def report_run(
     marks = marks_of(rec, design)
     extra = dict(extra or {})
     found = run_warnings(design, rec, read_processes(run), extra.get("recorder"))
+    misses = agent_misses(run, design) if source_of(rec) == "swarm" else {}
     if rec.meta.get("mode") == "lockstep":  # in realtime the deadline rule predicts over late ones
         found += missed_samples(run)
+    elif rec.meta.get("mode") == "realtime":
+        found += misses_warning(misses)
+    if any(m is not None for m in misses.values()):  # no agent left a status: say nothing
+        extra["misses"] = {
+            str(i): None if m is None else dataclasses.asdict(m) for i, m in misses.items()
+        }
     launcher = [w for w in extra.pop("warnings", None) or [] if jsonable(w) not in found]
     summary = run_summary(
         design,

@@ -102,6 +102,26 @@ def merge_warnings(*lists: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return out
 
 
+def misses_line(summary: dict[str, Any]) -> str | None:
+    """One line with every agent's misses (``summary["misses"]``), to print under the numbers:
+    the neighbours' ``z`` its iterations went without (and how many came late), in
+    realtime, and the samples it predicted over; None for a summary without them."""
+    misses = summary.get("misses")
+    if not isinstance(misses, dict) or not misses:
+        return None
+    realtime = summary.get("mode") == "realtime"
+    each = []
+    for agent, m in misses.items():
+        if not isinstance(m, dict):
+            each.append(f"agent {agent}: left no status")
+            continue
+        samples = f"{m['samples_predicted']} of {m['samples']} samples predicted over"
+        awaited = "" if m["z_awaited"] is None else f" of {m['z_awaited']}"
+        z = f"{m['z_missing']}{awaited} z missing ({m['z_late']} late), "
+        each.append(f"agent {agent}: {z if realtime else ''}{samples}")
+    return "misses: " + "; ".join(each)
+
+
 def warning_lines(summary: dict[str, Any]) -> list[str]:
     """``warning: <message>`` for each of the summary's warnings, to print under its numbers."""
     return [f"warning: {w.get('message') or w.get('kind')}" for w in summary.get("warnings") or []]

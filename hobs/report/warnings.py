@@ -32,6 +32,7 @@ FROM_RECORDING = frozenset(
         "recording_gap",
         "nonfinite",
         "samples_missing",
+        "misses",
         "slow_observers",
         "large_gain",
         "unverified",
@@ -88,14 +89,14 @@ def missed_samples(run: Path) -> list[dict[str, Any]]:
     injected network faults, their local observers ran without those measurements. (In
     realtime a sample late for its window is predicted over by design, and counted.)"""
     missed: dict[int, int] = {}
-    for path in sorted((run / "logs").glob("agent-*.status.json")):
+    for path in sorted((run / "logs").glob("agent-*.status*.json")):  # earlier processes too
         try:
             status = json.loads(path.read_text())
             n, ident = status["counts"].get("samples_missing", 0), int(status["id"])
         except (OSError, ValueError, TypeError, KeyError, AttributeError):
             continue
         if isinstance(n, int) and n > 0:
-            missed[ident] = n
+            missed[ident] = missed.get(ident, 0) + n
     if not missed:
         return []
     each = ", ".join(f"agent {i}: {n}" for i, n in sorted(missed.items()))
@@ -105,6 +106,116 @@ def missed_samples(run: Path) -> list[dict[str, Any]]:
             None,
             f"measurements that never arrived were predicted over ({each} samples): those "
             "local observers ran without them, so the numbers are not the simulator's",
+        )
+    ]
+
+
+MISSES_FRACTION = 0.01
+"""A realtime agent whose iterations went without more than this fraction of the ``z`` they
+awaited, or that predicted over more than this fraction of its samples, is named in a
+``misses`` warning. A realtime run that misses nothing equals the simulator (to 3e-16 for
+``paper.toml``), so every miss moves the numbers; under 1% is a stall here and there (a
+30 ms stall, the longest this machine's benchmark runs saw, costs three 11 ms slots: 0.3%
+of the ``z`` an agent of a 30 s run awaits), while a machine that cannot keep up, a
+neighbour frozen until the lease drops it, or injected drops miss 5 to 50% (README,
+*the run summary*)."""
+
+
+@dataclass(frozen=True)
+class Misses:
+    """What one agent missed, over every process of it that left a final status."""
+
+    z_awaited: int | None
+    """Neighbours' ``z`` its realtime iterations waited for (0 in lockstep, whose iterations
+    wait for every one; None: a status of a version that did not count them)."""
+    z_missing: int
+    """Of those, the ones an iteration went without (the arc left out)."""
+    z_late: int
+    """``z`` that came after their iteration had run (most were counted missing first)."""
+    samples: int
+    """Samples its local observer went through: observed, and predicted over."""
+    samples_predicted: int
+    """Samples predicted over: late for their window (realtime), or lost."""
+    processes: int
+    """Its processes that left a final status (a process killed with SIGKILL leaves none)."""
+
+    def beyond(self, fraction: float = MISSES_FRACTION) -> bool:
+        """Whether it missed more than ``fraction`` of its ``z`` or of its samples."""
+        z = self.z_missing > fraction * (self.z_awaited or 0)
+        return z or self.samples_predicted > fraction * self.samples
+
+    def text(self) -> str:
+        """``277 of 540 z missing (51%, 241 late), 1394 of 12000 samples predicted over
+        (12%)``."""
+        z = f"{self.z_missing} z missing"
+        if self.z_awaited is not None:
+            z = f"{self.z_missing} of {self.z_awaited} z missing ({share(self.z_missing, self.z_awaited)}, "
+        else:
+            z += " ("
+        samples = f"{self.samples_predicted} of {self.samples} samples predicted over"
+        return f"{z}{self.z_late} late), {samples} ({share(self.samples_predicted, self.samples)})"
+
+
+def share(part: int, whole: int) -> str:
+    """``part`` of ``whole`` as a percentage, to two significant digits."""
+    return f"{100 * part / whole:.2g}%" if whole else "0%"
+
+
+def agent_misses(run: Path, design: Design) -> dict[int, Misses | None]:
+    """Every agent's misses, from the final statuses its processes left in ``RUN/logs``
+    (None: it left none)."""
+    from hobs.files import versions
+
+    out: dict[int, Misses | None] = {}
+    for a in design.agents:
+        found: list[dict[str, Any]] = []
+        for path in versions(run / "logs" / f"agent-{a.id}.status.json"):
+            try:
+                status = json.loads(path.read_text())
+                counts = status["counts"]
+                numbers = {
+                    "z_awaited": counts.get("z_awaited"),
+                    "z_missing": status["missing"],
+                    "z_late": status["late"],
+                    "samples": counts.get("samples", 0) + counts.get("samples_missing", 0),
+                    "samples_predicted": counts.get("samples_missing", 0),
+                }
+                ident = int(status["id"])
+            except (OSError, ValueError, TypeError, KeyError, AttributeError):
+                continue
+            if ident == a.id and all(
+                n is None or (isinstance(n, int) and not isinstance(n, bool))
+                for n in numbers.values()
+            ):
+                found.append(numbers)
+        if not found:
+            out[a.id] = None
+            continue
+        awaited = [f["z_awaited"] for f in found]
+        out[a.id] = Misses(
+            None if None in awaited else sum(awaited),
+            *(sum(f[k] for f in found) for k in ("z_missing", "z_late", "samples")),
+            sum(f["samples_predicted"] for f in found),
+            len(found),
+        )
+    return out
+
+
+def misses_warning(misses: dict[int, Misses | None]) -> list[dict[str, Any]]:
+    """Realtime: a ``misses`` warning naming each agent beyond ``MISSES_FRACTION``."""
+    beyond = {i: m for i, m in misses.items() if m is not None and m.beyond()}
+    if not beyond:
+        return []
+    each = "; ".join(f"agent {i}: {m.text()}" for i, m in sorted(beyond.items()))
+    return [
+        warning(
+            "misses",
+            None,
+            f"{'agents' if len(beyond) > 1 else 'agent'} {and_list(sorted(beyond))} went "
+            f"without more than {MISSES_FRACTION:.0%} of the neighbours' z or the samples "
+            f"they awaited ({each}): the machine did not keep up, a neighbour was frozen or "
+            "cut off until the lease dropped it, or messages were dropped; the numbers are "
+            "not the simulator's (lockstep, or a lower --speed, gives those)",
         )
     ]
 
