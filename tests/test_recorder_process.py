@@ -19,6 +19,7 @@ import pytest
 from hobs.core.design import Design
 from hobs.node.memory import MemoryBus
 from hobs.node.port import Port
+from hobs.node.runtime import HEARTBEAT
 from hobs.protocol.control import FaultRecord, RecorderStatus
 from hobs.protocol.messages import Clock, Estimate, GraphUpdate, GraphVersion, Truth, Wire
 from hobs.recorder import process as recorder
@@ -226,6 +227,55 @@ async def test_a_pause_past_the_lease_is_recorded_and_the_links_going_are_not(ru
     assert before - 0.95 <= wall <= time.time() - 0.95
     # the arrival came in just before the pause was noticed (on the thaw): dropped too
     assert [r[2:] for r in run.rows("membership")] == []
+
+
+async def test_a_thawed_recorder_writes_none_of_its_links_going_before_its_heartbeat_notices(
+    run: Run,
+) -> None:
+    """On the thaw the tokens of every member go (its own links, dropped by the others)
+    and its flush timer may fire before its heartbeat does: those rows were written, and the
+    summary said that every agent was gone (not_observable). The recorder sees the pause
+    itself on the first of them, records it once, and none of them."""
+    agents = [run.member("agent", i) for i in (1, 2)]
+    for agent in agents:
+        agent.ready()
+    await run.status()
+    await asyncio.sleep(3 * recorder.FLUSH_EVERY)  # written, well before the pause
+    beat = run.port.last_beat = time.monotonic() - 1.5  # its heartbeat last ticked 1.5 s ago
+    for agent in agents:
+        run.bus.kill(agent)  # the links going, seen on the thaw
+    await asyncio.sleep(3 * recorder.FLUSH_EVERY)  # the flush timer fires first
+    with run.port.lock:  # then the heartbeat notices, from the same last tick
+        run.port.paused(time.monotonic() - beat - HEARTBEAT)
+    await run.stop()
+    assert [kind for _, _, kind, _ in run.rows("faults")] == ["paused"]
+    assert [r[2:] for r in run.rows("membership")] == [
+        ("recorder", 0, 1),
+        ("agent", 1, 1),
+        ("agent", 2, 1),
+    ]
+
+
+async def test_a_recorder_started_again_dates_what_it_sees_first_from_the_recording(
+    design: Design, tmp_path: Path
+) -> None:
+    """A recorder cut off and started again in realtime saw every member's token at t = 0
+    (it had no clock yet): a departure its predecessor recorded at t = 10 then came back
+    before it left, and the summary had that agent gone to the end. It goes on from the
+    latest time the recording holds until the swarm's clock says more."""
+    out = tmp_path / "run"
+    async with recording(design, out) as first:
+        plant = first.member("plant")
+        plant.publish(first.wire.keys.truth, Truth(10_000, 10.0, np.ones(design.n)))
+        await first.stop()
+    async with recording(design, out) as again:
+        again.member("agent", 2).ready()
+        await again.stop()
+        rows = again.rows("membership")
+    assert [(t, role, i, up) for _, t, role, i, up in rows][-2:] == [
+        (10.0, "recorder", 0, 1),
+        (10.0, "agent", 2, 1),
+    ]
 
 
 @pytest.mark.usefixtures("unflushed")

@@ -28,7 +28,7 @@ from typing import Any
 from hobs.core.design import Design
 from hobs.errors import HobsError
 from hobs.node.port import Port
-from hobs.node.runtime import EXIT_REJOIN
+from hobs.node.runtime import EXIT_REJOIN, HEARTBEAT
 from hobs.node.session import LEASE_MS
 from hobs.protocol.control import FaultRecord, RecorderStatus
 from hobs.protocol.messages import Clock, Estimate, GraphUpdate, Truth
@@ -44,6 +44,8 @@ RESUME_WINDOW = 0.5
 the thaw, before the pause was noticed)."""
 CUT_OFF_AFTER = 3.0
 """Wall seconds after a pause in which membership changes are the recorder's own links."""
+SAME_PAUSE = 0.2
+"""Seconds within which two notices of a pause that began at the same time are one."""
 FLUSH_EVERY = 0.1
 FLUSH_ROWS = 2000
 RETRY_FIRST = 0.25
@@ -94,10 +96,14 @@ class Recorder:
             self.store = Store(path, MAX_UNWRITTEN)
             seen = self.store.recorded_estimates()
             self.graph_seen = self.store.recorded_graph()
+            until = self.store.recorded_until()
         except (sqlite3.Error, OSError) as exc:
             verb = "open" if existed else "create"
             raise CannotWrite(f"cannot {verb} {path}: {describe(exc)}") from None
-        self.now = 0.0
+        self.now = until
+        """Simulated time as far as this recorder knows: a restarted one starts from what the
+        recording holds (the members it sees before the first clock, it sees then, not at
+        t = 0: a departure recorded before would otherwise seem to last to the end)."""
         self.clock: Clock | None = None
         self.timer: asyncio.TimerHandle | None = None
         self.failing_since: float | None = None
@@ -125,15 +131,36 @@ class Recorder:
         self.blind_until = 0.0
         """Monotonic time until which membership changes are this recorder's own links
         going and coming back after it was paused, not the members'."""
+        self.pause_from: float | None = None
+        """Monotonic time the last pause noticed began (its heartbeat's last tick before)."""
+
+    def _thawed(self) -> bool:
+        """Whether this process is only now running again after a pause past most of the
+        lease, before its heartbeat has said so: the tokens it sees go on the thaw can come
+        first, and its flush timer can write them before the heartbeat ticks. Then the
+        pause is taken as noticed now (``on_resumed``)."""
+        beat = self.port.last_beat
+        if beat is None:
+            return False
+        paused = time.monotonic() - beat - HEARTBEAT
+        if paused < SURELY_DROPPED * LEASE_MS / 1000:
+            return False
+        self.on_resumed(paused)
+        return True
 
     def on_resumed(self, paused: float) -> None:
         """The recorder did not run for ``paused`` seconds. Past most of the lease the
         others dropped it: what was sent meanwhile is not in the recording, and the tokens it
         now sees go and come back are its own links (not the members') going and coming
         back. Say so in the recording instead. (A shorter pause loses nothing: it was
-        buffered.)"""
+        buffered.) A pause ``_thawed`` noticed first, that the heartbeat reports after, is
+        the same one: recorded once."""
         if paused < SURELY_DROPPED * LEASE_MS / 1000:
             return
+        began = time.monotonic() - paused - HEARTBEAT
+        if self.pause_from is not None and abs(began - self.pause_from) < SAME_PAUSE:
+            return
+        self.pause_from = began
         with self.port.lock:
             now = time.time()
             rows = self.store.pending.get("membership", [])
@@ -376,7 +403,7 @@ class Recorder:
     def on_alive(self, role: str, ident: int, alive: bool) -> None:
         if role in ("cli", "launcher"):
             return
-        if time.monotonic() < self.blind_until:
+        if time.monotonic() < self.blind_until or self._thawed():
             return
         self._add("membership", (time.time(), self.sim_time(), role, ident, int(alive)))
         self._queued()

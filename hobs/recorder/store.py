@@ -267,6 +267,15 @@ class Store:
         rows = self.conn.execute(f"SELECT {columns} FROM graph")
         return {int(row[0]): tuple(row) for row in rows}
 
+    def recorded_until(self) -> float:
+        """The latest simulated time in the file (0 for a new one): where a restarted
+        recorder's clock stands until it hears the swarm's."""
+        latest = 0.0
+        for table in ("truth", "estimates", "membership", "faults"):
+            (t,) = self.conn.execute(f"SELECT max(t) FROM {table}").fetchone()
+            latest = max(latest, float(t)) if t is not None else latest
+        return latest
+
     def add(self, table: str, row: tuple) -> bool:
         """Queue ``row``; False if it was refused (closed, or ``max_rows`` already held)."""
         if self.closed:
