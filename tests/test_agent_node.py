@@ -324,3 +324,45 @@ def test_a_realtime_iteration_counts_the_z_it_awaited_and_went_without_by_neighb
     swarm.pump()  # z_2(1) comes after the iteration that awaited it
     assert (one.counts["missing"], one.counts["late"]) == (1, 1)
     assert one.afresh().missing_from == {2: 1}  # a node started afresh keeps its counts
+
+
+async def test_a_plant_leaving_once_its_stream_is_over_is_done_not_left(caplog) -> None:
+    """A normal ending logged 'plant/0 left' when the agent, under load, had not reached the
+    last iterations of the last event as the plant exited: the plant had done its work (its
+    stream was over), whatever the agent's iteration. Leaving before, it is a departure."""
+    import logging
+
+    from hobs.agent.process import AgentSettings, AgentShell
+    from hobs.node.memory import MemoryBus
+    from hobs.protocol.messages import Clock, Wire
+
+    design = example("paper", run={"duration": 3.0})
+    end = design.events * design.event_samples
+
+    def plant_goes(mode: str, clock: Clock) -> str:
+        bus = MemoryBus()
+        shell = AgentShell(
+            bus.port(Wire.of("demo", design), "agent", 1, mode=mode), design, AgentSettings(1)
+        )
+        shell.node.started, shell.node.event, shell.node.done = True, design.events, 3
+        shell.clock = clock
+        shell.on_member("plant", 0, True)
+        caplog.clear()
+        with caplog.at_level(logging.INFO, logger="hobs"):
+            shell.on_member("plant", 0, False)
+        return caplog.messages[-1]
+
+    over = time.time() - design.duration - 0.01  # realtime at speed 1: the run's end has passed
+    assert plant_goes("realtime", Clock(0, 0.0, "realtime", 1.0, over)) == (
+        "plant/0 is done (event 3, iteration 3)"
+    )
+    early = time.time() - 1.0  # at t = 1 s of 3
+    assert plant_goes("realtime", Clock(0, 0.0, "realtime", 1.0, early)).endswith(
+        " left (event 3, iteration 3)"
+    )
+    assert plant_goes("lockstep", Clock(end, 3.0, "lockstep", 1.0, 0.0, end=True)).startswith(
+        "plant/0 is done"
+    )
+    assert plant_goes("lockstep", Clock(end - 50, 2.95, "lockstep", 1.0, 0.0)).startswith(
+        "plant/0 left"
+    )

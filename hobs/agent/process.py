@@ -303,6 +303,8 @@ class AgentShell:
         if self.node.started and self.alive_members.get(name) != alive and role != "cli":
             d, node = self.design, self.node
             ending = node.finished or (node.event >= d.events and node.done >= d.q - 1)
+            if role == "plant":
+                ending = ending or self.stream_over()
             log.info(
                 "%s %s (event %d, iteration %d)",
                 name,
@@ -321,6 +323,19 @@ class AgentShell:
             self.node.on_topology_alive(alive)
             if alive and not self.graph_ready.is_set():
                 self.port.spawn(self._query_graph())
+
+    def stream_over(self) -> bool:
+        """Whether the plant has streamed the run to its end: this agent has every sample, the
+        plant's last clock said so (lockstep), or the run's end by the wall clock has passed
+        (realtime). The plant leaving then is done, whatever iteration a slow agent is at."""
+        d, clock = self.design, self.clock
+        if self.node.next_sample >= d.events * d.event_samples:
+            return True
+        if clock is None:
+            return False
+        if self.lockstep:
+            return clock.end
+        return time.time() >= clock.wall0 + d.duration / clock.speed
 
     # -- cut off and back ---------------------------------------------------------------
     def _thawed(self) -> bool:
