@@ -82,6 +82,99 @@ class SwarmRun:
         return read_final_status(final_status_file(self.out, role, int(ident)))
 
 
+@dataclass(frozen=True)
+class Kept:
+    """What one agent's typed final statuses (every process of it) say it missed: whether
+    a realtime run kept up, read from the run's own record, not from the machine's speed."""
+
+    z_awaited: int
+    z_missing: int
+    z_late: int
+    missing_from: dict[int, int]
+    """``z`` its iterations went without, by neighbour."""
+    samples: int
+    """Samples gone through: observed and predicted over."""
+    samples_predicted: int
+    pauses: int
+    """Times one of its processes did not run for half a lease or more."""
+    processes: int
+
+    def missed(self, apart_from: tuple[int, ...] = ()) -> bool:
+        """Whether it missed anything: a ``z`` of a neighbour not in ``apart_from`` (whose
+        arcs a fault cut), a sample, or a stretch of time it did not run."""
+        z = sum(n for s, n in self.missing_from.items() if s not in apart_from)
+        return bool(z or self.samples_predicted or self.pauses)
+
+
+def kept(run: SwarmRun | Path) -> dict[int, Kept]:
+    """Every agent that left a final status: what it missed, summed over its processes."""
+    from hobs.files import versions
+    from hobs.node.runtime import read_final_status
+
+    out = run.out if isinstance(run, SwarmRun) else run
+    found: dict[int, Kept] = {}
+    for path in sorted((out / "logs").glob("agent-*.status.json")):
+        statuses = [read_final_status(p) for p in versions(path)]
+        missing_from: dict[int, int] = {}
+        for s in statuses:
+            for neighbour, n in s.missing_from.items():
+                missing_from[int(neighbour)] = missing_from.get(int(neighbour), 0) + n
+        found[statuses[-1].id] = Kept(
+            sum(s.counts.get("z_awaited", 0) for s in statuses),
+            sum(s.missing for s in statuses),
+            sum(s.late for s in statuses),
+            missing_from,
+            sum(s.counts.get("samples", 0) + s.counts.get("samples_missing", 0) for s in statuses),
+            sum(s.counts.get("samples_missing", 0) for s in statuses),
+            sum(s.pauses for s in statuses),
+            len(statuses),
+        )
+    return found
+
+
+def missed_nothing(run: SwarmRun | Path, apart_from: tuple[int, ...] = ()) -> bool:
+    """Whether every agent ran as if the machine were idle: no ``z`` missing, no sample
+    predicted over, no pause; the agents in ``apart_from`` (a fault's) and their arcs
+    aside."""
+    return not any(k.missed(apart_from) for i, k in kept(run).items() if i not in apart_from)
+
+
+def assert_misses_said(run: SwarmRun | Path, summary: dict) -> dict[int, Kept]:
+    """The summary states what each agent's statuses say it missed, and warns (``misses``)
+    exactly when one missed more than ``MISSES_FRACTION`` of its z or its samples: a run
+    that did not keep up says so. Returns what each missed."""
+    from hobs.report.warnings import MISSES_FRACTION
+
+    agents = kept(run)
+    said = summary["misses"]
+    for i, k in agents.items():
+        assert said[str(i)] == {
+            "z_awaited": k.z_awaited,
+            "z_missing": k.z_missing,
+            "z_late": k.z_late,
+            "samples": k.samples,
+            "samples_predicted": k.samples_predicted,
+            "processes": k.processes,
+        }, (i, said[str(i)], k)
+    beyond = sorted(
+        i
+        for i, k in agents.items()
+        if k.z_missing > MISSES_FRACTION * k.z_awaited
+        or k.samples_predicted > MISSES_FRACTION * k.samples
+    )
+    warned = [w["message"] for w in summary["warnings"] if w["kind"] == "misses"]
+    if summary.get("mode") != "realtime" or not beyond:
+        assert warned == [], warned
+    else:
+        assert len(warned) == 1 and all(f"agent {i}: " in warned[0] for i in beyond), warned
+    return agents
+
+
+def others(summary: dict) -> list[dict]:
+    """The summary's warnings but ``misses`` (which ``assert_misses_said`` checks)."""
+    return [w for w in summary["warnings"] if w["kind"] != "misses"]
+
+
 def wait_gone(pids: dict[str, int], within: float) -> list[str]:
     """The members still alive after ``within`` seconds (looking every 20 ms)."""
     deadline = time.monotonic() + within

@@ -6,16 +6,18 @@ bounded in time, with every process it started ended by pid even when it fails.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
+import sqlite3
 import time
 
 import numpy as np
 import pytest
 
 from tests.conftest import EXAMPLES
-from tests.swarm import swarm_up, wait_gone
+from tests.swarm import assert_misses_said, others, swarm_up, wait_gone
 from tests.test_resilience import relative
 
 pytestmark = pytest.mark.timeout(120)
@@ -49,8 +51,11 @@ def test_lockstep_agent_frozen_past_the_lease_rejoins_instead_of_deadlocking(tmp
         "2@14",
     ) as run:
         assert run.wait(timeout=90) == 0, "".join(run.stderr)
-    log = run.log("agent/2")
-    assert "cut off from the swarm" in log and "joined the running swarm" in log
+    summary = json.loads((run.out / "summary.json").read_text())
+    assert any("start agent/2 again: it was cut off" in f for f in summary["faults_injected"])
+    first, *_, again = agent_2_processes(run)  # it was cut off, and started again
+    assert first.event < again.event and again.finished
+    assert "joined_at_sample" in again.counts  # it joined the running swarm
     t, rel = relative(run.out)
     assert np.all(rel[-1] < 1e-6), rel[-1]
     assert np.all(rel[(t > 9) & (t < 14)][:, [0, 2, 3]] < 1e-6)  # the others went on
@@ -194,12 +199,37 @@ def test_sighup_of_the_launcher_stops_the_run_and_leaves_its_summary(tmp_path) -
     assert summary["name"] == "paper" and summary["event_times"]
 
 
+def agent_2_processes(run) -> list:
+    """The final statuses agent 2's processes left, the first first (``keep_earlier``)."""
+    from hobs.files import versions
+    from hobs.node.runtime import read_final_status
+
+    paths = versions(run.out / "logs" / "agent-2.status.json")
+    assert len(paths) >= 2, paths
+    return [read_final_status(p) for p in paths]
+
+
+def estimates_in(db) -> int:
+    """Estimates in the recording being written (0 before there is one)."""
+    try:
+        with contextlib.closing(sqlite3.connect(f"file:{db}?mode=ro", uri=True)) as conn:
+            return conn.execute("SELECT count(*) FROM estimates").fetchone()[0]
+    except sqlite3.Error:
+        return 0
+
+
 def test_a_normal_ending_is_no_departure(tmp_path) -> None:
+    """Every member leaving at the end of a realtime run has done its work: no agent calls
+    one of them 'left' (it once did the plant, when under load its last iterations ran late
+    as the plant's stream ended), and the summary warns of nothing but what the run missed,
+    if it missed more than a little. At speed 4: slots of 2.8 ms, which load makes late."""
     with swarm_up(EXAMPLES / "paper.toml", tmp_path, "--duration", "4", "--speed", "4") as run:
         assert run.wait(timeout=60) == 0, "".join(run.stderr)
     for agent in (1, 2, 3):
         assert " left (" not in run.log(f"agent/{agent}")
-    assert json.loads((run.out / "summary.json").read_text())["warnings"] == []
+    summary = json.loads((run.out / "summary.json").read_text())
+    assert_misses_said(run, summary)
+    assert others(summary) == []
 
 
 def test_a_disk_already_full_is_one_line_and_starts_nothing(
@@ -231,7 +261,10 @@ def test_a_disk_that_fills_during_the_run_ends_it_cleanly_with_the_reason(big_di
     ) as run:
         run.wait_ready()
         pids = run.entry()["pids"]
-        time.sleep(1.5)
+        recorded = run.out / "recording.db"
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and estimates_in(recorded) < 3:
+            time.sleep(0.1)  # until something is recorded (1.5 s, under load, was not enough)
         big_disk.fill()
         code = run.wait(timeout=60)
         left = wait_gone(pids, within=3.0)
@@ -255,8 +288,8 @@ def test_a_recorder_frozen_past_the_lease_records_its_gap_not_everyone_leaving(t
         EXAMPLES / "resilient4.toml",
         tmp_path,
         "--duration",
-        "18",  # 2 s of wall time after the thaw: under CI load its links took more than 1 s
-        "--speed",
+        "30",  # 5 s of wall time after the thaw (with 2, under load the restarted recorder
+        "--speed",  # came up after the end)
         "4",
         "--stop",
         "recorder@4",

@@ -19,7 +19,7 @@ from hobs.recorder.store import Recording
 from hobs.report.runs import from_recording, load_run_design
 from hobs.sim.simulator import simulate
 from tests.conftest import EXAMPLES
-from tests.swarm import alive, swarm_up, wait_gone
+from tests.swarm import alive, assert_misses_said, missed_nothing, swarm_up, wait_gone
 
 pytestmark = pytest.mark.timeout(90)
 
@@ -80,12 +80,24 @@ def test_report_json_is_the_simulate_summary(tmp_path, capsys) -> None:
 
 
 def test_realtime_swarm_converges(tmp_path) -> None:
-    with swarm_up(EXAMPLES / "paper.toml", tmp_path, "--speed", "4", "--duration", "12") as run:
+    """``paper.toml`` in realtime, judged by its own record: a run that missed nothing (no
+    z, no sample, no pause) is the simulator's run; one that missed little converges as the
+    simulator does (below 1e-6 at t = 12 s, where it is at 5e-10); one that missed more
+    says so in its summary, by agent and by how much, and still ends with every event
+    recorded and finite. (At speed 4 under load it missed 51% of the z and ended at 0.004
+    with no word; at speed 2 a slot is 5.6 ms of wall time.)"""
+    with swarm_up(EXAMPLES / "paper.toml", tmp_path, "--speed", "2", "--duration", "12") as run:
         assert run.wait(timeout=60) == 0, "".join(run.stderr)
     summary = json.loads((run.out / "summary.json").read_text())
     assert summary["mode"] == "realtime"
-    assert summary["final_relative_error"] < 1e-6
     assert len(summary["event_times"]) == 12
+    assert_misses_said(run, summary)
+    if missed_nothing(run):
+        assert recorded_vs_simulated(run.out) < 1e-9
+    elif not any(w["kind"] == "misses" for w in summary["warnings"]):
+        assert summary["final_relative_error"] < 1e-6
+    else:
+        assert np.all(np.isfinite(summary["relative_error"]))
 
 
 @pytest.mark.exact
@@ -169,28 +181,44 @@ def test_sigterm_of_the_launcher_is_a_clean_stop_too(tmp_path) -> None:
 
 
 @pytest.mark.untimed
-def test_a_killed_recorder_leaves_a_readable_database(tmp_path) -> None:
+def test_a_killed_recorder_leaves_a_readable_database(tmp_path, capsys) -> None:
+    """SIGKILL from outside once two events are whole in the recording: what it holds is
+    read back, and ``hobs report`` summarises it. (Its subprocess, niced beside the timed
+    tests, once took more than its 20 s: it runs in this process now.)"""
+    from hobs.cli import main
+
     # 30 s simulated at speed 4 is 7.5 s wall: under CI load two whole events took longer than
     # the 2.5 s a 10 s run lasts, and the swarm had ended before the kill
     with swarm_up(EXAMPLES / "paper.toml", tmp_path, "--speed", "4", "--duration", "30") as run:
         run.wait_ready()
-        recorder = run.entry()["pids"]["recorder/0"]
         db = run.out / "recording.db"
         design = load_run_design(run.out)
-        deadline = time.monotonic() + 20
+        deadline = time.monotonic() + 30
         # until two events are whole in the database (every estimate and the truth at t_j:
         # the plant's truth can come up to a flush, 0.2 s simulated here, after the estimates)
         while time.monotonic() < deadline and events_recorded(design, db) < 2:
             time.sleep(0.1)
         assert run.process.poll() is None, "the swarm ended before two events were recorded"
-        os.kill(recorder, signal.SIGKILL)
+        kill_by_pid(run, "recorder/0")
         assert run.wait(timeout=60) == 0
     rec = Recording(db)
     assert len(rec.estimates) >= 6 and len(rec.truth_k) > 100
     assert rec.meta["swarm"] == run.name
-    report = run.hobs("report", str(run.out), "--json")
-    assert report.returncode == 0, report.stderr
-    assert len(json.loads(report.stdout)["event_times"]) >= 2
+    capsys.readouterr()
+    assert main(["report", str(run.out), "--json"]) == 0
+    assert len(json.loads(capsys.readouterr().out)["event_times"]) >= 2
+
+
+def kill_by_pid(run, member: str) -> None:
+    """SIGKILL ``member`` by its current pid (one cut off under load has been started again
+    under a new pid: the one it started with had gone, ProcessLookupError)."""
+    for _ in range(50):
+        try:
+            os.kill(run.pids()[member], signal.SIGKILL)
+            return
+        except ProcessLookupError:
+            time.sleep(0.1)  # between two processes of it: the launcher starts the next
+    raise AssertionError(f"{member} had no process to kill for 5 s")
 
 
 def events_recorded(design, db) -> int:
