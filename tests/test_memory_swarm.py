@@ -127,3 +127,63 @@ async def test_a_roll_call_forged_as_a_query_payload_changes_nothing() -> None:
         attacker.cancel()
     error = swarm.errors(against="simulator")
     assert not np.isnan(error).any() and error.max() < 1e-9, error.max()
+
+
+async def test_a_reader_flooding_status_queries_is_refused_past_its_rate_and_changes_nothing() -> (
+    None
+):
+    """About 300 status queries a second from the observer once cut off every agent of a
+    realtime run: each query built a status holding the lock the estimator needs. Here one
+    session asks every agent's status 400 times at once after event 3, then 50 times every
+    20 ms until the run ends. Each agent admits ``QUERY_BURST`` of them (the clock of its
+    rates is held still, so that the session's rate never comes back), answers them all
+    with one status built for them, refuses the rest and counts them under that session;
+    the run still equals the simulator."""
+    import asyncio
+    import time
+
+    from hobs.node.port import QUERY_BURST
+    from tests.memswarm import until
+
+    design = example("paper", run={"duration": 10.0})
+    swarm = MemorySwarm(design)
+    reader = swarm.bus.port(swarm.wire, "cli", 9)
+    swarm.start()
+    still = time.monotonic()
+    for port in swarm.ports.values():
+        port.queries.clock = lambda: still
+    agents = [a.id for a in design.agents]
+    sent = dict.fromkeys(agents, 0)
+    answers: dict[int, list[bytes]] = {i: [] for i in agents}
+    over = asyncio.Event()
+
+    async def ask(i: int, n: int) -> None:
+        key = swarm.wire.keys.status("agent", i)
+        sent[i] += n
+        for replies in await asyncio.gather(
+            *(reader.query_payloads(key, timeout=1.0) for _ in range(n))
+        ):
+            answers[i] += [body for _, body in replies]
+
+    async def flood() -> None:
+        await until(lambda: (1, 3) in swarm.estimates)
+        await asyncio.gather(*(ask(i, 400) for i in agents))
+        while not over.is_set():
+            await asyncio.gather(*(ask(i, 50) for i in agents))
+            await asyncio.sleep(0.02)
+
+    flooder = asyncio.ensure_future(flood())
+    try:
+        await swarm.until_agents_done()
+        over.set()
+        await flooder
+    finally:
+        flooder.cancel()
+        await swarm.close()
+    for i in agents:
+        queries = swarm.ports[f"agent/{i}"].status().queries
+        assert queries.admitted_by["cli/9"] == QUERY_BURST, (i, queries)
+        assert queries.refused_by["cli/9"] == sent[i] - QUERY_BURST >= 350, (i, sent[i], queries)
+        assert len(answers[i]) == QUERY_BURST and len(set(answers[i])) == 1  # one status
+    error = swarm.errors(against="simulator")
+    assert not np.isnan(error).any() and error.max() < 1e-9, error.max()

@@ -11,7 +11,7 @@ import pytest
 
 from hobs.node import runtime
 from hobs.node.memory import MemoryBus, intersects
-from hobs.node.port import Port
+from hobs.node.port import QUERY_BURST, Port, QueryLimiter
 from hobs.protocol.control import Partition, PlantStatus
 from hobs.protocol.messages import Estimate, Wire
 from tests.fakes import deaf_to
@@ -170,6 +170,86 @@ async def test_a_query_ends_when_every_queryable_has_answered_not_at_its_timeout
     status = await asker.status_of("plant/0", timeout=5.0)
     assert time.monotonic() - started < 1.0
     assert isinstance(status, PlantStatus) and status.sample == 7 and status.role == "plant"
+
+
+def plant_status(common: dict, sample: int = 0) -> PlantStatus:
+    return PlantStatus(**common, sample=sample, t=0.0, total=100, waiting_for=[], held_at=None)
+
+
+async def test_a_session_past_its_rate_is_refused_and_counted_and_the_others_are_answered() -> None:
+    """A session gets ``QUERY_BURST`` queries admitted at once (the clock of the rates held
+    still: nothing comes back), all of one process's queryables together; the rest are
+    refused unanswered, without reaching a handler, and counted in the status by session.
+    The status queries admitted together share one status built for them."""
+    bus = MemoryBus()
+    plant, flooder, other = (
+        bus.port(WIRE, "plant", 0),
+        bus.port(WIRE, "cli", 9),
+        bus.port(WIRE, "cli", 8),
+    )
+    plant.queries.clock = lambda: 100.0
+    built, handled = [], []
+    plant.serve_status(lambda common: built.append(1) or plant_status(common))
+    plant.queryable(KEYS.graph, lambda request: handled.append(request.key))
+    key = KEYS.status("plant", 0)
+    answers = await asyncio.gather(*(flooder.query_payloads(key, timeout=1.0) for _ in range(120)))
+    assert sum(len(a) for a in answers) == QUERY_BURST and len(built) == 1
+    assert await flooder.query_payloads(KEYS.graph, timeout=1.0) == [] and handled == []
+    assert isinstance(await other.status_of("plant/0", timeout=1.0), PlantStatus)
+    queries = plant.status().queries
+    assert queries.admitted_by == {"cli/9": QUERY_BURST, "cli/8": 1}
+    assert queries.refused_by == {"cli/9": 71} and queries.refused == 71
+    assert queries.status_builds == 2 and queries.sessions == 2
+
+
+async def test_a_status_says_everything_done_before_it_was_asked() -> None:
+    """Statuses are shared, not kept: a query that comes right after a build waits for the
+    next one instead of getting the last (a request and then a status must show it)."""
+    bus = MemoryBus()
+    plant, asker = bus.port(WIRE, "plant", 0), bus.port(WIRE, "cli", 9)
+    state = {"sample": 1}
+    plant.serve_status(lambda common: plant_status(common, state["sample"]))
+    assert (await asker.status_of("plant/0")).sample == 1
+    state["sample"] = 7
+    assert (await asker.status_of("plant/0")).sample == 7
+
+
+def test_each_session_has_its_own_rate_and_the_unnamed_share_one() -> None:
+    now = [0.0]
+    limiter = QueryLimiter(rate=10.0, burst=3, sessions=2, clock=lambda: now[0])
+    assert [limiter.admit("a") for _ in range(4)] == [True, True, True, False]
+    now[0] += 0.1  # one more a tenth of a second later
+    assert [limiter.admit("a") for _ in range(2)] == [True, False]
+    assert [limiter.admit(None) for _ in range(4)] == [True, True, True, False]
+    # beyond two sessions, while both are busy: one rate for all the others
+    assert limiter.admit("b") and limiter.admit("c")
+    assert [limiter.admit("d") for _ in range(2)] == [True, False]
+    now[0] += 1.0  # every rate is full again: the sessions kept are forgotten for new ones
+    assert limiter.admit("e") and limiter.admit("f")
+    stats = limiter.stats()
+    assert stats.refused_by == {"a": 2, QueryLimiter.UNNAMED: 1, QueryLimiter.OTHERS: 1}
+    assert stats.admitted == 12 and stats.refused == 4 and stats.sessions == 2
+
+
+async def test_a_zenoh_query_names_the_session_that_asked() -> None:
+    from hobs.node import session
+    from hobs.node.bridge import Link
+
+    listen = [session.endpoint(session.free_ports(1)[0])]
+    seen: list[str | None] = []
+
+    def answer(query) -> None:
+        seen.append(query.source)
+        query.reply(query.key, b"ok")
+        query.finish()
+
+    async with Link(session.config(listen, [])) as a, Link(session.config([], listen)) as b:
+        a.queryable(KEYS.status("plant", 0), answer, direct=True)
+        async with asyncio.timeout(20.0):
+            while not await b.get(KEYS.status("plant", 0), timeout=0.5):
+                pass  # until the queryable is known to b
+        asker = str(b.session.info.zid())
+    assert seen and set(seen) == {asker}
 
 
 async def test_a_leaving_process_waits_for_the_recorder_and_knows_when_it_did_not_answer() -> None:

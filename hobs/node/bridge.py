@@ -24,6 +24,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import contextlib
+import itertools
 import logging
 import threading
 from collections.abc import Callable
@@ -124,6 +125,7 @@ class Link:
         """False when Zenoh's close did not return within ``CLOSE_TIMEOUT``."""
         self.dropped_after_close = 0
         """Puts asked for after the link closed (a timer that fired during shutdown)."""
+        self._query_numbers = itertools.count()
 
     async def __aenter__(self) -> Link:
         loop = asyncio.get_running_loop()
@@ -254,14 +256,27 @@ class Link:
             with contextlib.suppress(Exception):
                 old.undeclare()
 
-    def queryable(self, key: str, handler: Callable[[ZenohQuery], None]) -> None:
-        """``handler(query)`` on the loop; it replies, then calls ``query.finish()``."""
-
-        def on_query(query: zenoh.Query) -> None:
-            handler(ZenohQuery(query))
-
-        self._declared.append(self.session.declare_queryable(key, self._callback(on_query)))
+    def queryable(
+        self, key: str, handler: Callable[[ZenohQuery], None], direct: bool = False
+    ) -> None:
+        """``handler(query)`` on the loop holding the lock, or, ``direct``, at once on the
+        queryable's own callback thread holding no lock (to admit or refuse a query before
+        it costs the loop anything); it replies, then calls ``query.finish()``."""
+        if direct:
+            callback = zenoh.handlers.Callback(
+                lambda query: run_handler(handler, ZenohQuery(query)), indirect=True
+            )
+        else:
+            callback = self._callback(lambda query: handler(ZenohQuery(query)))
+        self._declared.append(self.session.declare_queryable(key, callback))
         self.queryables.append(key)
+
+    def defer(self, fn: Callable[[], None]) -> None:
+        """``fn()`` on the loop holding the lock, after what has come in before (from any
+        thread; nothing once the link has closed)."""
+        inbox = self.inbox
+        if inbox is not None:
+            inbox.push(fn, ())
 
     def inbox_stats(self) -> InboxStats:
         inbox = self.inbox
@@ -313,7 +328,8 @@ class Link:
     async def get(
         self, key: str, payload: bytes | None = None, timeout: float = 1.0
     ) -> list[tuple[str, bytes]]:
-        """Query ``key``; the replies ``(key, payload)`` that came within ``timeout`` seconds."""
+        """Query ``key``; the replies ``(key, payload)`` that came within ``timeout`` seconds.
+        The query names this session (its source), by which the queryables limit its rate."""
         loop = asyncio.get_running_loop()
         done = loop.create_future()
         replies: list[tuple[str, bytes]] = []
@@ -336,6 +352,7 @@ class Link:
             payload=payload,
             timeout=timeout,
             consolidation=zenoh.ConsolidationMode.NONE,
+            source_info=zenoh.SourceInfo(self.session.id, next(self._query_numbers)),
         )
         with contextlib.suppress(TimeoutError):
             async with asyncio.timeout(timeout + 0.5):
@@ -366,14 +383,17 @@ class Link:
 
 
 class ZenohQuery:
-    """A Zenoh query as a ``Port`` sees it."""
+    """A Zenoh query as a ``Port`` sees it: ``source`` is the Zenoh id of the session that
+    asked, as it says itself (None when it did not: hobs sessions always do)."""
 
-    __slots__ = ("_query", "key", "payload")
+    __slots__ = ("_query", "key", "payload", "source")
 
     def __init__(self, query: zenoh.Query) -> None:
         self._query = query
         self.key = str(query.key_expr)
         self.payload = query.payload.to_bytes() if query.payload is not None else None
+        info = query.source_info
+        self.source = None if info is None else str(info.source_id.zid)
 
     def reply(self, key: str, payload: bytes) -> None:
         self._query.reply(key, payload)

@@ -53,6 +53,8 @@ class _Query:
     replies: list[tuple[str, bytes]]
     pending: list[int]
     done: asyncio.Event
+    source: str | None = None
+    """The asking transport's name (its session)."""
     finished: bool = False
 
     def reply(self, key: str, payload: bytes) -> None:
@@ -165,8 +167,12 @@ class MemoryTransport:
                 if intersects(pattern, key):
                     t._later(handler, key, payload)
 
-    def queryable(self, key: str, handler: Callable[[Any], None]) -> None:
+    def queryable(self, key: str, handler: Callable[[Any], None], direct: bool = False) -> None:
+        """``direct`` changes nothing here: every handler runs on the loop."""
         self._queryables.append((key, handler))
+
+    def defer(self, fn: Callable[[], None]) -> None:
+        self._later(fn)
 
     async def get(
         self, key: str, payload: bytes | None = None, timeout: float = 1.0
@@ -183,7 +189,7 @@ class MemoryTransport:
         if not targets:
             return replies
         for t, handler in targets:
-            t._later(handler, _Query(key, payload, replies, pending, done))
+            t._later(handler, _Query(key, payload, replies, pending, done, self.name))
         with contextlib.suppress(TimeoutError):
             async with asyncio.timeout(timeout):
                 await done.wait()

@@ -11,13 +11,21 @@ or ``hobs.node.memory.MemoryTransport`` for unit tests. Handlers run holding
 ``Port.lock`` (on the event loop, or inline on the transport's thread for the hot path: the
 neighbours' z), so state they share is never touched by two threads at once; what only the
 loop may do (timers, tasks, asyncio events) an inline handler asks for with ``on_loop``.
+
+Queries are admitted on the transport's thread, before they cost the process anything:
+each asking Zenoh session has a rate (``QueryLimiter``), and what it asks beyond it is
+refused unanswered and counted. A status query never runs the status provider itself: the
+queries that come while a status is due share the next one built, at most one every
+``STATUS_EVERY`` seconds however many ask, so a reader cannot starve the hot path.
 """
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import inspect
 import logging
+import math
 import os
 import socket
 import threading
@@ -28,7 +36,7 @@ from typing import Any, Protocol, TypeVar
 
 from hobs.node.netfaults import NetFaults
 from hobs.protocol.codec import Rejected
-from hobs.protocol.control import InboxStats, ProcessStatus
+from hobs.protocol.control import InboxStats, ProcessStatus, QueryStats
 from hobs.protocol.keys import Keys, member
 from hobs.protocol.messages import ControlWire, Numbering, Sequences
 
@@ -50,16 +58,40 @@ TWIN_POLL = 0.05
 has its own name."""
 LEARN_SWARM = 3.0
 """Seconds a starting process gives its new session at most to learn the swarm's tokens."""
+STATUS_EVERY = 0.05
+"""Seconds between two statuses built to answer queries. An agent's status takes about
+0.4 ms to build, holding the lock its hot path needs, and 0.4 ms more to encode, without
+it (``python bench/bench_dos.py --part status``): built at most once every 50 ms however
+many ask, a flood of status queries costs the hot path at most one 0.4 ms wait in 50 ms.
+Every answer is built after its query came (it says everything done before it was asked):
+a query that comes within 50 ms of the last build waits for the next one."""
+QUERY_RATE = 50.0
+"""Queries a second one asking session may have admitted by one process, its queryables
+together (``QUERY_BURST`` at once), set from what the legitimate askers were measured to
+send one member (``python bench/bench_dos.py --part needs``): ``hobs swarm up`` with its
+live view, settling a lockstep run around a restart and a stop, 11 in its busiest second;
+``hobs swarm watch`` 4; ``hobs get`` 6 (it asks again until its links are up); ``hobs ls``
+1. Fifty leaves four times that, and bounds what one reader's admitted queries cost: 50
+replies a second, and no more status builds than ``STATUS_EVERY`` allows all askers
+together. (A query refused still costs what Zenoh spends to deliver it, about 0.3 ms of
+CPU here: beyond this rate only a limit inside Zenoh would help.)"""
+QUERY_BURST = 50
+"""Queries one session may have admitted at once before its rate applies."""
+ASKERS = 256
+"""Asking sessions whose rate is kept at most; beyond, a new one shares one rate with the
+others left over (a session names itself: a peer can claim many names)."""
 
 M = TypeVar("M")
 Kinds = type | tuple[type, ...]
 
 
 class TransportQuery(Protocol):
-    """A query as a transport delivers it."""
+    """A query as a transport delivers it; ``source`` names the asking session (None: it
+    did not say)."""
 
     key: str
     payload: bytes | None
+    source: str | None
 
     def reply(self, key: str, payload: bytes) -> None: ...
 
@@ -83,7 +115,11 @@ class Transport(Protocol):
         self, key: str, payload: bytes, *, block: bool = True, express: bool = False
     ) -> None: ...
 
-    def queryable(self, key: str, handler: Callable[[TransportQuery], None]) -> None: ...
+    def queryable(
+        self, key: str, handler: Callable[[TransportQuery], None], direct: bool = False
+    ) -> None: ...
+
+    def defer(self, fn: Callable[[], None]) -> None: ...
 
     async def get(
         self, key: str, payload: bytes | None = None, timeout: float = 1.0
@@ -105,6 +141,74 @@ class Transport(Protocol):
 
     @property
     def queryables(self) -> list[str]: ...
+
+
+class QueryLimiter:
+    """What one asking session's queries may cost this process: at most ``rate`` queries a
+    second admitted, ``burst`` at once (a token bucket per session, named by the query's
+    source), the rest refused. Thread-safe: queries are admitted on the transport's
+    threads, the counts read on the loop. ``clock`` is ``time.monotonic`` but for tests."""
+
+    UNNAMED = "(unnamed)"
+    """The one rate shared by queries that do not name their session."""
+    OTHERS = "(others)"
+    """The one rate shared by sessions beyond ``ASKERS`` while every kept one is busy."""
+    SHOWN = 8
+    """Sessions named in the status (the ones that asked, or were refused, most)."""
+
+    def __init__(
+        self,
+        rate: float = QUERY_RATE,
+        burst: int = QUERY_BURST,
+        sessions: int = ASKERS,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.rate = rate
+        self.burst = burst
+        self.sessions = sessions
+        self.clock = clock
+        self._lock = threading.Lock()
+        self._buckets: dict[str, list[float]] = {}
+        """Session -> [tokens, when they were counted]."""
+        self.admitted: Counter[str] = Counter()
+        self.refused: Counter[str] = Counter()
+        self.status_builds = 0
+
+    def admit(self, source: str | None) -> bool:
+        """Whether a query from session ``source`` is taken up (counted either way)."""
+        now = self.clock()
+        with self._lock:
+            name = self._bucket_for(source or self.UNNAMED, now)
+            bucket = self._buckets[name]
+            tokens = min(float(self.burst), bucket[0] + (now - bucket[1]) * self.rate)
+            ok = tokens >= 1.0
+            bucket[0], bucket[1] = tokens - 1.0 if ok else tokens, now
+            counts = self.admitted if ok else self.refused
+            counts[name if name in counts or len(counts) < self.sessions else self.OTHERS] += 1
+            return ok
+
+    def _bucket_for(self, name: str, now: float) -> str:
+        if name in self._buckets:
+            return name
+        if len(self._buckets) >= self.sessions:  # forget sessions whose bucket is full again
+            full = self.burst / self.rate
+            for old in [k for k, (_, at) in self._buckets.items() if now - at >= full]:
+                del self._buckets[old]
+        if len(self._buckets) >= self.sessions:
+            name = self.OTHERS
+        self._buckets.setdefault(name, [float(self.burst), now])
+        return name
+
+    def stats(self) -> QueryStats:
+        with self._lock:
+            return QueryStats(
+                admitted=sum(self.admitted.values()),
+                refused=sum(self.refused.values()),
+                status_builds=self.status_builds,
+                sessions=len(self._buckets),
+                admitted_by=dict(self.admitted.most_common(self.SHOWN)),
+                refused_by=dict(self.refused.most_common(self.SHOWN)),
+            )
 
 
 class Request:
@@ -159,6 +263,14 @@ class Port:
         self.rejected: Counter[str] = Counter()
         self._subscribed: set[tuple[str, Callable[[Any], None]]] = set()
         self._status_provider: Callable[[dict[str, Any]], ProcessStatus] | None = None
+        self.queries = QueryLimiter()
+        """The rate of each asking session, and what was admitted and refused."""
+        self._status_lock = threading.Lock()
+        self._status_waiting: list[TransportQuery] = []
+        """Status queries admitted and waiting for the next status built."""
+        self._status_due = False
+        self._status_built = -math.inf
+        """``loop.time()`` of the last status built for queries."""
         self.sequences = Sequences()
         self._numbering = Numbering()
         self.started_wall = time.time()
@@ -373,7 +485,13 @@ class Port:
             else:
                 query.finish()
 
-        self.transport.queryable(key, on_query)
+        def on_arrival(query: TransportQuery) -> None:  # the transport's thread, no lock
+            if self.queries.admit(query.source):
+                self.transport.defer(lambda: on_query(query))
+            else:
+                query.finish()
+
+        self.transport.queryable(key, on_arrival, direct=True)
 
     async def query(
         self, key: str, kinds: Kinds, request: Any = None, timeout: float = 1.0
@@ -426,10 +544,64 @@ class Port:
 
     def serve_status(self, provider: Callable[[dict[str, Any]], ProcessStatus]) -> None:
         """Answer ``status/<role>/<id>`` with ``provider(common)``, where ``common`` holds the
-        fields every process status has (``ProcessStatus``)."""
-        key = self.keys.status(self.role, self.ident)
+        fields every process status has (``ProcessStatus``): the queries admitted while a
+        status is due share the next one built (see ``STATUS_EVERY``)."""
         self._status_provider = provider
-        self.queryable(key, lambda request: request.reply(key, provider(self.common_status())))
+        self.transport.queryable(
+            self.keys.status(self.role, self.ident), self._on_status_query, direct=True
+        )
+
+    def _on_status_query(self, query: TransportQuery) -> None:
+        """On the transport's thread, holding no lock the hot path needs: admit the query,
+        and have a status built for it unless one is due already."""
+        if query.payload is not None:  # counted, and answered all the same
+            size = len(query.payload)
+            why = (
+                f"a query of {size} bytes"
+                if size > QUERY_BYTES
+                else "this queryable takes no payload"
+            )
+            self.transport.defer(lambda: self.reject(query.key, Rejected("malformed", why)))
+        if not self.queries.admit(query.source):
+            query.finish()
+            return
+        with self._status_lock:
+            self._status_waiting.append(query)
+            if self._status_due:
+                return
+            self._status_due = True
+        try:
+            self.loop.call_soon_threadsafe(self._build_status)
+        except RuntimeError:  # the loop has closed: the process is ending
+            pass
+
+    def _build_status(self) -> None:
+        """On the loop: one status for every query waiting, no sooner than ``STATUS_EVERY``
+        after the last (built holding the lock, encoded and sent without it)."""
+        loop = self.loop
+        wait = self._status_built + STATUS_EVERY - loop.time()
+        if wait > 0:
+            loop.call_later(wait, self._build_status)
+            return
+        with self._status_lock:
+            waiting, self._status_waiting = self._status_waiting, []
+            self._status_due = False
+        payload = None
+        if not self.transport.closed and self._status_provider is not None:
+            try:
+                with self.lock:
+                    status = self._status_provider(self.common_status())
+                payload = self.encode(status)  # a status holds copies: no lock needed
+            except Exception:
+                log.exception("could not build the status")
+        self._status_built = loop.time()
+        self.queries.status_builds += 1
+        key = self.keys.status(self.role, self.ident)
+        for query in waiting:
+            if payload is not None:
+                with contextlib.suppress(Exception):  # the asker may have gone
+                    query.reply(key, payload)
+            query.finish()
 
     def status(self) -> ProcessStatus | None:
         """This process's status now (None before it serves one)."""
@@ -453,6 +625,7 @@ class Port:
             "pauses": len(self.pauses),
             "paused_s": float(sum(self.pauses)),
             "inbox": self.transport.inbox_stats(),
+            "queries": self.queries.stats(),
             "cpu_s": cpu_seconds(),
             **memory_kb(),
         }

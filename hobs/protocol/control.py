@@ -190,6 +190,26 @@ class InboxStats:
 
 
 @dataclass(frozen=True)
+class QueryStats:
+    """The queries a process was asked (``hobs.node.port.QueryLimiter``): each asking Zenoh
+    session has a rate; what it asks beyond it is refused unanswered."""
+
+    admitted: int = 0
+    """Queries taken up (answered, or turned away with a reason)."""
+    refused: int = 0
+    """Queries refused because their session asked faster than its rate."""
+    status_builds: int = 0
+    """Statuses built to answer status queries: each answers every query that came while
+    it was due, so a flood costs one build per ``STATUS_EVERY``, not one per query."""
+    sessions: int = 0
+    """Asking sessions whose rate is kept now."""
+    admitted_by: dict[str, int] = field(default_factory=dict)
+    """Queries taken up, by asking session (the few that asked most)."""
+    refused_by: dict[str, int] = field(default_factory=dict)
+    """Queries refused, by asking session (the few refused most)."""
+
+
+@dataclass(frozen=True)
 class ProcessStatus:
     """What every process says about itself."""
 
@@ -208,6 +228,8 @@ class ProcessStatus:
     """Times this process did not run for half a lease or more (stopped, or starved)."""
     paused_s: float
     inbox: InboxStats
+    queries: QueryStats
+    """The queries it was asked, admitted and refused (by asking session)."""
     cpu_s: float
     """CPU this process used so far: user and system time of all its threads."""
     rss_kb: int
