@@ -319,13 +319,16 @@ async def up(
 
         try:
             deployed = deployment.load(args.deploy, design.m)
+        except HobsError as exc:
+            raise HobsError(f"--deploy {args.deploy}: {exc}") from None
+        if args.links == "hub":  # what the arguments say before what the machine has
+            raise HobsError(
+                "--links hub: a deployment file places its routers itself (router = true on a host)"
+            )
+        try:
             deployment.check_here(deployed, args.deploy)  # before anything is made
         except HobsError as exc:
             raise HobsError(f"--deploy {args.deploy}: {exc}") from None
-    if deployed is not None and args.links == "hub":
-        raise HobsError(
-            "--links hub: a deployment file places its routers itself (router = true on a host)"
-        )
     user = _user(name)
     out = (
         rundir.claim(args.out, args.force, user=user, swarm=name)
@@ -547,9 +550,13 @@ def _show(summary: dict, out: Path, written: list[Path], timing: dict) -> None:
         stdout.print(misses, markup=False, soft_wrap=True)
     for line in warning_lines(summary):
         stdout.print(line, markup=False, soft_wrap=True)
-    stdout.print(f"wrote {out / 'recording.db'}{_incomplete(summary.get('recorder'))}")
+    stdout.print(  # a path is never cut by a line break: it is copied from here
+        f"wrote {out / 'recording.db'}{_incomplete(summary.get('recorder'))}",
+        markup=False,
+        soft_wrap=True,
+    )
     for path in [*written, out / "logs"]:
-        stdout.print(f"wrote {path}")
+        stdout.print(f"wrote {path}", markup=False, soft_wrap=True)
 
 
 def _incomplete(recorder: object) -> str:
