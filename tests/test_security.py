@@ -5,9 +5,11 @@ from __future__ import annotations
 
 import json
 import os
+import socket
 import stat
 import subprocess
 import sys
+import threading
 from pathlib import Path
 
 import pytest
@@ -407,3 +409,80 @@ def test_every_key_the_swarm_uses_has_its_row_in_the_policy_table() -> None:
     }
     for key in used:
         assert [p for p in rows if access.includes(p, key)], key
+
+
+class HalfOpen:
+    """``n`` TCP connections to ``port`` on 127.0.0.1 that never start a handshake, dropped
+    and opened again every ``every`` seconds for as long as it runs: an attacker holding
+    its connections. Over TLS, every one that Zenoh drops holds the member's accept loop
+    for 100 ms (Zenoh's own rule), so the member accepts no new link meanwhile; links
+    already open are not affected. Every socket is closed on the way out."""
+
+    def __init__(self, port: int, n: int = 150, every: float = 1.0) -> None:
+        self.port, self.n, self.every = port, n, every
+        self.sockets: list[socket.socket] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def __enter__(self) -> HalfOpen:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join(timeout=30)
+        self._close()
+
+    def _close(self) -> None:
+        for s in self.sockets:
+            s.close()
+        self.sockets.clear()
+
+    def _run(self) -> None:
+        while True:
+            self._close()
+            for _ in range(self.n):
+                if self._stop.is_set():
+                    return
+                try:  # the listener's backlog may be full: that connection is not needed
+                    self.sockets.append(socket.create_connection(("127.0.0.1", self.port), 1.0))
+                except OSError:
+                    pass
+            if self._stop.wait(self.every):
+                return
+
+
+@pytest.mark.untimed
+def test_half_open_connections_on_a_members_port_keep_no_command_out(tmp_path) -> None:
+    """150 connections that never start TLS, held on agent 1's port (dropped by Zenoh and
+    opened again), kept ``hobs get 1`` and ``hobs ls`` from reaching agent 1 for as long as
+    they lasted: its accept loop was held. A command now listens too, and agent 1 links to
+    it from its side. What is asserted is that they answer, not how fast (that is
+    ``bench/bench_dos.py --part accept``)."""
+    with swarm_up(EXAMPLES / "paper.toml", tmp_path, "--duration", "600") as run:
+        run.wait_ready()
+        members = run.entry()["members"]
+        port = int(members["agent/1"].rsplit(":", 1)[1])
+        observer = str(run.out / "creds" / "observer")
+        with HalfOpen(port) as flood:
+            while not flood.sockets:
+                threading.Event().wait(0.1)
+            threading.Event().wait(2.0)  # dropped and opened again at least once
+            got = run.hobs("get", "1", "--json", "--timeout", "30", timeout=120)
+            listed = run.hobs(
+                "ls",
+                "--swarm",
+                run.name,
+                "--connect",
+                members["plant/0"],
+                "--identity",
+                observer,
+                "--json",
+                "--timeout",
+                "30",
+                timeout=120,
+            )
+    assert got.returncode == 0, got.stderr
+    assert json.loads(got.stdout)["id"] == 1
+    assert listed.returncode == 0, listed.stderr
+    assert {(r["role"], r["id"]) for r in json.loads(listed.stdout)} >= {("agent", 1)}

@@ -94,17 +94,25 @@ async def joined(
     credential: Credential | None = None,
 ) -> AsyncIterator[Port]:
     """A port in the swarm (``cli/<pid>`` unless ``role`` and ``ident`` say otherwise),
-    listening on a free port, on ``listen`` when it is a list, or not at all. Without
-    listening it only talks to the ``endpoints`` it connects to, and the other members never
-    link to it: a command for one process then costs the rest nothing (a new peer makes
-    every member it links to exchange state). ``wire``: the swarm's full wire, when the
-    command knows the design (else only the control plane is decoded). ``credential``:
-    who it is, on a swarm over TLS."""
+    listening on ``listen`` when it is a list, on a free port of 127.0.0.1 when it is True
+    and the swarm's ``endpoints`` are on this machine's loopback, or not at all. Listening,
+    it is linked to by the members it cannot reach itself: one whose port is flooded with
+    connections that never start TLS accepts no new link while Zenoh holds its accept loop
+    (100 ms for each such connection it drops: ``hobs.node.session``), but links to this
+    session from its side, told where by Zenoh's gossip. The commands that connect to every
+    member listen; it costs the members nothing more, since each links to the command
+    either way. A command for one process connects to it alone and does not listen: the
+    other members never link to it and it costs them nothing (a new peer makes every
+    member it links to exchange state).
+    ``wire``: the swarm's full wire, when the command knows the design (else only the
+    control plane is decoded). ``credential``: who it is, on a swarm over TLS."""
     if isinstance(listen, list):
         ports = listen
-    else:
+    elif listen and all(session.on_loopback(e) for e in endpoints):
         secure = credential is not None
-        ports = [session.endpoint(session.free_ports(1)[0], secure=secure)] if listen else []
+        ports = [session.endpoint(session.free_ports(1)[0], secure=secure)]
+    else:
+        ports = []
     security = None if credential is None else credential.security()
     async with Link(session.config(ports, endpoints, security=security)) as link:
         yield Port(

@@ -191,7 +191,7 @@ def absolute(keys: Keys, keyexpr: str) -> str:
 # -- hobs ls -------------------------------------------------------------------------------
 async def ls(args: argparse.Namespace) -> int:
     swarm, endpoints, expected, me = await _session(args)
-    async with joined(swarm, endpoints, listen=False, credential=me) as port:
+    async with joined(swarm, endpoints, credential=me) as port:
         peer = Peer(port, expected)
         await peer.settle(args.timeout)
         statuses = await peer.statuses(min(args.timeout, 1.0))
@@ -246,7 +246,7 @@ async def keys_cmd(args: argparse.Namespace) -> int:
     if args.window <= 0:
         raise HobsError("--window: must be positive")
     swarm, endpoints, expected, me = await _session(args)
-    async with joined(swarm, endpoints, listen=False, credential=me) as port:
+    async with joined(swarm, endpoints, credential=me) as port:
         keys = port.keys
         expr = absolute(keys, args.keyexpr)
         peer = Peer(port, expected)
@@ -347,7 +347,7 @@ async def echo(args: argparse.Namespace) -> int:
     if args.count is not None and args.count <= 0:
         raise HobsError("--count: must be positive")
     swarm, endpoints, _expected, me = await _session(args)
-    async with joined(swarm, endpoints, listen=False, credential=me) as port:
+    async with joined(swarm, endpoints, credential=me) as port:
         keys = port.keys
         expr = absolute(keys, args.keyexpr)
         queue: asyncio.Queue = asyncio.Queue()
@@ -501,7 +501,7 @@ async def get(args: argparse.Namespace) -> int:
             f"KEY: {args.key!r} is not an agent of swarm {swarm!r} (agents are "
             f"{agents[0]}..{agents[-1]})"
         )
-    async with joined(swarm, endpoints, listen=False, credential=me) as port:
+    async with joined(swarm, endpoints, credential=me) as port:
         replies = []
         deadline = time.monotonic() + args.timeout
         while not replies and time.monotonic() < deadline:  # the links may still be coming up
@@ -581,7 +581,7 @@ async def graph(args: argparse.Namespace) -> int:
     if args.plot is not None and (Path(args.plot).is_dir() or args.plot.endswith("/")):
         raise HobsError(f"--plot: {args.plot} is a directory; give the PNG file to write")
     swarm, endpoints, expected, me = await _session(args)
-    async with joined(swarm, endpoints, listen=False, credential=me) as port:
+    async with joined(swarm, endpoints, credential=me) as port:
         peer = Peer(port, expected)
         await peer.settle(args.timeout)
         replies = await port.query_payloads(port.keys.graph, timeout=min(args.timeout, 1.0))

@@ -594,7 +594,7 @@ async def run_watch(args: argparse.Namespace) -> int:
         loop.add_signal_handler(sig, interrupted.set)
     me = credential(args.identity, swarm, endpoints, entry, "operator")
     wire = Wire.of(swarm, design)
-    async with joined(swarm, endpoints, listen=False, wire=wire, credential=me) as port:
+    async with joined(swarm, endpoints, wire=wire, credential=me) as port:
         monitor = Monitor(port, design, refusal(me, "subscribe", port.keys.truth) is None)
         if entry and entry.get("run"):
             from hobs.recorder.store import recent_faults

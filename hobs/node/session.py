@@ -11,6 +11,17 @@ failed connections are retried every 50 ms at first. The lease is 1 s (keep-aliv
 A secure session (an ``Identity``) uses ``tls/`` endpoints with mutual authentication: a
 peer without a certificate of the swarm's CA gets no session at all. Its ``access_control``
 policy (``hobs.protocol.access``) then decides, per peer, what may come in and go out.
+
+Incoming links that never finish their handshake are given ``ACCEPT_TIMEOUT_MS``, and up
+to ``ACCEPT_PENDING`` of them may wait at once. Over TLS one more limit is Zenoh's own and
+cannot be configured: its TLS listener stops accepting for 100 ms after every handshake
+that fails (zenoh issue #2685), so 150 connections that never start TLS, once they time
+out (``tls_handshake_timeout_ms``, 10 s) or close, hold every new link to that member off
+for 15 s, whatever the timeout (2 s only starts it sooner). Links already open are not
+affected, nor the ones the member opens itself: that is why a command listens too
+(``hobs.cli.client.joined``), and the flooded member links to it. ``open_timeout`` (10 s)
+is left as it is: a connecting session that gives up sooner only adds one more failed
+handshake to the member it waited for.
 """
 
 from __future__ import annotations
@@ -25,6 +36,18 @@ from typing import Any
 import zenoh
 
 LEASE_MS = 1000
+ACCEPT_TIMEOUT_MS = 3000
+"""``transport/unicast/accept_timeout``: how long an incoming link may take over Zenoh's
+handshake (after TLS, over TLS) before it is dropped; Zenoh's default is 10 s. Measured
+(``python bench/bench_dos.py --part accept``; and a bare listener, plain TCP, 1000 idle
+connections with 1000 places): new sessions are kept out for about this long once every
+place is taken, 10-13 s at 10 s and 3-6 s at 3 s. The handshake itself takes a few round
+trips (milliseconds)."""
+ACCEPT_PENDING = 1000
+"""``transport/unicast/accept_pending``: incoming links in that handshake at once, past
+which new ones are refused; Zenoh's default, 100, was taken by 150 idle connections on an
+open (``--insecure``) swarm, keeping every new session out for 10 s. A place costs about
+11 kB (1000 idle links: 42 MB against 31 MB)."""
 
 
 @dataclass(frozen=True)
@@ -47,6 +70,12 @@ class Security:
 
 def endpoint(port: int, host: str = "127.0.0.1", secure: bool = False) -> str:
     return f"{'tls' if secure else 'tcp'}/{host}:{port}"
+
+
+def on_loopback(endpoint_: str) -> bool:
+    """Whether ``endpoint_`` (``tcp/HOST:PORT``, ``tls/HOST:PORT``) is on 127.0.0.1."""
+    host = endpoint_.split("/", 1)[-1].rsplit(":", 1)[0]
+    return host in ("127.0.0.1", "localhost")
 
 
 def is_secure(endpoints: Sequence[str]) -> bool:
@@ -76,6 +105,8 @@ def config(
         "connect/retry": {"period_init_ms": 50, "period_max_ms": 1000, "period_increase_factor": 2},
         "transport/link/tx/lease": lease_ms,
         "transport/link/tx/keep_alive": 4,
+        "transport/unicast/accept_timeout": ACCEPT_TIMEOUT_MS,
+        "transport/unicast/accept_pending": ACCEPT_PENDING,
     }
     if security is not None:
         me = security.identity
