@@ -99,22 +99,23 @@ class Kept:
     """Times one of its processes did not run for half a lease or more."""
     processes: int
 
-    def missed(self, apart_from: tuple[int, ...] = ()) -> bool:
-        """Whether it missed anything: a ``z`` of a neighbour not in ``apart_from`` (whose
-        arcs a fault cut), a sample, or a stretch of time it did not run."""
-        z = sum(n for s, n in self.missing_from.items() if s not in apart_from)
-        return bool(z or self.samples_predicted or self.pauses)
 
-
-def kept(run: SwarmRun | Path) -> dict[int, Kept]:
-    """Every agent that left a final status: what it missed, summed over its processes."""
+def statuses_of(run: SwarmRun | Path, role: str, ident: int) -> list:
+    """The typed final statuses every process of ``role/ident`` left, the first first."""
+    from hobs.deploy.member import final_status_file
     from hobs.files import versions
     from hobs.node.runtime import read_final_status
 
     out = run.out if isinstance(run, SwarmRun) else run
+    return [read_final_status(p) for p in versions(final_status_file(out, role, ident))]
+
+
+def kept(run: SwarmRun | Path) -> dict[int, Kept]:
+    """Every agent that left a final status: what it missed, summed over its processes."""
+    out = run.out if isinstance(run, SwarmRun) else run
     found: dict[int, Kept] = {}
     for path in sorted((out / "logs").glob("agent-*.status.json")):
-        statuses = [read_final_status(p) for p in versions(path)]
+        statuses = statuses_of(out, "agent", int(path.name.split(".")[0].split("-")[1]))
         missing_from: dict[int, int] = {}
         for s in statuses:
             for neighbour, n in s.missing_from.items():
@@ -132,11 +133,34 @@ def kept(run: SwarmRun | Path) -> dict[int, Kept]:
     return found
 
 
-def missed_nothing(run: SwarmRun | Path, apart_from: tuple[int, ...] = ()) -> bool:
+def missed_nothing(run: SwarmRun | Path) -> bool:
     """Whether every agent ran as if the machine were idle: no ``z`` missing, no sample
-    predicted over, no pause; the agents in ``apart_from`` (a fault's) and their arcs
-    aside."""
-    return not any(k.missed(apart_from) for i, k in kept(run).items() if i not in apart_from)
+    predicted over, no pause (``worst_miss`` is 0)."""
+    return worst_miss(run) == 0
+
+
+def worst_miss(
+    run: SwarmRun | Path,
+    cut: tuple[int, ...] = (),
+    skip: tuple[int, ...] = (),
+    samples: bool = True,
+) -> float:
+    """The largest fraction of the neighbours' ``z`` or of its samples that an agent missed,
+    leaving out the arcs of the agents in ``cut`` (a fault took them), the agents in
+    ``skip`` themselves (a fault froze them), and with ``samples`` false the samples (a
+    fault took the plant); 1.0 if an agent did not run for half a lease or more. 0: the
+    run kept up."""
+    worst = 0.0
+    for i, k in kept(run).items():
+        if i in skip:
+            continue
+        if k.pauses:
+            return 1.0
+        z = sum(n for s, n in k.missing_from.items() if s not in cut)
+        worst = max(worst, z / max(k.z_awaited, 1))
+        if samples:
+            worst = max(worst, k.samples_predicted / max(k.samples, 1))
+    return worst
 
 
 def assert_misses_said(run: SwarmRun | Path, summary: dict) -> dict[int, Kept]:

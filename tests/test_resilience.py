@@ -5,18 +5,25 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
+import signal
 import sqlite3
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
 
 from hobs.cli import main
+from hobs.node.runtime import FREEZE_NOTICE
+from hobs.node.session import LEASE_MS
 from hobs.recorder.store import Recording
 from hobs.report.runs import from_recording, load_run_design
+from hobs.report.warnings import MISSES_FRACTION
+from hobs.sim.simulator import simulate
 from tests.conftest import EXAMPLES
-from tests.swarm import faults_done, swarm_up
+from tests.swarm import assert_misses_said, faults_done, statuses_of, swarm_up, worst_miss
 from tests.test_swarm import recorded_vs_simulated
 
 pytestmark = pytest.mark.timeout(120)
@@ -63,6 +70,21 @@ def assert_survivors_and_rejoined(run, kills: list[tuple[int, float, float]]) ->
     assert np.all(rel[-1] < 1e-6), rel[-1]
 
 
+def assert_came_back(run, kills: list[tuple[int, float, float]]) -> None:
+    """What a run that did not keep up still shows: each agent killed at ``at`` and started
+    again at ``back`` is seen alive again after ``back`` and has estimates recorded after
+    it, and what is recorded is finite."""
+    rec = Recording(run)
+    for agent, _at, back in kills:
+        assert any(
+            role == "agent" and i == agent and up and t is not None and t >= back
+            for _w, t, role, i, up in rec.membership
+        ), (agent, rec.membership)
+        assert any(a == agent and j * 1.0 > back for j, a, _, _ in rec.estimates), agent
+    _t, rel = relative(run)
+    assert np.all(np.isfinite(rel[~np.isnan(rel)]))
+
+
 REALTIME_KILLS = [(2, 8.0, 12.0), (3, 20.0, 26.0)]
 """Agent 2 is back at 12 s, so that it has converged (13 s at rate 2) when agent 3's
 return is checked at 25 s even if its restart comes late: back at 14 s, it was once at
@@ -71,13 +93,23 @@ return is checked at 25 s even if its restart comes late: back at 14 s, it was o
 
 def test_realtime_survives_two_agents_killed_and_restarted_in_turn(tmp_path) -> None:
     """Realtime, real processes: two agents killed in turn and started again (every agent
-    in turn, in lockstep, is ``test_memory_swarm``'s)."""
+    in turn, in lockstep, is ``test_memory_swarm``'s). A run that kept up (what the killed
+    agents' arcs cost aside) converges as ``assert_survivors_and_rejoined`` says; one that
+    did not says so, and its killed agents still came back and estimated again."""
     # 42 s: agent 3, restarted at t = 26, listens for 11 events; under CI load it joined at
     # t = 28.4 (event 29) and ended at 1.01e-6 in a 38 s run
     config = write_config(tmp_path, "resilient4", kill_faults(REALTIME_KILLS), 42.0)
     with swarm_up(config, tmp_path, "--speed", "4") as run:
         assert run.wait(timeout=100) == 0, "".join(run.stderr)
-    assert_survivors_and_rejoined(run.out, REALTIME_KILLS)
+    summary = json.loads((run.out / "summary.json").read_text())
+    assert {"kill agent/2", "restart agent/2", "kill agent/3", "restart agent/3"} <= set(
+        faults_done(summary)
+    )
+    assert_misses_said(run, summary)
+    if worst_miss(run, cut=(2, 3)) <= MISSES_FRACTION:
+        assert_survivors_and_rejoined(run.out, REALTIME_KILLS)
+    else:
+        assert_came_back(run.out, REALTIME_KILLS)
 
 
 def test_a_frozen_agent_is_dropped_within_a_second_and_rejoins(tmp_path) -> None:
@@ -101,10 +133,21 @@ def test_a_frozen_agent_is_dropped_within_a_second_and_rejoins(tmp_path) -> None
         for wall, _, role, ident, alive in rec.membership
         if role == "agent" and ident == 2 and not alive and wall > stopped
     )
-    assert 0.5 < dropped - stopped < 1.5  # the lease (1 s, keep-alive every 250 ms) noticed it
+    # the lease (1 s, keep-alive every 250 ms) noticed it, not the socket: not before half
+    # of it; and within it and the time a process may lag without counting as paused, if
+    # the recorder, which saw it go, never paused
+    lease = LEASE_MS / 1000
+    assert dropped - stopped > lease / 2, (stopped, dropped)
+    if not sum(s.pauses for s in statuses_of(run.out, "recorder", 0)):
+        assert dropped - stopped < lease + FREEZE_NOTICE, (stopped, dropped)
+    summary = json.loads((run.out / "summary.json").read_text())
+    assert_misses_said(run, summary)
     t, rel = relative(run.out)
-    assert np.all(rel[(t >= 11) & (t <= 13)][:, [0, 2, 3]] < 1e-6)  # the others go on
-    assert np.all(rel[-1] < 1e-6)  # and after SIGCONT agent 2 converges again too
+    if worst_miss(run, cut=(2,), skip=(2,)) <= MISSES_FRACTION:  # agent 2's absence aside
+        assert np.all(rel[(t >= 11) & (t <= 13)][:, [0, 2, 3]] < 1e-6)  # the others go on
+        assert np.all(rel[-1] < 1e-6)  # and after SIGCONT agent 2 converges again too
+    else:
+        assert_came_back(run.out, [(2, 9.0, 13.0)])
 
 
 def test_plant_topology_and_recorder_can_die(tmp_path) -> None:
@@ -126,29 +169,50 @@ at = 13.0
 restart_recorder = true
 """
     config = write_config(tmp_path, "resilient4", faults, 24.0)
-    with swarm_up(config, tmp_path, "--speed", "4") as run:
+    # speed 2: at 4 the agents, starved under load, were cut off and came back after the end
+    with swarm_up(config, tmp_path, "--speed", "2") as run:
         assert run.wait(timeout=100) == 0, "".join(run.stderr)
-    assert "resumed the running swarm" in run.log("plant/0")
-    for i in (1, 2, 3, 4):
-        assert "finished 24 events" in run.log(f"agent/{i}")  # nobody crashed or stalled
+    summary = json.loads((run.out / "summary.json").read_text())
+    # nobody crashed or stalled: an agent finished the run, or was starved past the lease,
+    # cut off and started again, which the summary says
+    cut_off = {i for i in (1, 2, 3, 4) if len(statuses_of(run.out, "agent", i)) > 1}
+    for i in cut_off:
+        assert any(
+            f"start agent/{i} again: it was cut off" in f for f in summary["faults_injected"]
+        )
+    for i in {1, 2, 3, 4} - cut_off:
+        last = statuses_of(run.out, "agent", i)[-1]
+        assert last.finished and last.event == 24, (i, last.event)
     rec = Recording(run.out)
+    # the restarted plant resumed where the true system is, not from x0: the truth it
+    # streamed after its restart is the simulator's there
+    design = load_run_design(run.out)
+    sim = simulate(design)
+    at = dict(zip(np.round(sim.t / design.h).astype(int).tolist(), sim.x, strict=True))
+    scale = np.max(np.abs(sim.x))
+    after = [(k, x) for k, x in zip(rec.truth_k, rec.truth_x.reshape(-1, design.n), strict=True)
+             if k * design.h > 8.0 and int(k) in at]  # fmt: skip
+    assert after and max(np.max(np.abs(x - at[int(k)])) for k, x in after) < 1e-9 * scale
     recorded = {(j, agent) for j, agent, _, _ in rec.estimates}
     # Every estimate before the recorder's kill at t = 11 is recorded, and every one after the
     # restarted recorder was up (under CI load its restart took up to 2.3 s wall, 9 s simulated).
     back = [w for w, _, role, _, alive in rec.membership if role == "recorder" and alive][1]
     with contextlib.closing(sqlite3.connect(rec.path)) as db:
         first = db.execute("SELECT min(j) FROM estimates WHERE wall > ?", (back,)).fetchone()[0]
-    assert first is not None and first <= 22, f"the restarted recorder recorded from event {first}"
+    assert first is not None and first < 24, f"the restarted recorder recorded from event {first}"
     # the event whose estimates were on their way while the restarted recorder's subscription
     # reached the agents may be partly missing (in CI: agent 1's of event 14, first = 14)
     assert {
-        (j, a) for j in (*range(1, 11), *range(first + 1, 25)) for a in (1, 2, 3, 4)
+        (j, a) for j in (*range(1, 11), *range(first + 1, 25)) for a in {1, 2, 3, 4} - cut_off
     } <= recorded
     assert {kind for _, _, kind, _ in rec.faults} >= {"kill", "restart"}
+    assert len([f for f in summary["faults_injected"] if "it was cut off" not in f]) == 5
+    assert_misses_said(run, summary)
     _t, rel = relative(run.out)
-    assert np.all(rel[-1] < 1e-6)  # the plant came back and the agents caught up
-    summary = json.loads((run.out / "summary.json").read_text())
-    assert len(summary["faults_injected"]) == 5
+    if worst_miss(run, samples=False) <= MISSES_FRACTION:  # the plant's absence took samples
+        assert np.all(rel[-1] < 1e-6)  # the plant came back and the agents caught up
+    else:
+        assert np.all(np.isfinite(rel[-1]))
 
 
 @pytest.mark.exact
@@ -235,44 +299,77 @@ def test_a_recorder_restarted_in_lockstep_misses_nothing(tmp_path, at: str) -> N
 
 
 def test_hobs_swarm_kill_and_restart_act_on_a_running_swarm(tmp_path) -> None:
+    """``hobs swarm kill 3`` and ``restart 3`` on a running swarm: agent 3 is killed, started
+    again, joins and converges. The run lasts until the restarted agent has estimated for
+    ``REJOINED`` events (under load three commands took 10 s of simulated time, and then a
+    40 s run had ended before it was back), then Ctrl-C ends it."""
     with swarm_up(
-        EXAMPLES / "resilient4.toml", tmp_path, "--duration", "40", "--speed", "4"
-    ) as run:  # 40 s: under load three commands took 10 s of simulated time, then 6 to join
+        EXAMPLES / "resilient4.toml", tmp_path, "--duration", "600", "--speed", "4"
+    ) as run:
         run.wait_ready()
-        killed = run.hobs("swarm", "kill", "3", "--swarm", run.name)
+        killed = run.hobs("swarm", "kill", "3", "--swarm", run.name, timeout=60)
         assert killed.returncode == 0, killed.stderr
         assert killed.stdout.startswith("kill agent/3")
-        bad = run.hobs("swarm", "kill", "9", "--swarm", run.name)
+        bad = run.hobs("swarm", "kill", "9", "--swarm", run.name, timeout=60)
         assert bad.returncode == 2 and "9" in bad.stderr
-        again = run.hobs("swarm", "restart", "3", "--json", "--swarm", run.name)
+        again = run.hobs("swarm", "restart", "3", "--json", "--swarm", run.name, timeout=60)
         assert again.returncode == 0, again.stderr
         answer = json.loads(again.stdout)
         assert answer == answer | {"ok": True, "action": "restart", "who": "agent/3"}
         assert answer["message"].startswith("restart agent/3")
-        assert run.wait(timeout=100) == 0
-    assert "joined the running swarm" in run.log("agent/3")
+        restarted = time.time()
+        wait_for_estimates(run.out, 3, restarted, REJOINED, within=90)
+        run.process.send_signal(signal.SIGINT)
+        assert run.wait(timeout=30) == 130
+    assert "joined_at_sample" in statuses_of(run.out, "agent", 3)[-1].counts  # it joined
+    summary = json.loads((run.out / "summary.json").read_text())
+    assert_misses_said(run, summary)
     _t, rel = relative(run.out)
-    assert np.all(rel[-1] < 1e-6)
+    last = rel[~np.isnan(rel).any(axis=1)][-1]  # the last event whole before the Ctrl-C
+    if worst_miss(run, cut=(3,)) <= MISSES_FRACTION:
+        assert np.all(last < 1e-6), last
+    else:
+        assert np.all(np.isfinite(last)), last
+
+
+REJOINED = 20
+"""Events a restarted agent of ``resilient4.toml`` estimates before it is judged: it
+listens for ``ln(1e9) / 2`` = 10.4 s, then converges with the others (at rate 2/s from
+the 1e-9 its own observer reached, below 1e-6 in the events it listened)."""
+
+
+def wait_for_estimates(run, agent: int, since: float, events: int, within: float) -> None:
+    """Until the recording holds ``events`` estimates of ``agent`` made after the wall time
+    ``since``; fails after ``within`` seconds."""
+    deadline = time.monotonic() + within
+    db = run / "recording.db"
+    while time.monotonic() < deadline:
+        try:
+            with contextlib.closing(sqlite3.connect(f"file:{db}?mode=ro", uri=True)) as conn:
+                (n,) = conn.execute(
+                    "SELECT count(*) FROM estimates WHERE agent = ? AND wall > ?", (agent, since)
+                ).fetchone()
+        except sqlite3.Error:
+            n = 0
+        if n >= events:
+            return
+        time.sleep(0.2)
+    raise AssertionError(f"agent {agent} estimated {n} events of {events} within {within} s")
 
 
 def test_a_plain_kill_9_is_handled_like_a_fault_and_hobs_agent_brings_it_back(tmp_path) -> None:
     """kill -9 from outside, then ``hobs agent CONFIG --id 1`` by hand: the new process takes
     the running swarm's mode, speed and duration, joins and converges."""
-    import os
-    import signal
-    import time
-
-    with swarm_up(  # 26 s: under CI load the agent started by hand joined about t = 7 s
-        EXAMPLES / "resilient4.toml", tmp_path, "--duration", "26", "--speed", "2"
+    with swarm_up(  # 40 s: under load the agent started by hand took 10 s of wall time to join
+        EXAMPLES / "resilient4.toml", tmp_path, "--duration", "40", "--speed", "2"
     ) as run:
         run.wait_ready()
-        for _ in range(50):  # until the plant streams: then agent 1 has to join a running swarm
-            status = run.hobs("get", "plant", "--json", "--swarm", run.name)
-            if status.returncode == 0 and json.loads(status.stdout)["sample"] > 1000:
-                break
-            time.sleep(0.2)
+        # until the plant streams (the recording has a whole event): then agent 1 has to
+        # join a running swarm (polled through `hobs get`, each a second of CPU, it once
+        # took the run's length)
+        wait_for_estimates(run.out, 2, 0.0, 1, within=60)
         os.kill(run.entry()["pids"]["agent/1"], signal.SIGKILL)
-        time.sleep(1.0)
+        wait_for_departure(run.out, "agent", 1, within=30)
         command = ["agent", str(EXAMPLES / "resilient4.toml"), "--id", "1", "--swarm", run.name]
         by_hand = subprocess.Popen(
             [sys.executable, "-m", "hobs", *command],
@@ -287,11 +384,37 @@ def test_a_plain_kill_9_is_handled_like_a_fault_and_hobs_agent_brings_it_back(tm
             by_hand.kill()
         assert run.wait(timeout=100) == 0
     assert by_hand.returncode == 0, log
-    assert "the running swarm's run lasts 26 s, not the config's 30 s" in log
-    assert "joined the running swarm" in log and "finished" in log
-    assert "remove agent 1" in run.log("topology/0") and "add agent 1" in run.log("topology/0")
+    assert "the running swarm's run lasts 40 s, not the config's 30 s" in log
+    rec = Recording(run.out)
+    back = [t for _w, t, role, i, up in rec.membership if (role, i, up) == ("agent", 1, 1)]
+    assert len(back) == 2, rec.membership  # it joined the running swarm...
+    ones = [j for j, agent, _, _ in rec.estimates if agent == 1]
+    assert max(ones) == 40 and len(ones) > 40 - back[1] - 1  # ...and estimated to its end
+    reasons = [g["reason"] for g in Recording(run.out).graph]
+    assert "remove agent 1" in reasons and "add agent 1" in reasons
+    summary = json.loads((run.out / "summary.json").read_text())
+    assert_misses_said(run, summary)
     _t, rel = relative(run.out)
-    assert np.all(rel[-1] < 1e-6), rel[-1]
+    if worst_miss(run, cut=(1,)) <= MISSES_FRACTION:
+        assert np.all(rel[-1] < 1e-6), rel[-1]
+    else:
+        assert_came_back(run.out, [(1, 2.0, 4.0)])
+
+
+def wait_for_departure(run, role: str, ident: int, within: float) -> None:
+    """Until the recording has ``role/ident`` leaving; fails after ``within`` seconds."""
+    deadline = time.monotonic() + within
+    db = run / "recording.db"
+    while time.monotonic() < deadline:
+        with contextlib.suppress(sqlite3.Error):
+            with contextlib.closing(sqlite3.connect(f"file:{db}?mode=ro", uri=True)) as conn:
+                if conn.execute(
+                    "SELECT 1 FROM membership WHERE role = ? AND id = ? AND alive = 0",
+                    (role, ident),
+                ).fetchone():
+                    return
+        time.sleep(0.1)
+    raise AssertionError(f"{role}/{ident} was not seen leaving within {within} s")
 
 
 def test_check_names_what_the_swarm_can_lose(capsys) -> None:

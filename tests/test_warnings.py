@@ -437,7 +437,7 @@ def agent_statuses(run, **by_agent: list[tuple[int, int, int, int, int]]) -> Non
         for n, (awaited, missing, late, samples, predicted) in enumerate(processes, 1):
             counts = {"z_awaited": awaited, "samples": samples - predicted}
             counts |= {"samples_missing": predicted} if predicted else {}
-            status = {"role": "agent", "id": ident, "counts": counts}
+            status = {"role": "agent", "id": ident, "counts": counts, "missing_from": {}}
             status |= {"missing": missing, "late": late}
             last = n == len(processes)
             where = f"agent-{ident}.status{'' if last else f'.{n}'}.json"
@@ -497,8 +497,15 @@ def test_one_percent_of_misses_is_no_warning_and_lockstep_has_its_own(tmp_path, 
     """At 1% exactly nothing is said; in lockstep (whose iterations wait for every z) the
     samples that never came are ``samples_missing``, as before."""
     run = make_run(tmp_path / "run", sim, mode="realtime")
-    agent_statuses(run, a1=[(2700, 27, 27, 30000, 300)])
-    assert warnings_of(run) == []
+    agent_statuses(run, a1=[(2700, 27, 27, 30000, 300)], a2=[(0, 0, 0, 30000, 0)])
+    os.unlink(run / "logs" / "agent-2.status.json")  # a process that never awaited a z
+    (run / "logs" / "agent-2.status.json").write_text(
+        json.dumps({"role": "agent", "id": 2, "counts": {"samples": 30000}, "missing_from": {}}
+                   | {"missing": 0, "late": 0})
+    )  # fmt: skip
+    summary, _ = report_run(run)
+    assert summary["warnings"] == []
+    assert summary["misses"]["2"]["z_awaited"] == 0
     still = make_run(tmp_path / "lockstep", sim)
     agent_statuses(still, a1=[(0, 0, 0, 30000, 300)])
     summary, _ = report_run(still)

@@ -173,8 +173,8 @@ def agent_misses(run: Path, design: Design) -> dict[int, Misses | None]:
             try:
                 status = json.loads(path.read_text())
                 counts = status["counts"]
-                numbers = {
-                    "z_awaited": counts.get("z_awaited"),
+                numbers = {  # a status without missing_from is of a version that did not
+                    "z_awaited": counts.get("z_awaited", 0) if "missing_from" in status else None,
                     "z_missing": status["missing"],
                     "z_late": status["late"],
                     "samples": counts.get("samples", 0) + counts.get("samples_missing", 0),
