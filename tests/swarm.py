@@ -300,3 +300,42 @@ def swarm_up(
 def faults_done(summary: dict) -> list[str]:
     """What each injected fault did, without its time and pid: ``["kill agent/2"]``."""
     return [f.split(": ", 1)[1].split(" (")[0] for f in summary["faults_injected"]]
+
+
+def recorded(run: SwarmRun | Path, sql: str, params: tuple = ()) -> tuple | None:
+    """The first row of ``sql`` on the run's recording as it is now (None: no row, or the
+    recording not there yet)."""
+    import sqlite3
+
+    out = run.out if isinstance(run, SwarmRun) else run
+    db = out / "recording.db"
+    if not db.exists():
+        return None
+    try:
+        with contextlib.closing(sqlite3.connect(f"file:{db}?mode=ro", uri=True)) as conn:
+            return conn.execute(sql, params).fetchone()
+    except sqlite3.Error:
+        return None
+
+
+def wait_recorded(
+    run: SwarmRun | Path, sql: str, params: tuple = (), *, within: float, what: str
+) -> tuple:
+    """Until ``sql`` has a row on the run's recording (the row); fails after ``within``
+    seconds, saying ``what`` was awaited."""
+    deadline = time.monotonic() + within
+    while time.monotonic() < deadline:
+        row = recorded(run, sql, params)
+        if row is not None and row[0] is not None:
+            return row
+        time.sleep(0.05)
+    raise AssertionError(f"not recorded within {within} s: {what}")
+
+
+def wait_simulated(run: SwarmRun | Path, t: float, within: float) -> float:
+    """Until the recorded truth reaches simulated time ``t``: the run's own clock, which
+    a loaded machine slows down but never makes skip (the time reached)."""
+    row = wait_recorded(
+        run, "SELECT max(t) FROM truth HAVING max(t) >= ?", (t,), within=within, what=f"t = {t}"
+    )
+    return float(row[0])
