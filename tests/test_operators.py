@@ -94,10 +94,15 @@ def test_two_swarm_ups_of_one_name_at_the_same_moment_one_runs(tmp_path, secure)
             time.sleep(0.05)
         loser, winner = (first, second) if first.process.poll() is not None else (second, first)
         assert loser.wait(timeout=10) == 2
-        assert "".join(loser.stderr) == (
+        # the winner's run directory is named once its registry entry is written, which
+        # the loser may come before
+        said = "".join(loser.stderr)
+        where = f", run directory {winner.out}"
+        assert said in (
             f"hobs: error: a swarm named {name!r} is already running here (launcher pid "
-            f"{winner.process.pid}); give --swarm NAME\n"
-        )
+            f"{winner.process.pid}{w}); give --swarm NAME\n"
+            for w in ("", where)
+        ), said
         winner.wait_ready()
         listed = [
             json.loads(line) for line in winner.hobs("swarm", "list", "--json").stdout.splitlines()
