@@ -491,3 +491,49 @@ def test_a_rogue_peer_flooding_every_key_changes_no_estimate(tmp_path, monkeypat
             status.rejected,
         )
         assert status.counts.get("samples_missing", 0) == 0  # an overtaken block waited
+
+
+@pytest.mark.exact
+def test_lockstep_a_fault_due_while_the_plant_is_down_waits_for_the_plants_restart(
+    tmp_path,
+) -> None:
+    """``hobs soak`` seed 3 (resilient4, lockstep): the plant killed at 4.81 s, the recorder
+    killed at 6.44 s and the plant started again at 6.49 s. Time stands still while the
+    plant is down, so the recorder's kill waited for a time that never came and the run
+    ended stalled; and the restarted recorder had neither its own kill in ``faults`` nor
+    its departure in ``membership``. The plant's restart is done at once now, the faults
+    before it keep their times, and the recorder asks the launcher what it missed."""
+    faults = """
+[[faults]]
+at = 4.81
+kill_plant = true
+
+[[faults]]
+at = 6.44
+kill_recorder = true
+
+[[faults]]
+at = 6.49
+restart_plant = true
+
+[[faults]]
+at = 7.1
+restart_recorder = true
+"""
+    config = write_config(tmp_path, "resilient4", faults, 27.0)
+    with swarm_up(config, tmp_path, "--mode", "lockstep") as run:
+        assert run.wait(timeout=100) == 0, "".join(run.stderr)
+    summary = json.loads((run.out / "summary.json").read_text())
+    assert [w["kind"] for w in summary["warnings"] if w["kind"] == "stalled"] == []
+    rec = Recording(run.out)
+    done = [(kind, detail.split(" (")[0]) for _w, _t, kind, detail in rec.faults]
+    assert [d for d in done if d[0] in ("kill", "restart")] == [
+        ("kill", "kill plant/0"),
+        ("restart", "restart plant/0"),
+        ("kill", "kill recorder/0"),
+        ("restart", "restart recorder/0"),
+    ]
+    recorder = [alive for _w, _t, role, _i, alive in rec.membership if role == "recorder"]
+    assert recorder[:3] == [1, 0, 1]  # it came, was killed, came back
+    _t, rel = relative(run.out)
+    assert np.all(rel[-1] < 1e-6), rel[-1]

@@ -194,6 +194,7 @@ def serve(port: Port, swarm: Swarm) -> None:
     port.subscribe(keys.clock, Clock, lambda c: swarm.clock.on_clock(c.t, c.wall0, c.k))
     port.watch(swarm.on_member)
     port.queryable(keys.launcher, lambda request: on_request(swarm, request), LauncherRequest)
+    port.queryable(keys.fault, swarm.on_fault_query)
     port.serve_status(
         lambda common: LauncherStatus(
             **{**common, "mode": swarm.mode},

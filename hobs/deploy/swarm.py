@@ -48,13 +48,14 @@ from hobs.deploy.remote import RemoteChild, Ssh
 from hobs.errors import HobsError
 from hobs.files import write_atomic
 from hobs.node import session
-from hobs.node.port import Port
+from hobs.node.port import Port, Request
 from hobs.node.runtime import EXIT_CANNOT_WRITE, EXIT_REJOIN
 from hobs.protocol import access
 from hobs.protocol.control import (
     AgentStatus,
     FaultRecord,
     HoldFor,
+    MembershipSeen,
     MemberState,
     Partition,
     PlantStatus,
@@ -631,8 +632,13 @@ class Swarm:
         """Members whose token is alive now."""
         self.sim_time = 0.0
         self.faults_done: list[str] = []
+        self.fault_records: list[FaultRecord] = []
+        """Every ``FaultRecord`` published, for a recorder that asks (``on_fault_query``)."""
+        self.membership_seen: list[MembershipSeen] = []
+        """Every token that came or went, as seen here, for a recorder that asks."""
         self.pending_restart = False
-        """A scripted restart of the plant is due: the run is not over while it is down."""
+        """A scripted restart of the plant is still to come: the run is not over while the
+        plant is down."""
         self.acting = 0
         """Faults being carried out right now (the clock may stand still meanwhile)."""
         self.warnings: list[dict[str, Any]] = []
@@ -653,6 +659,7 @@ class Swarm:
         if alive:
             self.seen.add(name)
         self.alive[name] = alive
+        self.membership_seen.append(MembershipSeen(role, ident, alive, time.time(), self.clock.t))
         self.changes.notify()
 
     def is_up(self) -> bool:
@@ -1085,7 +1092,15 @@ class Swarm:
     def publish_fault(self, fault: Fault, detail: str, wall: float) -> None:
         """``FaultRecord`` on ``fault`` at the fault's simulated time (for the recording)."""
         record = FaultRecord(fault.action, fault.target, detail, wall, self.sim_time)
+        self.fault_records.append(record)
         self.port.publish(self.keys.fault, record, t=self.sim_time)
+
+    def on_fault_query(self, request: Request) -> None:
+        """Every fault done so far and every token seen coming or going, one reply each: a
+        recorder started again records what it was not there to hear (its own kill and end,
+        at least)."""
+        for record in [*self.fault_records, *self.membership_seen]:
+            request.reply(self.keys.fault, record)
 
     async def statuses(self) -> dict[str, ProcessStatus]:
         return await self.port.statuses(timeout=SETTLE_QUERY)
@@ -1165,15 +1180,23 @@ class Swarm:
         while pending:
             k = self.sample_of(pending[0].at)
             batch = [f for f in pending if self.sample_of(f.at) == k]
-            pending = pending[len(batch) :]
-            on_plant = any(f.target == "plant/0" and f.action in ("restart", "cont") for f in batch)
             self.pending_restart = any(
-                f.target == "plant/0" and f.action == "restart" for f in batch
+                f.target == "plant/0" and f.action == "restart" for f in pending
             )
+            early = None
             while not self._reached(batch[0].at, k):
-                if on_plant and self.mode == "lockstep" and not self.plant_streaming():
-                    break
+                if self.mode == "lockstep" and not self.plant_streaming():
+                    early = next((f for f in pending if _brings_back_the_plant(f)), None)
+                    if early is not None:
+                        break
                 await clock.until(batch[0].at)
+            if early is not None:
+                # time stands still while the plant is down: what brings it back is done
+                # now, and the faults before it keep their times, which come after it
+                batch, k = [early], self.sample_of(early.at)
+                pending.remove(early)
+            else:
+                pending = pending[len(batch) :]
             held = self.mode == "lockstep" and self.plant_streaming() and clock.k == k
             if held:
                 await self.quiesce(k)
@@ -1367,6 +1390,10 @@ def _gone(pid: int | None) -> bool:
 def _agent(status: dict[str, ProcessStatus], name: str) -> AgentStatus | None:
     s = status.get(name)
     return s if isinstance(s, AgentStatus) else None
+
+
+def _brings_back_the_plant(fault: Fault) -> bool:
+    return fault.target == "plant/0" and fault.action in ("restart", "cont")
 
 
 class FaultClock:

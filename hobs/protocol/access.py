@@ -66,7 +66,7 @@ TABLE: tuple[Row, ...] = (
     Row("topology/command", (QUERYABLE,), "topology", ("operator",)),
     Row("alive/{member}", (TOKEN,), OWN_MEMBER, (EVERYONE,)),
     Row("status/{member}", (QUERYABLE,), OWN_MEMBER, (EVERYONE,)),
-    Row("fault", (PUT,), "launcher", ("recorder", *HUMANS)),
+    Row("fault", (PUT, QUERYABLE), "launcher", ("recorder", *HUMANS)),
     Row("control/network", (PUT,), "launcher", (AGENTS, "recorder", *HUMANS)),
     Row("control/launcher", (QUERYABLE,), "launcher", ("operator",)),
     Row("control/plant", (PUT,), "launcher", ("plant", "recorder", *HUMANS)),

@@ -160,6 +160,22 @@ class FaultRecord:
 
 
 @dataclass(frozen=True)
+class MembershipSeen:
+    """``fault`` (an answer to a query): a member's token coming or going as the launcher
+    saw it, at ``wall`` (Unix seconds) and simulated time ``t``; for a recorder started
+    again, which was not there to see what happened meanwhile (its own end, at least)."""
+
+    KIND: ClassVar[str] = "membership_seen"
+    SENDERS: ClassVar[tuple[str, ...]] = ("launcher/0",)
+    CONTROL: ClassVar[bool] = True
+    role: str
+    ident: int
+    alive: bool
+    wall: float
+    t: float
+
+
+@dataclass(frozen=True)
 class Joined:
     """``agent/<i>/joined``: a joining agent sends its own ``z`` from event ``sends_from`` on
     (wait for it from there). On a key only agent ``i`` may write: said as a query's

@@ -30,7 +30,7 @@ from hobs.errors import HobsError
 from hobs.node.port import Port
 from hobs.node.runtime import EXIT_REJOIN, HEARTBEAT
 from hobs.node.session import LEASE_MS
-from hobs.protocol.control import FaultRecord, RecorderStatus
+from hobs.protocol.control import FaultRecord, MembershipSeen, RecorderStatus
 from hobs.protocol.messages import Clock, Estimate, GraphUpdate, Truth
 from hobs.recorder.live import Live, Sink
 from hobs.recorder.store import FILENAME, Store, describe, vector
@@ -96,6 +96,11 @@ class Recorder:
             self.store = Store(path, MAX_UNWRITTEN)
             seen = self.store.recorded_estimates()
             self.graph_seen = self.store.recorded_graph()
+            self.faults_seen = self.store.recorded_faults()
+            latest = self.store.latest_wall() if existed else None
+            self.away = None if latest is None else (latest, time.time())
+            """Between the recording's last row and this process's start (wall): what a
+            recorder started again was not there to see."""
             until = self.store.recorded_until()
         except (sqlite3.Error, OSError) as exc:
             verb = "open" if existed else "create"
@@ -396,9 +401,28 @@ class Recorder:
     def on_fault(self, fault: FaultRecord) -> None:
         """A fault the launcher injected: when it acted (``wall``, same host) and, in
         simulated time, when it was heard."""
+        if (fault.wall, fault.action, fault.detail) in self.faults_seen:
+            return
+        self.faults_seen.add((fault.wall, fault.action, fault.detail))
         t = self.sim_time() if fault.t is None else fault.t
         self._add("faults", (fault.wall, t, fault.action, fault.detail))
         self._queued()
+
+    async def _query_faults(self) -> None:
+        """What happened before this recorder could hear it (it was killed, or started
+        late), from the launcher (none on a hand-started swarm): every fault it lacks, and
+        for a recorder started again the tokens that came and went between the recording's
+        last row and its own start."""
+        kinds = (FaultRecord, MembershipSeen)
+        for answer in await self.port.query(self.port.keys.fault, kinds, timeout=1.0):
+            with self.port.lock:
+                if isinstance(answer, FaultRecord):
+                    self.on_fault(answer)
+                elif self.away is not None and self.away[0] < answer.wall < self.away[1]:
+                    row = (answer.wall, answer.t, answer.role, answer.ident, int(answer.alive))
+                    self._add("membership", row)
+        with self.port.lock:
+            self._queued()
 
     def on_alive(self, role: str, ident: int, alive: bool) -> None:
         if role in ("cli", "launcher"):
@@ -429,6 +453,7 @@ class Recorder:
         port.on_pause(self.on_resumed)
         port.serve_status(self.status)
         await self._query_graph()
+        await self._query_faults()
         with port.lock:
             self.flush()
         port.ready()

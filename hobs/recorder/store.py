@@ -267,6 +267,19 @@ class Store:
         rows = self.conn.execute(f"SELECT {columns} FROM graph")
         return {int(row[0]): tuple(row) for row in rows}
 
+    def recorded_faults(self) -> set[tuple]:
+        """The faults already in the file, as ``(wall, kind, detail)`` (a restarted recorder
+        that asks the launcher for every fault records each once)."""
+        return {tuple(row) for row in self.conn.execute("SELECT wall, kind, detail FROM faults")}
+
+    def latest_wall(self) -> float | None:
+        """The latest wall time of a row in the file (None: none)."""
+        walls = [
+            self.conn.execute(f"SELECT max(wall) FROM {table}").fetchone()[0]
+            for table in ("estimates", "membership", "faults")
+        ]
+        return max((w for w in walls if w is not None), default=None)
+
     def recorded_until(self) -> float:
         """The latest simulated time in the file (0 for a new one): where a restarted
         recorder's clock stands until it hears the swarm's."""
