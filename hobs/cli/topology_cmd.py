@@ -19,7 +19,8 @@ from hobs.cli.client import (
 from hobs.cli.common import Formatter
 from hobs.deploy import member
 from hobs.errors import HobsError
-from hobs.protocol.control import Command, CommandReply
+from hobs.protocol.control import Command
+from hobs.topology import client
 
 USAGE = """\
 hobs topology CONFIG [--mode ...]                   run the topology controller
@@ -126,10 +127,9 @@ async def send(op: str, args: argparse.Namespace) -> int:
         if "topology/0" not in await wait_for(port, {"topology/0"}, args.timeout):
             raise HobsError(f"swarm {swarm!r} has no topology controller answering")
         command = Command(op, args.agent, neighbors, args.at, args.force)
-        replies = await port.query(port.keys.command, CommandReply, command, args.timeout)
-    if not replies:
+        reply = await client.send(port, command, args.timeout)
+    if reply is None:
         raise HobsError("the topology controller did not answer")
-    reply = replies[0]
     if args.json:
         answer = {"ok": reply.ok, "op": op, "agent": args.agent, "neighbors": neighbors}
         print(json.dumps(answer | {"at": reply.at, "message": reply.message}))
