@@ -26,6 +26,7 @@ from pydantic import (
     field_validator,
     model_validator,
 )
+from pydantic_core import InitErrorDetails, PydanticCustomError
 
 from hobs.errors import ConfigError
 
@@ -166,6 +167,10 @@ FAULT_ACTIONS = (
     "restart",
     "stop",
     "cont",
+    "kill_router",
+    "restart_router",
+    "stop_router",
+    "cont_router",
     "kill_plant",
     "restart_plant",
     "kill_topology",
@@ -173,17 +178,34 @@ FAULT_ACTIONS = (
     "kill_recorder",
     "restart_recorder",
     "partition",
+    "topology",
 )
+RouterId = Annotated[int, BeforeValidator(_not_bool), Field(ge=0)]
+
+
+def _given(value: object) -> bool:
+    """Whether a fault's action field is set (``kill_router = 0`` is, ``kill_plant = false``
+    is not)."""
+    return value is not None and value is not False
 
 
 class FaultConfig(_Model):
-    """One scripted fault at simulated time ``at``: exactly one action."""
+    """One scripted fault at simulated time ``at``: exactly one action.
+
+    ``topology`` is a runtime command to the topology controller, as ``hobs topology
+    set|remove|add`` sends it: on ``agent``, with ``neighbors`` (set only), taking effect at
+    ``effective`` (its ``--at``; default: the first window the controller can still change),
+    ``force`` as its ``--force``."""
 
     at: Seconds
     kill: int | None = None
     restart: int | None = None
     stop: int | None = None
     cont: int | None = None
+    kill_router: RouterId | None = None
+    restart_router: RouterId | None = None
+    stop_router: RouterId | None = None
+    cont_router: RouterId | None = None
     kill_plant: bool = False
     restart_plant: bool = False
     kill_topology: bool = False
@@ -192,23 +214,71 @@ class FaultConfig(_Model):
     restart_recorder: bool = False
     partition: list[list[int]] | None = None
     until: Seconds | None = None
+    topology: Literal["set", "remove", "add"] | None = None
+    agent: int | None = None
+    neighbors: list[int] | None = None
+    effective: Seconds | None = None
+    force: bool = False
 
     @model_validator(mode="after")
     def _one_action(self) -> FaultConfig:
-        given = [a for a in FAULT_ACTIONS if getattr(self, a) not in (None, False)]
+        given = [a for a in FAULT_ACTIONS if _given(getattr(self, a))]
         if len(given) != 1:
             raise ValueError(
-                "give exactly one action: kill, restart, stop, cont (= agent), kill_plant, restart_plant, "
-                "kill_topology, restart_topology, kill_recorder, restart_recorder (= true) or partition"
+                "give exactly one action: kill, restart, stop, cont (= agent), kill_router, "
+                "restart_router, stop_router, cont_router (= router id), kill_plant, "
+                "restart_plant, kill_topology, restart_topology, kill_recorder, "
+                "restart_recorder (= true), partition or topology (= set, remove or add)"
                 + (f" (found {', '.join(given)})" if given else "")
             )
         if self.partition is not None and (self.until is None or self.until <= self.at):
             raise ValueError("a partition needs until, later than at")
+        wrong = self._command_problems()
+        if wrong:  # each under its own field, as pydantic's own errors are
+            raise ValidationError.from_exception_data(
+                type(self).__name__,
+                [
+                    InitErrorDetails(type=error, loc=(name,), input=getattr(self, name))
+                    for name, error in wrong
+                ],
+            )
         return self
+
+    def _command_problems(self) -> list[tuple[str, PydanticCustomError]]:
+        """What is wrong with the fields of a ``topology`` command, field by field: the
+        ones it needs missing, the ones only it takes given to another action."""
+        op = self.topology
+        wrong: list[tuple[str, PydanticCustomError]] = []
+
+        def missing(name: str, what: str) -> None:
+            wrong.append((name, PydanticCustomError("missing", f"required with {what}")))
+
+        def bad(name: str, reason: str) -> None:
+            wrong.append((name, PydanticCustomError("value_error", reason)))
+
+        if op is None:
+            for name, why in (
+                ("agent", "a command about that agent"),
+                ("neighbors", "the new N_i"),
+                ("effective", "when the command takes effect"),
+                ("force", "apply even if not strongly connected"),
+            ):
+                if _given(getattr(self, name)):
+                    bad(name, f"only with topology ({why})")
+            return wrong
+        if self.agent is None:
+            missing("agent", f"topology = '{op}' (the agent it is about)")
+        if op == "set" and self.neighbors is None:
+            missing("neighbors", "topology = 'set' (the new N_i)")
+        if op != "set" and self.neighbors is not None:
+            bad("neighbors", "only with topology = 'set'")
+        if self.effective is not None and not self.effective > self.at:
+            bad("effective", f"must be later than at = {self.at:g} s, not {self.effective:g} s")
+        return wrong
 
     @property
     def action(self) -> str:
-        return next(a for a in FAULT_ACTIONS if getattr(self, a) not in (None, False))
+        return next(a for a in FAULT_ACTIONS if _given(getattr(self, a)))
 
 
 NAME = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
@@ -329,6 +399,8 @@ def problems(exc: ValidationError, source: str = "the config") -> ConfigError:
 
 def _reason(err: dict) -> str:
     reason = _MESSAGES.get(err["type"], err["msg"])
+    if err["type"] == "missing" and err["msg"].startswith("required with"):
+        reason = err["msg"]  # required only together with another field: which
     if err["type"] == "string_pattern_mismatch" and tuple(err["loc"]) == ("name",):
         reason = "must be 1 to 64 letters, digits, '-' or '_' (it names the swarm's Zenoh keys)"
     return reason.removeprefix("Value error, ")

@@ -127,9 +127,15 @@ def test_only_the_plant_the_topology_and_the_launcher_write_their_keys() -> None
 
 
 def test_only_the_operator_gives_orders_and_the_observer_never_sees_the_truth() -> None:
-    for key in ("hobs/s/control/launcher", "hobs/s/topology/command"):
-        askers = {s for s in access.subjects(4) if key in _allowed(4, s, "ingress", "query")}
-        assert askers == {"operator"}
+    askers = {
+        key: {s for s in access.subjects(4) if key in _allowed(4, s, "ingress", "query")}
+        for key in ("hobs/s/control/launcher", "hobs/s/topology/command")
+    }
+    # the launcher sends the scripted topology commands, as the operator's hobs topology does
+    assert askers == {
+        "hobs/s/control/launcher": {"operator"},
+        "hobs/s/topology/command": {"operator", "launcher.0"},
+    }
     observer = _allowed(4, "observer", "ingress", "declare_subscriber")
     assert "hobs/s/plant/truth" not in observer and not any("plant/y" in k for k in observer)
     assert {"hobs/s/agent/*/estimate", "hobs/s/agent/*/z/*/*", "hobs/s/topology/graph"} <= observer

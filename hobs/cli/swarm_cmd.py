@@ -35,6 +35,7 @@ from hobs.recorder.live import DEFAULT_HOST, DEFAULT_PORT
 if TYPE_CHECKING:
     from hobs.core.design import Design
     from hobs.core.theory import Constants
+    from hobs.deploy.deployment import Deployment
     from hobs.deploy.faults import Fault
     from hobs.deploy.launcher import Outcome
     from hobs.deploy.monitor import Monitor
@@ -274,6 +275,7 @@ def run_up(args: argparse.Namespace) -> int:
         scripted += [fault_module.from_cli(flag, text, design.m) for text in getattr(args, flag)]
     network = cfg.network.model_dump(by_alias=True)
     network.update({f: getattr(args, f) for f in NETWORK_FLAGS if getattr(args, f) is not None})
+    deployed, links = _layout(args, design.m, scripted)
     name = design.name if args.swarm is None else args.swarm
     try:
         check_swarm(name)
@@ -290,7 +292,36 @@ def run_up(args: argparse.Namespace) -> int:
         if not args.deploy:  # elsewhere the recorder says so, if it cannot listen there
             live.check_free(*args.foxglove)
     constants = analyze_and_warn(design)
-    return asyncio.run(up(args, design, constants, name, scripted, network))
+    return asyncio.run(up(args, design, constants, name, scripted, network, deployed, links))
+
+
+def _layout(
+    args: argparse.Namespace, m: int, scripted: list[Fault]
+) -> tuple[Deployment | None, str]:
+    """``(deployment, links)``: the hosts ``--deploy`` names and how members are linked,
+    checked before anything is made, with the scripted faults on routers the layout has."""
+    from hobs.deploy import deployment
+    from hobs.deploy import faults as fault_module
+    from hobs.deploy.swarm import router_count
+
+    deployed = None
+    if args.deploy:
+        try:
+            deployed = deployment.load(args.deploy, m)
+        except HobsError as exc:
+            raise HobsError(f"--deploy {args.deploy}: {exc}") from None
+        if args.links == "hub":  # what the arguments say before what the machine has
+            raise HobsError(
+                "--links hub: a deployment file places its routers itself (router = true on a host)"
+            )
+    links = links_of(args.links, m, deployed is not None)
+    fault_module.check_routers(scripted, router_count(deployed, links))  # the config first
+    if deployed is not None:
+        try:
+            deployment.check_here(deployed, args.deploy)
+        except HobsError as exc:
+            raise HobsError(f"--deploy {args.deploy}: {exc}") from None
+    return deployed, links
 
 
 async def up(
@@ -300,6 +331,8 @@ async def up(
     name: str,
     scripted: list[Fault],
     network: dict[str, Any],
+    deployed: Deployment | None,
+    links: str,
 ) -> int:
     """Lay out the run, launch it (``hobs.deploy.launcher``) with the live view, and print
     its summary."""
@@ -313,22 +346,6 @@ async def up(
     interrupted = asyncio.Event()
     for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
         loop.add_signal_handler(sig, interrupted.set)
-    deployed = None
-    if args.deploy:
-        from hobs.deploy import deployment
-
-        try:
-            deployed = deployment.load(args.deploy, design.m)
-        except HobsError as exc:
-            raise HobsError(f"--deploy {args.deploy}: {exc}") from None
-        if args.links == "hub":  # what the arguments say before what the machine has
-            raise HobsError(
-                "--links hub: a deployment file places its routers itself (router = true on a host)"
-            )
-        try:
-            deployment.check_here(deployed, args.deploy)  # before anything is made
-        except HobsError as exc:
-            raise HobsError(f"--deploy {args.deploy}: {exc}") from None
     user = _user(name)
     out = (
         rundir.claim(args.out, args.force, user=user, swarm=name)
@@ -338,7 +355,7 @@ async def up(
     plan = Plan(Path(args.config), design, name, args.mode, args.speed, out, network, scripted)
     plan.secure = not args.insecure
     plan.deployment = deployed
-    plan.links = links_of(args.links, design.m, deployed is not None)
+    plan.links = links
     plan.foxglove = args.foxglove
     fork = args.spawn == "fork" and deployed is None
     forks = ForkServer(out / "logs" / "forkserver.log") if fork else None

@@ -1,19 +1,24 @@
 """Scripted faults: what happens to which process at which simulated time.
 
 From the config (``[[faults]]``) or the command line (``--kill 2@8``). Targets are members:
-``agent/<i>``, ``plant/0``, ``topology/0``, ``recorder/0``; a partition is two faults, one
-that splits the agents into groups and one that heals it.
+``agent/<i>``, ``router/<n>``, ``plant/0``, ``topology/0``, ``recorder/0``; a partition is
+two faults, one that splits the agents into groups and one that heals it; a ``topology``
+fault is a runtime command sent to ``topology/0``, as ``hobs topology set|remove|add`` sends
+it.
 """
 
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from hobs.config import Config, FaultConfig
 from hobs.errors import ConfigError, HobsError
+from hobs.protocol.control import Command
+from hobs.topology.client import describe
 
 AGENT_ACTIONS = ("kill", "restart", "stop", "cont")
+ROUTER_ACTIONS = {f"{action}_router": action for action in AGENT_ACTIONS}
 PROCESS_ACTIONS = {
     "kill_plant": ("kill", "plant/0"),
     "restart_plant": ("restart", "plant/0"),
@@ -28,11 +33,17 @@ PROCESS_ACTIONS = {
 class Fault:
     at: float
     action: str
-    """``kill``, ``restart``, ``stop`` (SIGSTOP), ``cont`` (SIGCONT), ``partition`` or ``heal``."""
+    """``kill``, ``restart``, ``stop`` (SIGSTOP), ``cont`` (SIGCONT), ``partition``, ``heal``
+    or ``topology`` (``command`` to the topology controller)."""
     target: str
     groups: tuple[tuple[int, ...], ...] | None = None
+    command: Command | None = None
+    source: str = field(default="", compare=False)
+    """Where it was asked for (``faults[3].kill_router``, ``--kill``): what an error names."""
 
     def describe(self) -> str:
+        if self.action == "topology" and self.command is not None:
+            return f"topology {describe(self.command)}"
         if self.action == "partition":
             return "partition " + " | ".join(",".join(map(str, g)) for g in self.groups)
         if self.action == "heal":
@@ -76,19 +87,57 @@ def from_config(config: Config) -> list[Fault]:
     return sorted(out, key=lambda f: f.at)
 
 
-def _expand(f: FaultConfig, m: int, field: str) -> list[Fault]:
+def _expand(f: FaultConfig, m: int, where: str) -> list[Fault]:
     action = f.action
+    source = f"{where}.{action}"
     if action in AGENT_ACTIONS:
-        return [Fault(f.at, action, member(str(getattr(f, action)), m, f"{field}.{action}"))]
+        target = member(str(getattr(f, action)), m, source)
+        return [Fault(f.at, action, target, source=source)]
+    if action in ROUTER_ACTIONS:
+        target = f"router/{getattr(f, action)}"
+        return [Fault(f.at, ROUTER_ACTIONS[action], target, source=source)]
     if action in PROCESS_ACTIONS:
         what, target = PROCESS_ACTIONS[action]
-        return [Fault(f.at, what, target)]
+        return [Fault(f.at, what, target, source=source)]
+    if action == "topology":
+        for name, labels in (("agent", [f.agent]), ("neighbors", f.neighbors or [])):
+            _check_agents(labels, m, f"{where}.{name}")
+        command = Command(f.topology, f.agent, f.neighbors, f.effective, f.force)
+        return [Fault(f.at, "topology", "topology/0", command=command, source=source)]
     groups = tuple(tuple(sorted(set(g))) for g in f.partition)
     for g in groups:
-        for a in g:
-            if not 1 <= a <= m:
-                raise ConfigError(f"{field}.partition", f"{a} is not an agent (agents are 1..{m})")
-    return [Fault(f.at, "partition", "network", groups), Fault(f.until, "heal", "network")]
+        _check_agents(g, m, source)
+    return [
+        Fault(f.at, "partition", "network", groups, source=source),
+        Fault(f.until, "heal", "network", source=source),
+    ]
+
+
+def _check_agents(labels: list[int] | tuple[int, ...], m: int, where: str) -> None:
+    for a in labels:
+        if not 1 <= a <= m:
+            raise ConfigError(where, f"{a} is not an agent (agents are 1..{m})")
+
+
+def check_routers(faults: list[Fault], routers: int) -> None:
+    """Raise ``ConfigError`` naming the first fault on a router a swarm with ``routers``
+    routers does not have: said before anything is made, not found out as the fault acts."""
+    for f in faults:
+        role, _, ident = f.target.partition("/")
+        if role != "router" or int(ident) < routers:
+            continue
+        if routers == 0:
+            has = (
+                "it has no routers (they come with --links hub, or router = true on a host "
+                "of a deployment file)"
+            )
+        elif routers == 1:
+            has = "its only router is router/0"
+        else:
+            has = f"its routers are router/0..router/{routers - 1}"
+        raise ConfigError(
+            f.source or f.describe(), f"{f.target} is not a member of this swarm: {has}"
+        )
 
 
 def not_simulated(faults: list[Fault]) -> list[dict[str, object]]:
@@ -121,4 +170,4 @@ def from_cli(action: str, text: str, m: int) -> Fault:
         )
     if not at >= 0:
         raise HobsError(f"--{action}: {text!r}: the time must be seconds >= 0, not {at:g}")
-    return Fault(at, action, member(match.group(1), m, f"--{action}"))
+    return Fault(at, action, member(match.group(1), m, f"--{action}"), source=f"--{action}")

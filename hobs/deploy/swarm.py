@@ -14,8 +14,11 @@ kill (SIGKILL), stop and cont (SIGSTOP, SIGCONT), restart (kill if alive, then s
 on a fresh port), and network partitions (``Partition`` on ``control/network``); each is
 published as a ``FaultRecord`` on ``fault`` for the recording. In lockstep a scripted fault
 acts at its sample exactly (``run_faults``: the plant holds there, ``Release`` lets it go
-on). An agent or the recorder that exits with ``EXIT_REJOIN`` (it was cut off) is started again at once
-(in lockstep after a ``HoldFor`` it, so that the plant waits for it).
+on). A scripted ``topology`` fault is the ``Command`` ``hobs topology set|remove|add``
+sends, asked of ``topology/0`` the same way (``hobs.topology.client``); the controller's
+answer, accepted or refused and why, is what the fault did. An agent or the recorder that
+exits with ``EXIT_REJOIN`` (it was cut off) is started again at once (in lockstep after a
+``HoldFor`` it, so that the plant waits for it).
 
 Processes are started through a ``Spawner``: ``ProcessSpawner`` (OS processes and the
 guardian) in ``hobs swarm up``, an in-memory one in the launcher's unit tests.
@@ -65,6 +68,7 @@ from hobs.protocol.control import (
     TopologyStatus,
 )
 from hobs.protocol.keys import Keys
+from hobs.topology import client
 
 log = logging.getLogger("hobs")
 
@@ -122,6 +126,9 @@ before starting the new one."""
 RESTART_UP = 30.0
 """Seconds a restart waits at most for the new process's token (as long as a member has to
 come up at the start); meanwhile the fault is under way, so no stall is declared."""
+COMMAND_TIMEOUT = 2.0
+"""Seconds a scripted ``topology`` command waits for the controller's answer (it answers at
+once; none by then: the fault was not carried out)."""
 COMMANDS = {
     "recorder": "record",
     "topology": "topology",
@@ -287,6 +294,14 @@ class ProcessSpawner:
 
 
 # -- the layout -----------------------------------------------------------------------
+def router_count(deployment: Deployment | None, links: str) -> int:
+    """The Zenoh routers of a swarm laid out so: a deployment's (``router = true`` hosts),
+    one for a hub (``Plan.links``), none for a mesh on this machine."""
+    if deployment is not None:
+        return deployment.routers
+    return 1 if links == "hub" else 0
+
+
 @dataclass
 class Plan:
     """What runs where: the run directory, each member's endpoint and command line, the
@@ -361,7 +376,7 @@ class Plan:
         designs.write(self.design, self.config.read_text(), out)
         d = self.deployment
         hosts = (*creds.HOSTS, *(d.addresses if d else ()))
-        routers = d.routers if d else 1 if self.links == "hub" else 0
+        routers = router_count(d, self.links)
         if self.secure and not creds.usable(out, self.swarm, self.design.m, hosts, routers):
             creds.init(out, self.swarm, self.design.m, hosts, force=True, routers=routers)
         roles = (
@@ -988,6 +1003,18 @@ class Swarm:
             groups = [list(g) for g in fault.groups] if fault.groups else None
             self.port.publish(self.keys.network, Partition(groups), t=self.sim_time)
             done = fault.describe()
+        elif fault.action == "topology":
+            topology = self.members["topology/0"]
+            if not topology.running:
+                return Acted(False, self._not_running(topology))
+            if topology.stopped:
+                return Acted(False, f"{topology.name} is stopped")
+            assert fault.command is not None
+            reply = await client.send(self.port, fault.command, COMMAND_TIMEOUT)
+            if reply is None:
+                return Acted(False, f"{topology.name} did not answer")
+            # a refusal is the controller's answer, not a failure to carry the fault out
+            done = f"{fault.describe()}: {'accepted' if reply.ok else 'refused'}: {reply.message}"
         else:
             member = self.members.get(fault.target)
             if member is None:

@@ -63,7 +63,7 @@ TABLE: tuple[Row, ...] = (
     Row("agent/{i}/estimate", (PUT, QUERYABLE), OWN_AGENT, (AGENTS, "plant", *_ALL_READ, *HUMANS)),
     Row("agent/{i}/joined", (PUT,), OWN_AGENT, (AGENTS, *_ALL_READ, *HUMANS)),
     Row("topology/graph", (PUT, QUERYABLE), "topology", (AGENTS, *_ALL_READ, *HUMANS)),
-    Row("topology/command", (QUERYABLE,), "topology", ("operator",)),
+    Row("topology/command", (QUERYABLE,), "topology", ("operator", "launcher")),
     Row("alive/{member}", (TOKEN,), OWN_MEMBER, (EVERYONE,)),
     Row("status/{member}", (QUERYABLE,), OWN_MEMBER, (EVERYONE,)),
     Row("fault", (PUT, QUERYABLE), "launcher", ("recorder", *HUMANS)),
