@@ -665,6 +665,9 @@ class Swarm:
         """Lockstep: the scripted holds released so far (in the launcher's status)."""
         self._iterations: dict[str, int] = {}
         self._tasks: set[asyncio.Task] = set()
+        self.unheard: list[FaultRecord] | None = None
+        """A hub whose router a fault took down: the fault records made since, which nobody
+        could hear; sent once the recorder is heard again (None: the hub is up)."""
         self._deadline_caught_up = False
 
     # -- what the port delivers ----------------------------------------------------------
@@ -675,6 +678,8 @@ class Swarm:
             self.seen.add(name)
         self.alive[name] = alive
         self.membership_seen.append(MembershipSeen(role, ident, alive, time.time(), self.clock.t))
+        if alive and name == "recorder/0":
+            self._hub_back()
         self.changes.notify()
 
     def is_up(self) -> bool:
@@ -1019,6 +1024,11 @@ class Swarm:
             member = self.members.get(fault.target)
             if member is None:
                 return Acted(False, f"no member {fault.target}")
+            cuts = fault.action == "restart" or (
+                fault.action in ("kill", "stop") and member.running
+            )
+            if self._hub_router(member.name) and cuts and self.unheard is None:
+                self.unheard = []  # from now on nobody hears the launcher until it is back
             if fault.action == "kill":
                 if not member.running:
                     return Acted(False, self._not_running(member))
@@ -1117,10 +1127,32 @@ class Swarm:
         return f"{member.name} is not running"
 
     def publish_fault(self, fault: Fault, detail: str, wall: float) -> None:
-        """``FaultRecord`` on ``fault`` at the fault's simulated time (for the recording)."""
+        """``FaultRecord`` on ``fault`` at the fault's simulated time (for the recording);
+        kept until the recorder is heard again while a hub is down."""
         record = FaultRecord(fault.action, fault.target, detail, wall, self.sim_time)
         self.fault_records.append(record)
+        if self.unheard is not None:
+            self.unheard.append(record)
+            if fault.action == "cont":
+                self._hub_back()  # stopped for less than the lease: the links held
+            return
         self.port.publish(self.keys.fault, record, t=self.sim_time)
+
+    def _hub_router(self, name: str) -> bool:
+        """Whether ``name`` is the router of a hub: every member's only link."""
+        return name == "router/0" and self.plan.links == "hub" and self.plan.deployment is None
+
+    def _hub_back(self) -> None:
+        """Send the fault records made while the hub was down, once its router runs and the
+        recorder is heard through it."""
+        router = self.members.get("router/0")
+        if self.unheard is None or router is None or not router.running or router.stopped:
+            return
+        if not self.alive.get("recorder/0"):
+            return
+        for record in self.unheard:
+            self.port.publish(self.keys.fault, record, t=record.t or 0.0)
+        self.unheard = None
 
     def on_fault_query(self, request: Request) -> None:
         """Every fault done so far and every token seen coming or going, one reply each: a
@@ -1151,6 +1183,23 @@ class Swarm:
     def plant_streaming(self) -> bool:
         plant = self.members["plant/0"]
         return plant.running and not plant.stopped
+
+    def _standstill(self) -> tuple[str, ...]:
+        """The members without which lockstep time stands still: the plant, and the router
+        of a hub (every member's only link: the plant hears nobody without it)."""
+        hub = self.plan.links == "hub" and self.plan.deployment is None
+        return ("plant/0", "router/0") if hub else ("plant/0",)
+
+    def _brings_back(self, fault: Fault) -> bool:
+        """Whether ``fault`` restarts or continues a member of ``_standstill``."""
+        return fault.target in self._standstill() and fault.action in ("restart", "cont")
+
+    def _moving(self) -> bool:
+        """Whether lockstep time can move: every member of ``_standstill`` runs."""
+        return all(
+            self.members[name].running and not self.members[name].stopped
+            for name in self._standstill()
+        )
 
     def warn_insecure(self) -> None:
         """Say in the summary that the swarm was open (``--insecure``): its numbers are only
@@ -1191,8 +1240,8 @@ class Swarm:
         launcher waits until every agent is quiescent there, carries out the faults of that
         instant, waits until their effects are seen by everyone who must see them, and
         releases the stream: the faults find, and leave, the same state in every run. Time
-        stands still while the plant is down or stopped, so a fault that restarts or
-        continues it happens at once."""
+        stands still while the plant (or a hub's router) is down or stopped, so a fault that
+        restarts or continues it happens at once."""
         clock = self.clock
         end = self.design.duration
         for fault in faults:
@@ -1212,14 +1261,15 @@ class Swarm:
             )
             early = None
             while not self._reached(batch[0].at, k):
-                if self.mode == "lockstep" and not self.plant_streaming():
-                    early = next((f for f in pending if _brings_back_the_plant(f)), None)
+                if self.mode == "lockstep" and not self._moving():
+                    early = next((f for f in pending if self._brings_back(f)), None)
                     if early is not None:
                         break
                 await clock.until(batch[0].at)
             if early is not None:
-                # time stands still while the plant is down: what brings it back is done
-                # now, and the faults before it keep their times, which come after it
+                # time stands still while the plant (or a hub's router) is down: what
+                # brings it back is done now, and the faults before it keep their times,
+                # which come after it
                 batch, k = [early], self.sample_of(early.at)
                 pending.remove(early)
             else:
@@ -1417,10 +1467,6 @@ def _gone(pid: int | None) -> bool:
 def _agent(status: dict[str, ProcessStatus], name: str) -> AgentStatus | None:
     s = status.get(name)
     return s if isinstance(s, AgentStatus) else None
-
-
-def _brings_back_the_plant(fault: Fault) -> bool:
-    return fault.target == "plant/0" and fault.action in ("restart", "cont")
 
 
 class FaultClock:
