@@ -134,10 +134,14 @@ def draw_paper(
 
 
 def short_label(mark: str) -> str:
-    """``kill: kill agent/2 (pid 812)`` -> ``kill 2``; ``graph: remove agent 2`` -> ``graph -2``."""
+    """``kill: kill agent/2 (pid 812)`` -> ``kill 2``; ``graph: remove agent 2`` -> ``graph -2``;
+    ``topology: topology remove 3: accepted: ...`` -> ``topology remove 3``."""
     kind, _, detail = mark.partition(": ")
     if not detail:
         return re.sub(r"agent/(\d+)", r"agent \1", mark).replace("/0", "")
+    if kind == "topology":  # the command; its answer is in the summary
+        command, _, answer = detail.partition(": ")
+        return command + (" (refused)" if answer.startswith("refused") else "")
     detail = re.sub(r" \(pid \d+\)", "", detail)
     detail = re.sub(r"agent/(\d+)", r"\1", detail).replace("/0", "")
     if kind == "graph":
