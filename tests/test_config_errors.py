@@ -495,7 +495,13 @@ def _keys(data: Any, at: str = "") -> list[str]:
 WITH_LINKS_AND_FAULTS = {
     **PAPER_DATA,
     "network": {"drop": 0.1, "links": [{"from": 1, "to": 2, "delay": 0.01}]},
-    "faults": [{"at": 4.0, "kill": 2}, {"at": 6.0, "partition": [[1], [2, 3]], "until": 8.0}],
+    "faults": [
+        {"at": 4.0, "kill": 2},
+        {"at": 6.0, "partition": [[1], [2, 3]], "until": 8.0},
+        {"at": 6.5, "kill_router": 0},
+        {"at": 7.0, "topology": "set", "agent": 2, "neighbors": [1, 2], "effective": 9.0},
+        {"at": 7.5, "topology": "add", "agent": 3, "force": True},
+    ],
 }
 
 
@@ -674,6 +680,153 @@ def test_a_fault_on_a_missing_agent_fails_every_command_alike(
     status = main([*command, str(path)])
     out, err = capsys.readouterr()
     assert (status, out, err) == (2, "", line + "\n")
+
+
+# --- [[faults]]: routers and topology commands ---------------------------------------------
+
+ONE_ACTION = (
+    "give exactly one action: kill, restart, stop, cont (= agent), kill_router, restart_router, "
+    "stop_router, cont_router (= router id), kill_plant, restart_plant, kill_topology, "
+    "restart_topology, kill_recorder, restart_recorder (= true), partition or topology (= set, "
+    "remove or add)"
+)
+
+
+@pytest.mark.parametrize(
+    ("fault", "line"),
+    [
+        (
+            {"topology": "set", "agent": 2},
+            "faults[1].neighbors: required with topology = 'set' (the new N_i)",
+        ),
+        (
+            {"topology": "remove", "agent": 2, "neighbors": [1, 2]},
+            "faults[1].neighbors: only with topology = 'set'",
+        ),
+        (
+            {"topology": "add"},
+            "faults[1].agent: required with topology = 'add' (the agent it is about)",
+        ),
+        (
+            {"topology": "remove", "agent": 4},
+            "faults[1].agent: 4 is not an agent (agents are 1..3)",
+        ),
+        (
+            {"topology": "set", "agent": 1, "neighbors": [1, 0]},
+            "faults[1].neighbors: 0 is not an agent (agents are 1..3)",
+        ),
+        (
+            {"topology": "add", "agent": 3, "effective": 6.0},
+            "faults[1].effective: must be later than at = 6 s, not 6 s",
+        ),
+        (
+            {"kill": 2, "effective": 9.0},
+            "faults[1].effective: only with topology (when the command takes effect)",
+        ),
+        (
+            {"kill": 2, "agent": 2},
+            "faults[1].agent: only with topology (a command about that agent)",
+        ),
+        ({"restart": 2, "neighbors": [1]}, "faults[1].neighbors: only with topology (the new N_i)"),
+        (
+            {"kill": 2, "force": True},
+            "faults[1].force: only with topology (apply even if not strongly connected)",
+        ),
+        (
+            {"topology": "drop", "agent": 1},
+            "faults[1].topology: Input should be 'set', 'remove' or 'add'",
+        ),
+        ({"kill_router": -1}, "faults[1].kill_router: Input should be greater than or equal to 0"),
+        ({"restart_router": True}, "faults[1].restart_router: must be a number, not true or false"),
+        ({"kill_router": 0, "kill": 2}, f"faults[1]: {ONE_ACTION} (found kill, kill_router)"),
+    ],
+    ids=[
+        "set-without-neighbors",
+        "neighbors-with-remove",
+        "command-without-agent",
+        "command-on-agent-4",
+        "neighbor-0",
+        "effective-not-after-at",
+        "effective-without-command",
+        "agent-without-command",
+        "neighbors-without-command",
+        "force-without-command",
+        "unknown-command",
+        "router-minus-1",
+        "router-true",
+        "router-0-is-an-action",
+    ],
+)
+def test_a_bad_router_fault_or_topology_command_is_one_line_naming_its_field(
+    fault: dict[str, Any], line: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = bad_config(tmp_path, set_("faults", [{"at": 6.0, **fault}]))
+    assert run_design(path, capsys) == (2, "", f"hobs: error: {line}\n")
+
+
+def test_router_faults_and_topology_commands_are_named_as_not_simulated(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The simulator runs no scripted fault: a router's, which changes no number in
+    lockstep, and a topology command, which does, are both named as not run, as every other
+    fault is; neither is refused there (whether the swarm has routers is swarm up's to say)."""
+    faults = [
+        {"at": 6.0, "topology": "set", "agent": 2, "neighbors": [1, 2], "effective": 9.0},
+        {"at": 7.0, "kill_router": 0},
+        {"at": 8.0, "restart_router": 0},
+        {"at": 8.5, "topology": "remove", "agent": 3, "force": True},
+    ]
+    path = bad_config(tmp_path, set_("faults", faults))
+    assert main(["simulate", str(path), "--json"]) == 0
+    out, _err = capsys.readouterr()
+    warnings = json.loads(out)["warnings"]
+    assert [w["kind"] for w in warnings] == ["faults_not_simulated"]
+    assert (
+        "(topology set 2 --neighbors 1,2 --at 9 at t = 6 s, kill router/0 at t = 7 s, "
+        "restart router/0 at t = 8 s, topology remove 3 --force at t = 8.5 s)"
+    ) in warnings[0]["message"]
+
+
+NO_ROUTERS = (
+    "router/0 is not a member of this swarm: it has no routers (they come with --links hub, "
+    "or router = true on a host of a deployment file)"
+)
+
+
+@pytest.mark.parametrize(
+    ("args", "line"),
+    [
+        ((), f"faults[1].kill_router: {NO_ROUTERS}"),
+        (("--links", "mesh"), f"faults[1].kill_router: {NO_ROUTERS}"),
+        (
+            ("--links", "hub", "--restart", "router/1@7"),
+            "--restart: router/1 is not a member of this swarm: its only router is router/0",
+        ),
+    ],
+    ids=["default", "mesh", "hub-router-1"],
+)
+def test_a_fault_on_a_router_the_swarm_lacks_fails_swarm_up_before_anything_is_made(
+    args: tuple[str, ...],
+    line: str,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Before, the swarm ran, and the fault was a warning that it was not carried out."""
+    import hobs.cli.swarm_cmd
+
+    def no_swarm(coroutine: Any) -> None:
+        coroutine.close()
+        raise AssertionError("swarm up started a swarm")
+
+    monkeypatch.setenv("HOBS_RUNTIME_DIR", str(tmp_path / "registry"))
+    monkeypatch.setattr(hobs.cli.swarm_cmd.asyncio, "run", no_swarm)
+    path = tmp_path / "routers.toml"
+    path.write_text(RESILIENT4.read_text() + "\n[[faults]]\nat = 5.0\nkill_router = 0\n")
+    out = tmp_path / "run"
+    status = main(["swarm", "up", str(path), "--out", str(out), *args])
+    assert (status, *capsys.readouterr()) == (2, "", f"hobs: error: {line}\n")
+    assert not out.exists() and not list((tmp_path / "registry").glob("*"))
 
 
 # --- a q below Theorem 1's bound is only a warning -------------------------------------
