@@ -5,12 +5,15 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
 from hobs.cli.swarm_cmd import links_of
 from hobs.deploy.swarm import HUB_FROM
+from hobs.recorder.store import Recording
 from tests.conftest import EXAMPLES
-from tests.swarm import swarm_up
+from tests.swarm import faults_done, swarm_up
+from tests.test_resilience import relative, write_config
 from tests.test_swarm import recorded_vs_simulated
 
 pytestmark = pytest.mark.timeout(120)
@@ -39,13 +42,31 @@ def test_a_hub_swarm_in_lockstep_equals_the_simulator_and_only_the_router_listen
     assert "a client of tls/127.0.0.1:" in run.log("agent/2")
 
 
-def test_the_hub_killed_and_restarted_the_swarm_comes_back_to_it(tmp_path) -> None:
+ROUTER_FAULTS = """\
+[[faults]]
+at = 8.0
+kill_router = 0
+
+[[faults]]
+at = 10.0
+restart_router = 0
+"""
+
+
+@pytest.mark.parametrize("scripted", ["flags", "config"])
+def test_the_hub_killed_and_restarted_the_swarm_comes_back_to_it(tmp_path, scripted) -> None:
     """The router is every member's only link: killed, the swarm is cut in pieces (said in the
     summary); started again on the port its clients know, they reconnect and converge. Before,
-    it came back on a new port, and the run ended with every member lost."""
+    it came back on a new port, and the run ended with every member lost. Both faults are in
+    the recording, though nobody could hear the launcher while the router was down (before,
+    neither was). The faults come from the command line or from the config's ``[[faults]]``."""
     args = ("--links", "hub", "--speed", "2", "--duration", "30", "--json")
-    faults = ("--kill", "router/0@8", "--restart", "router/0@10")
-    with swarm_up(EXAMPLES / "resilient4.toml", tmp_path, *args, *faults) as run:
+    config = EXAMPLES / "resilient4.toml"
+    faults: tuple[str, ...] = ("--kill", "router/0@8", "--restart", "router/0@10")
+    if scripted == "config":
+        config = write_config(tmp_path, "resilient4", ROUTER_FAULTS, 30.0)
+        faults = ()
+    with swarm_up(config, tmp_path, *args, *faults) as run:
         run.wait_ready()
         listing = run.hobs("ls", "--json", "--swarm", run.name)
         assert listing.returncode == 0, listing.stderr
@@ -57,6 +78,34 @@ def test_the_hub_killed_and_restarted_the_swarm_comes_back_to_it(tmp_path) -> No
     assert gaps and all("every agent was gone" in g for g in gaps), summary["warnings"]
     lost = [w for w in summary["warnings"] if w["kind"] == "member_lost"]
     assert not lost, lost
+    assert faults_done(summary) == ["kill router/0", "restart router/0"]
+    recorded = [(kind, detail.split(" (")[0]) for _, _, kind, detail in Recording(run.out).faults]
+    assert [r for r in recorded if "router/0" in r[1]] == [
+        ("kill", "kill router/0"),
+        ("restart", "restart router/0"),
+    ]
+
+
+@pytest.mark.exact
+def test_a_scripted_kill_and_restart_of_the_hub_in_lockstep_comes_back(tmp_path) -> None:
+    """In lockstep nothing moves while the hub is down (nobody hears the plant), so its
+    restart acts at once, at t = 8 s rather than 10 s, as a restart of the plant does; the
+    swarm reconnects to it and converges, and the recording has both faults. Before, the
+    restart waited for a clock that never came: the run ended stalled at t = 8 s."""
+    config = write_config(tmp_path, "resilient4", ROUTER_FAULTS, 16.0)
+    with swarm_up(config, tmp_path, "--mode", "lockstep", "--links", "hub") as run:
+        assert run.wait(timeout=90) == 0, "".join(run.stderr)
+    summary = json.loads((run.out / "summary.json").read_text())
+    assert [f.split(" (")[0] for f in summary["faults_injected"]] == [
+        "t = 8 s: kill router/0",
+        "t = 8 s: restart router/0",
+    ]
+    cut = [w for w in summary["warnings"] if w["kind"] in ("stalled", "member_lost")]
+    assert not cut, cut
+    recorded = [(t, kind) for _, t, kind, what in Recording(run.out).faults if "router/0" in what]
+    assert recorded == [(8.0, "kill"), (8.0, "restart")]
+    _t, rel = relative(run.out)
+    assert np.all(rel[-1] < 1e-6), rel[-1]
 
 
 def test_a_hub_is_refused_with_a_deployment_file(tmp_path) -> None:
