@@ -12,7 +12,7 @@ import pytest
 
 from hobs.recorder.store import Recording
 from tests.conftest import EXAMPLES
-from tests.swarm import swarm_up
+from tests.swarm import assert_misses_said, others, swarm_up
 
 PAPER = str(EXAMPLES / "paper.toml")
 
@@ -302,7 +302,8 @@ def test_a_launcher_stopped_past_the_runs_end_judges_by_what_the_members_did(tmp
             os.kill(run.process.pid, signal.SIGCONT)
         assert run.wait(timeout=60) == 0
     summary = json.loads((run.out / "summary.json").read_text())
-    assert summary["warnings"] == [], summary["warnings"]
+    assert_misses_said(run, summary)  # realtime: what load took is said, and not judged here
+    assert others(summary) == [], summary["warnings"]
     exits = {n: e["exit"] for n, e in json.loads((run.out / "processes.json").read_text()).items()}
     assert all(exits[n] == 0 for n in ("agent/1", "agent/2", "agent/3", "plant/0")), exits
 
