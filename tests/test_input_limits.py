@@ -325,16 +325,13 @@ def test_a_plant_of_200_states_designs(tmp_path: Path, capsys) -> None:
     """Four agents, each seeing 75 of the 100 oscillators: a Riccati gain per agent."""
     path = tmp_path / "big200.toml"
     path.write_text(oscillators(200, 4))
-    started = time.perf_counter()
-    status = main(["design", str(path), "--json"])
+    status = main(["design", str(path), "--json"])  # how long: bench/bench_simulator.py
     out, err = capsys.readouterr()
-    elapsed = time.perf_counter() - started
     assert status == 0, err
     report = json.loads(out)
     assert report["n"] == 200 and [a["n_i"] for a in report["agents"]] == [150] * 4
     assert all(a["K_source"] == "riccati" and a["rate"] >= 2.0 for a in report["agents"])
     assert report["contraction"] is not None and report["contraction"] < 1
-    assert elapsed < 60, elapsed
 
 
 def test_a_plant_seen_through_one_output_per_agent_is_refused(tmp_path: Path, capsys) -> None:
