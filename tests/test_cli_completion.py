@@ -100,7 +100,7 @@ def test_bash_accepts_and_completes_it(tmp_path: Path) -> None:
     completions.write_text(script("bash"))
     syntax = subprocess.run(["bash", "-n", str(completions)], capture_output=True, text=True)
     assert (syntax.returncode, syntax.stderr) == (0, "")
-    assert _complete(completions, "hobs s", EXAMPLES) == ["schema", "simulate", "swarm"]
+    assert _complete(completions, "hobs s", EXAMPLES) == ["schema", "simulate", "soak", "swarm"]
     assert _complete(completions, "hobs swarm u", EXAMPLES) == ["up"]
     assert _complete(completions, "hobs completion ", EXAMPLES) == ["bash", "zsh"]
     assert _complete(completions, "hobs design pa", EXAMPLES) == [
