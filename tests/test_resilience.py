@@ -537,3 +537,37 @@ restart_recorder = true
     assert recorder[:3] == [1, 0, 1]  # it came, was killed, came back
     _t, rel = relative(run.out)
     assert np.all(rel[-1] < 1e-6), rel[-1]
+
+
+@pytest.mark.exact
+def test_lockstep_an_agent_stopped_where_nobody_waits_for_it_dies_at_the_stop(tmp_path) -> None:
+    """``hobs soak`` seed 0 (resilient4, lockstep): agent 4 stopped at 12.92 s while a
+    partition cut it from agents 2 and 3, the only ones that hear it. Nobody waited for its
+    z, so time went on for the lease's wall second before it was seen dead, as far as the
+    machine's speed took it: two runs differed from event 16 on (2e-12). It is now held at
+    the stop until everyone has seen it dead, as a kill is: it dies at 12.92 s in every
+    run."""
+    faults = """
+[[faults]]
+at = 11.9
+partition = [[1, 4], [2, 3]]
+until = 13.88
+
+[[faults]]
+at = 12.92
+stop = 4
+
+[[faults]]
+at = 16.68
+cont = 4
+"""
+    config = write_config(tmp_path, "resilient4", faults, 34.0)
+    with swarm_up(config, tmp_path, "--mode", "lockstep") as run:
+        assert run.wait(timeout=100) == 0, "".join(run.stderr)
+    rec = Recording(run.out)
+    gone = [t for _w, t, role, i, alive in rec.membership if (role, i, alive) == ("agent", 4, 0)]
+    assert gone[0] == pytest.approx(12.92, abs=1e-9), rec.membership
+    removed = [g for g in rec.graph if 4 in (g["absent"] or [])]
+    assert removed and removed[0]["reason"] == "remove agent 4", rec.graph
+    _t, rel = relative(run.out)
+    assert np.all(rel[-1] < 1e-6), rel[-1]

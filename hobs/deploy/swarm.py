@@ -1404,7 +1404,11 @@ class Swarm:
         """Until what ``fault`` changed is seen by everyone whose next step depends on it."""
         name, action = fault.target, fault.action
         role = name.split("/")[0]
-        if role in ("agent", "topology") and action == "kill":
+        if role in ("agent", "topology") and action in ("kill", "stop"):
+            # a stopped member is dead once its lease runs out: held until then, as a
+            # killed one, it dies at the fault's instant in every run (its listeners would
+            # wait for it anyway, but a partition may leave nobody waiting, and time went on
+            # for a lease's worth of wall time first)
             await self._until(f"{name} dead", self._seen(name, False))
         elif role in ("agent", "topology") and (
             action == "restart" or (action == "cont" and was_dead)
