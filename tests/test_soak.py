@@ -318,3 +318,23 @@ def test_a_soak_of_two_seeds_breaks_nothing(tmp_path) -> None:
         "seeds": 2, "violated": 0, "faults": 6, "wall_s": 0, "by_invariant": {}
     }  # fmt: skip
     assert not list((tmp_path / "soak").glob("seed-*.toml"))
+
+
+def test_the_operators_clock_goes_on_by_the_wall_in_realtime_when_the_recording_stands_still(
+    tmp_path,
+) -> None:
+    """The recorder (or the plant) down: its truth stands still, and an operator's step due
+    later would never be sent. In realtime the run's time is the wall clock's: the last
+    recorded time and the wall seconds since, times the speed."""
+    run = tmp_path / "run"
+    run.mkdir()
+    with contextlib.closing(sqlite3.connect(run / "recording.db")) as db:
+        db.execute("CREATE TABLE truth (k INTEGER PRIMARY KEY, t REAL, x BLOB, crc INTEGER)")
+        db.execute("INSERT INTO truth VALUES (500, 5.0, x'', 0)")
+        db.commit()
+    clock = runner.RunClock(run, "s", {}, tmp_path, speed=2.0)
+    assert clock.now() == 5.0
+    clock.since -= 1.0  # a second of wall time with nothing new recorded
+    assert clock.now() == pytest.approx(7.0, abs=0.05)
+    lockstep = runner.RunClock(run, "s", {}, tmp_path, speed=None)
+    assert lockstep.now() == 5.0 and lockstep.still() < runner.STUCK

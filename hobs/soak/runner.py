@@ -39,6 +39,9 @@ COMMAND_TIMEOUT = 60.0
 """Seconds an operator's command may take before the runner gives up on it."""
 STALE = 0.5
 """Seconds the recorded time may stand still before the runner asks the plant instead."""
+STUCK = 1.5
+"""Lockstep: wall seconds the run's time may stand still before the operator's step that
+brings the plant (or a hub's router) back is sent, whenever it was due."""
 LEFT_GRACE = 3.0
 """Seconds after the launcher's exit within which its members must be gone."""
 
@@ -156,7 +159,8 @@ def run(
         process = subprocess.Popen(
             argv, stdout=out, stderr=err, env=env, cwd=home, start_new_session=True
         )
-        clock = RunClock(rundir, swarm, env, home)
+        speed = setup.speed if setup.mode == "realtime" else None
+        clock = RunClock(rundir, swarm, env, home, speed)
         try:
             while process.poll() is None and time.monotonic() - started < limit:
                 now = clock.now() if due else recorded_time(rundir)
@@ -166,6 +170,14 @@ def run(
                     index, step = due.pop(0)
                     sent.append(_send(index, step, swarm, env, home, now))
                     continue
+                if due and setup.mode == "lockstep" and clock.still() > STUCK:
+                    # time stands still while the plant (or a hub's router) is down: as the
+                    # launcher does with a script, the step that brings it back is due now
+                    back = next((d for d in due if _brings_back(d[1])), None)
+                    if back is not None:
+                        due.remove(back)
+                        sent.append(_send(*back, swarm, env, home, now))
+                        continue
                 time.sleep(POLL)
         finally:
             returncode = process.poll()
@@ -185,10 +197,15 @@ def run(
 class RunClock:
     """The run's simulated time, as an operator can know it: the recording's latest truth,
     and while that stands still for ``STALE`` seconds (the recorder is down, or the
-    plant), the plant's own status (``hobs get plant``)."""
+    plant): in realtime, where time is the wall clock's, the last one and the wall time
+    since times the speed; in lockstep, the plant's own status (``hobs get plant``)."""
 
-    def __init__(self, rundir: Path, swarm: str, env: dict, home: Path) -> None:
+    def __init__(
+        self, rundir: Path, swarm: str, env: dict, home: Path, speed: float | None
+    ) -> None:
         self.rundir, self.swarm, self.env, self.home = rundir, swarm, env, home
+        self.speed = speed
+        """None: lockstep."""
         self.last: float | None = None
         self.since = time.monotonic()
 
@@ -197,12 +214,18 @@ class RunClock:
         if t is not None and t != self.last:
             self.last, self.since = t, time.monotonic()
             return t
-        if time.monotonic() - self.since < STALE:
+        if time.monotonic() - self.since < STALE or self.last is None:
             return self.last
+        if self.speed is not None:
+            return self.last + (time.monotonic() - self.since) * self.speed
         asked = self._plant_time()
         if asked is not None and (self.last is None or asked > self.last):
             self.last, self.since = asked, time.monotonic()
         return self.last
+
+    def still(self) -> float:
+        """Wall seconds since the run's time last moved."""
+        return time.monotonic() - self.since
 
     def _plant_time(self) -> float | None:
         argv = [sys.executable, "-m", "hobs", "get", "plant", "--json", "--swarm", self.swarm]
@@ -213,6 +236,10 @@ class RunClock:
             return float(json.loads(done.stdout)["t"]) if done.returncode == 0 else None
         except (subprocess.TimeoutExpired, ValueError, KeyError, TypeError):
             return None
+
+
+def _brings_back(step: Step) -> bool:
+    return step.target in ("plant/0", "router/0") and step.action in ("restart", "cont")
 
 
 def recorded_time(rundir: Path) -> float | None:
