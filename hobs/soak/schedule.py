@@ -259,23 +259,12 @@ def _episode(
             Step(heal, "heal", "network", "script"),
         )
         return Episode(kind, steps, at, heal)
-    if kind in ("plant", "recorder", "topology"):
-        target = f"{kind}/0"
-        if kind != "plant" and dice.chance(0.4):
+    if kind in ("plant", "recorder", "topology", "router"):
+        target = f"router/{dice.below(routers)}" if kind == "router" else f"{kind}/0"
+        if kind in ("recorder", "topology") and dice.chance(0.4):
             return Episode(kind, (Step(at, "restart", target, who),), at, at)
         back = round(at + dice.uniform(0.5, 3.0), 2)
-        steps = (
-            Step(at, "kill", target, who),
-            Step(back, "restart", target, who),
-        )
-        return Episode(kind, steps, at, back)
-    if kind == "router":
-        target = f"router/{dice.below(routers)}"
-        back = round(at + dice.uniform(0.5, 3.0), 2)
-        steps = (
-            Step(at, "kill", target, who),
-            Step(back, "restart", target, who),
-        )
+        steps = (Step(at, "kill", target, who), Step(back, "restart", target, who))
         return Episode(kind, steps, at, back)
     if kind == "command":
         # sent when the run reaches ``at``, taking effect at the controller's next window;
