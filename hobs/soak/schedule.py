@@ -194,7 +194,7 @@ def draw(
         drawn.append(episode)
     network: dict[str, object] = {}
     if "network" in kinds and dice.chance(0.5):
-        network = _network(dice, design)
+        network = _network(dice, design, mode)
     end = max((e.end for e in drawn), default=start)
     late = sum(s.by == "operator" for e in drawn for s in e.steps) if mode == "lockstep" else 0
     duration = math.ceil((end + late * OPERATOR_LATE + recovery(design)) / design.T) * design.T
@@ -287,8 +287,10 @@ def _episode(
     raise ValueError(f"unknown fault kind {kind!r}")
 
 
-def _network(dice: Dice, design: Design) -> dict[str, object]:
-    """Faults on one or two links, each of one kind: drop, delay, duplicate or reorder."""
+def _network(dice: Dice, design: Design, mode: str) -> dict[str, object]:
+    """Faults on one or two links, each of one kind: drop, delay, duplicate or reorder. In
+    lockstep a dropped ``z`` is fetched after 0.4 s (its iteration waits for it), so drops
+    there are of 1 to 5%: 27% made a 110 s run take six minutes."""
     links = []
     for _ in range(1 + dice.below(2)):
         sender = dice.below(design.m + 1)  # 0 is the plant
@@ -296,11 +298,12 @@ def _network(dice: Dice, design: Design) -> dict[str, object]:
         if sender == receiver:
             continue
         what = dice.choice(("drop", "delay", "duplicate", "reorder"))
-        value = (
-            round(dice.uniform(0.001, 0.01), 4)
-            if what == "delay"
-            else round(dice.uniform(0.05, 0.3), 3)
-        )
+        if what == "delay":
+            value = round(dice.uniform(0.001, 0.01), 4)
+        elif what == "drop" and mode == "lockstep":
+            value = round(dice.uniform(0.01, 0.05), 3)
+        else:
+            value = round(dice.uniform(0.05, 0.3), 3)
         links.append({"from": sender, "to": receiver, what: value})
     return {"seed": dice.below(1_000_000), "links": links} if links else {}
 
