@@ -126,7 +126,7 @@ QUERIED = textwrap.dedent("""
     from hobs.node import session
     kind, port = sys.argv[1], int(sys.argv[2])
     conf = session.config([session.endpoint(port)], [])
-    key = "hobs/x/status/agent/1"
+    key = "hobs/x/status/router/1"
 
     def cpu():
         t = os.times()
@@ -162,7 +162,7 @@ QUERIED = textwrap.dedent("""
 
         asyncio.run(main())
 """)
-"""``python -c QUERIED KIND PORT``: a process answering ``status/agent/1`` queries (``bare``:
+"""``python -c QUERIED KIND PORT``: a process answering ``status/router/1`` queries (``bare``:
 a zenoh-python queryable that does nothing; ``refused``: hobs, the asker's rate used up;
 ``admitted``: hobs, its rate as it is), printing the CPU it spent between two lines of
 stdin."""
@@ -314,7 +314,7 @@ def part_arrival(row: Row, rate: float = 300.0, seconds: float = 10.0) -> None:
                 start, sent = time.monotonic(), 0
                 while (elapsed := time.monotonic() - start) < seconds:
                     for _ in range(int(elapsed * rate) - sent):
-                        asker.get("hobs/x/status/agent/1", lambda reply: None, timeout=1.0)
+                        asker.get("hobs/x/status/router/1", lambda reply: None, timeout=1.0)
                         sent += 1
                     time.sleep(0.001)
                 member.stdin.write("stop\n")
