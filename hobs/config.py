@@ -178,6 +178,7 @@ FAULT_ACTIONS = (
     "kill_recorder",
     "restart_recorder",
     "partition",
+    "cut_host",
     "topology",
 )
 RouterId = Annotated[int, BeforeValidator(_not_bool), Field(ge=0)]
@@ -195,7 +196,11 @@ class FaultConfig(_Model):
     ``topology`` is a runtime command to the topology controller, as ``hobs topology
     set|remove|add`` sends it: on ``agent``, with ``neighbors`` (set only), taking effect at
     ``effective`` (its ``--at``; default: the first window the controller can still change),
-    ``force`` as its ``--force``."""
+    ``force`` as its ``--force``.
+
+    ``cut_host`` names a host of the deployment (``--deploy``) started in a network
+    namespace: its link is down from ``at`` to ``until``, as a pulled cable (the launcher
+    does it, as root)."""
 
     at: Seconds
     kill: int | None = None
@@ -213,6 +218,7 @@ class FaultConfig(_Model):
     kill_recorder: bool = False
     restart_recorder: bool = False
     partition: list[list[int]] | None = None
+    cut_host: Annotated[str, Field(pattern=r"^[A-Za-z0-9_-]{1,32}$")] | None = None
     until: Seconds | None = None
     topology: Literal["set", "remove", "add"] | None = None
     agent: int | None = None
@@ -228,11 +234,12 @@ class FaultConfig(_Model):
                 "give exactly one action: kill, restart, stop, cont (= agent), kill_router, "
                 "restart_router, stop_router, cont_router (= router id), kill_plant, "
                 "restart_plant, kill_topology, restart_topology, kill_recorder, "
-                "restart_recorder (= true), partition or topology (= set, remove or add)"
-                + (f" (found {', '.join(given)})" if given else "")
+                "restart_recorder (= true), partition, cut_host (= a host's name) or topology "
+                "(= set, remove or add)" + (f" (found {', '.join(given)})" if given else "")
             )
-        if self.partition is not None and (self.until is None or self.until <= self.at):
-            raise ValueError("a partition needs until, later than at")
+        for lasting, what in (("partition", "a partition"), ("cut_host", "a cut")):
+            if getattr(self, lasting) is not None and (self.until is None or self.until <= self.at):
+                raise ValueError(f"{what} needs until, later than at")
         wrong = self._command_problems()
         if wrong:  # each under its own field, as pydantic's own errors are
             raise ValidationError.from_exception_data(

@@ -687,8 +687,8 @@ def test_a_fault_on_a_missing_agent_fails_every_command_alike(
 ONE_ACTION = (
     "give exactly one action: kill, restart, stop, cont (= agent), kill_router, restart_router, "
     "stop_router, cont_router (= router id), kill_plant, restart_plant, kill_topology, "
-    "restart_topology, kill_recorder, restart_recorder (= true), partition or topology (= set, "
-    "remove or add)"
+    "restart_topology, kill_recorder, restart_recorder (= true), partition, cut_host (= a host's "
+    "name) or topology (= set, remove or add)"
 )
 
 
@@ -739,6 +739,11 @@ ONE_ACTION = (
         ({"kill_router": -1}, "faults[1].kill_router: Input should be greater than or equal to 0"),
         ({"restart_router": True}, "faults[1].restart_router: must be a number, not true or false"),
         ({"kill_router": 0, "kill": 2}, f"faults[1]: {ONE_ACTION} (found kill, kill_router)"),
+        ({"cut_host": "robot1"}, "faults[1]: a cut needs until, later than at"),
+        (
+            {"cut_host": "robot 1", "until": 9.0},
+            "faults[1].cut_host: String should match pattern '^[A-Za-z0-9_-]{1,32}$'",
+        ),
     ],
     ids=[
         "set-without-neighbors",
@@ -755,6 +760,8 @@ ONE_ACTION = (
         "router-minus-1",
         "router-true",
         "router-0-is-an-action",
+        "cut-without-until",
+        "cut-of-a-bad-name",
     ],
 )
 def test_a_bad_router_fault_or_topology_command_is_one_line_naming_its_field(
@@ -869,3 +876,59 @@ def test_rejoin_listen_is_seconds_or_auto(tmp_path, value, message) -> None:
     with pytest.raises(config.ConfigError) as err:
         config.load(path)
     assert str(err.value) == message
+
+
+@pytest.mark.parametrize(
+    ("mode", "deploy", "line"),
+    [
+        (
+            "lockstep",
+            None,
+            "faults[1].cut_host: lockstep cannot cut a host yet (the other members stopped "
+            "answering while a host was cut off, and the run stalled): run it with --mode "
+            "realtime",
+        ),
+        (
+            "realtime",
+            None,
+            "faults[1].cut_host: 'robot1' is not a host to cut: the swarm runs on this machine "
+            "alone (cut_host needs --deploy)",
+        ),
+        (
+            "realtime",
+            'launcher = "127.0.0.1"\n[[hosts]]\nname = "here"\naddress = "127.0.0.1"\n'
+            "agents = [1, 2, 3, 4]\nplant = true\ntopology = true\nrecorder = true\n",
+            "faults[1].cut_host: 'robot1' is not a host to cut: the deployment has no host with "
+            "start = 'netns'",
+        ),
+    ],
+    ids=["lockstep", "no-deployment", "no-namespace-host"],
+)
+def test_a_cut_of_a_host_the_swarm_lacks_fails_swarm_up_before_anything_is_made(
+    mode: str,
+    deploy: str | None,
+    line: str,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    import hobs.cli.swarm_cmd
+
+    def no_swarm(coroutine: Any) -> None:
+        coroutine.close()
+        raise AssertionError("swarm up started a swarm")
+
+    monkeypatch.setenv("HOBS_RUNTIME_DIR", str(tmp_path / "registry"))
+    monkeypatch.setattr(hobs.cli.swarm_cmd.asyncio, "run", no_swarm)
+    path = tmp_path / "cut.toml"
+    path.write_text(
+        RESILIENT4.read_text() + '\n[[faults]]\nat = 5.0\ncut_host = "robot1"\nuntil = 8.0\n'
+    )
+    args = ["--mode", mode]
+    if deploy is not None:
+        (tmp_path / "deploy.toml").write_text(deploy)
+        args += ["--deploy", str(tmp_path / "deploy.toml")]
+    out = tmp_path / "run"
+    status = main(["swarm", "up", str(path), "--out", str(out), *args])
+    assert (status, *capsys.readouterr()) == (2, "", f"hobs: error: {line}\n")
+    assert not out.exists() and not list((tmp_path / "registry").glob("*"))

@@ -211,6 +211,44 @@ def test_a_host_cut_off_is_dead_within_the_lease_and_rejoins_when_its_link_is_ba
 
 
 @needs_namespaces
+def test_a_scripted_cut_of_a_host_is_recorded_and_its_agent_comes_back(tmp_path) -> None:
+    """resilient4 over five namespace hosts, realtime at speed 2, ``[[faults]]`` cutting
+    agent 2's host's link from t = 6 s to t = 10 s (``cut_host``): the launcher pulls the
+    cable and puts it back, both are in the recording's faults naming the host and the
+    agent on it, agent 2 is seen gone and back, and at the end every agent is below 1e-6
+    relative if the run kept up (its misses, the cut arcs aside, at most the summary's 1%:
+    what the summary then says), and finite otherwise."""
+    from hobs.recorder.store import Recording
+    from hobs.report.warnings import MISSES_FRACTION
+    from tests.swarm import worst_miss
+    from tests.test_resilience import relative
+
+    placement = {"plant": {"plant": True, "topology": True, "recorder": True}}
+    placement |= {f"a{i}": {"agents": [i]} for i in (1, 2, 3, 4)}
+    cut = '\n[[faults]]\nat = 6.0\ncut_host = "a2"\nuntil = 10.0\n'
+    config = tmp_path / "cut.toml"
+    config.write_text((EXAMPLES / "resilient4.toml").read_text() + cut)
+    with netns.Lab() as lab:
+        lab.bridge(list(placement))
+        deploy = lab.deploy_file(tmp_path / "deploy.toml", placement)
+        args = ["--deploy", str(deploy), "--speed", "2", "--duration", "24"]
+        with swarm_up(config, tmp_path, *args) as run:
+            run.wait_ready(timeout=15)
+            assert run.wait(timeout=150) == 0, "".join(run.stderr)
+    recording = Recording(run.out)
+    acted = [(k, detail) for _w, _t, k, detail in recording.faults if k in ("cut", "restore")]
+    assert [kind for kind, _ in acted] == ["cut", "restore"], recording.faults
+    assert all("host/a2" in detail and "agent/2" in detail for _, detail in acted), acted
+    seen = [up for _w, _t, role, i, up in recording.membership if (role, i) == ("agent", 2)]
+    assert seen[:3] == [1, 0, 1], seen  # up, cut off, back (and gone at the end)
+    _t, rel = relative(run.out)
+    if worst_miss(run, cut=(2,)) <= MISSES_FRACTION:
+        assert np.all(rel[-1] < 1e-6), rel[-1]
+    else:
+        assert np.all(np.isfinite(rel[-1])), rel[-1]
+
+
+@needs_namespaces
 def test_a_router_killed_and_restarted_joins_the_two_subnets_again(tmp_path) -> None:
     """Two subnets as above, realtime at speed 2: the right subnet's router is SIGKILLed at t = 4 s
     and started again at t = 7 s. Agents 2 and 3 (behind it) are seen gone, come back

@@ -80,6 +80,34 @@ def test_paper_can_lose_no_agent_so_only_beyond_draws_agent_faults() -> None:
     assert beyond.beyond and any(s.target.startswith("agent/") for s in beyond.steps)
 
 
+def test_with_namespace_hosts_a_schedule_cuts_their_links_and_restores_them(design) -> None:
+    """Given the hosts that may be cut off (``--deploy``), some realtime schedules cut one,
+    as a script, and count its agents away until it is back; a reproduction writes it as
+    ``cut_host`` with ``until``, which a config takes. Without hosts, or in lockstep (which
+    cannot cut a host yet), no seed draws a cut."""
+    hosts = (("robot1", (1,)), ("robot2", (2,)), ("robot34", (3, 4)))
+    cuts = []
+    for seed in range(30):
+        s = draw(design, seed, "realtime", hosts=hosts)
+        cuts += [(seed, e) for e in s.episodes if e.kind == "cut"]
+        assert not any(e.kind == "cut" for e in draw(design, seed, "realtime").episodes)
+        assert not any(
+            e.kind == "cut" for e in draw(design, seed, "lockstep", hosts=hosts).episodes
+        )
+    assert cuts
+    seed, cut = cuts[0]
+    (down, up) = cut.steps
+    assert (down.action, up.action, down.target, down.by) == ("cut", "restore", up.target, "script")
+    assert dict(hosts)[down.target.split("/")[1]] == tuple(sorted(cut.away))
+    assert cut.away_until > up.at > down.at
+    base = tomllib.loads(RESILIENT4.read_text())
+    schedule = draw(design, seed, "realtime", hosts=hosts)
+    data = script.config_data(base, schedule, everything=True)
+    entry = {"at": down.at, "cut_host": down.target.split("/")[1], "until": up.at}
+    assert entry in data["faults"]
+    config.Config.model_validate(data)
+
+
 def test_a_schedule_written_as_a_config_reads_back_as_its_faults(design) -> None:
     base = tomllib.loads(RESILIENT4.read_text())
     schedule = Schedule(

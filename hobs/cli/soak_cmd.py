@@ -68,6 +68,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from hobs.deploy.faults import CUT_IN_LOCKSTEP
     from hobs.soak import soak_seed
     from hobs.soak.runner import Setup
     from hobs.soak.schedule import KINDS
@@ -82,15 +83,28 @@ def run(args: argparse.Namespace) -> int:
     if unknown:
         raise HobsError(f"--faults: {unknown[0]!r} is not a kind of fault ({', '.join(KINDS)})")
     design = load_design(args.config)
-    routers = 0
+    routers, hosts = 0, ()
     if args.deploy:
         from hobs.deploy import deployment
 
-        routers = deployment.load(args.deploy, design.m).routers
+        deployed = deployment.load(args.deploy, design.m)
+        routers = deployed.routers
+        hosts = tuple(
+            (h.name, tuple(h.agents))
+            for h in deployed.hosts
+            if h.start == "netns" and h.agents and not (h.plant or h.recorder)
+        )
     elif args.links == "hub":
         routers = 1
     if "router" in kinds and not routers and args.faults:
         raise HobsError("--faults router: the swarm has no router (give --links hub or --deploy)")
+    if "cut" in kinds and args.faults and args.mode == "lockstep":
+        raise HobsError(f"--faults cut: {CUT_IN_LOCKSTEP}")
+    if "cut" in kinds and not hosts and args.faults:
+        raise HobsError(
+            "--faults cut: no host to cut (give --deploy with agents on start = 'netns' hosts "
+            "other than the plant's and the recorder's)"
+        )
     out = Path(args.out)
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -111,7 +125,9 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         for seed in seeds:
             verdicts.append(
-                soak_seed(setup, seed, kinds, routers=routers, beyond=args.beyond, by=args.by)
+                soak_seed(
+                    setup, seed, kinds, routers=routers, hosts=hosts, beyond=args.beyond, by=args.by
+                )
             )
     else:
         from rich.progress import BarColumn, Progress, TextColumn
@@ -129,6 +145,7 @@ def run(args: argparse.Namespace) -> int:
                     seed,
                     kinds,
                     routers=routers,
+                    hosts=hosts,
                     beyond=args.beyond,
                     by=args.by,
                     on_progress=moved,

@@ -316,6 +316,7 @@ def _layout(
             )
     links = links_of(args.links, m, deployed is not None)
     fault_module.check_routers(scripted, router_count(deployed, links))  # the config first
+    fault_module.check_hosts(scripted, deployed, args.mode)
     if deployed is not None:
         try:
             deployment.check_here(deployed, args.deploy)

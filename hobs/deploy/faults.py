@@ -2,7 +2,9 @@
 
 From the config (``[[faults]]``) or the command line (``--kill 2@8``). Targets are members:
 ``agent/<i>``, ``router/<n>``, ``plant/0``, ``topology/0``, ``recorder/0``; a partition is
-two faults, one that splits the agents into groups and one that heals it; a ``topology``
+two faults, one that splits the agents into groups and one that heals it; a cut of a
+deployment's host (``host/<name>``) is two, one that takes its link down and one that
+brings it back (``restore``); a ``topology``
 fault is a runtime command sent to ``topology/0``, as ``hobs topology set|remove|add`` sends
 it.
 """
@@ -11,11 +13,15 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 from hobs.config import Config, FaultConfig
 from hobs.errors import ConfigError, HobsError
 from hobs.protocol.control import Command
 from hobs.topology.client import describe
+
+if TYPE_CHECKING:
+    from hobs.deploy.deployment import Deployment
 
 AGENT_ACTIONS = ("kill", "restart", "stop", "cont")
 ROUTER_ACTIONS = {f"{action}_router": action for action in AGENT_ACTIONS}
@@ -33,8 +39,9 @@ PROCESS_ACTIONS = {
 class Fault:
     at: float
     action: str
-    """``kill``, ``restart``, ``stop`` (SIGSTOP), ``cont`` (SIGCONT), ``partition``, ``heal``
-    or ``topology`` (``command`` to the topology controller)."""
+    """``kill``, ``restart``, ``stop`` (SIGSTOP), ``cont`` (SIGCONT), ``partition``, ``heal``,
+    ``cut``, ``restore`` (a host's link) or ``topology`` (``command`` to the topology
+    controller)."""
     target: str
     groups: tuple[tuple[int, ...], ...] | None = None
     command: Command | None = None
@@ -48,6 +55,8 @@ class Fault:
             return "partition " + " | ".join(",".join(map(str, g)) for g in self.groups)
         if self.action == "heal":
             return "heal the partition"
+        if self.action in ("cut", "restore"):
+            return f"{self.action} the link of {self.target}"
         return f"{self.action} {self.target}"
 
 
@@ -104,6 +113,12 @@ def _expand(f: FaultConfig, m: int, where: str) -> list[Fault]:
             _check_agents(labels, m, f"{where}.{name}")
         command = Command(f.topology, f.agent, f.neighbors, f.effective, f.force)
         return [Fault(f.at, "topology", "topology/0", command=command, source=source)]
+    if action == "cut_host":
+        host = f"host/{f.cut_host}"
+        return [
+            Fault(f.at, "cut", host, source=source),
+            Fault(f.until, "restore", host, source=source),
+        ]
     groups = tuple(tuple(sorted(set(g))) for g in f.partition)
     for g in groups:
         _check_agents(g, m, source)
@@ -138,6 +153,34 @@ def check_routers(faults: list[Fault], routers: int) -> None:
         raise ConfigError(
             f.source or f.describe(), f"{f.target} is not a member of this swarm: {has}"
         )
+
+
+CUT_IN_LOCKSTEP = (
+    "lockstep cannot cut a host yet (the other members stopped answering while a host was "
+    "cut off, and the run stalled): run it with --mode realtime"
+)
+
+
+def check_hosts(faults: list[Fault], deployment: Deployment | None, mode: str) -> None:
+    """Raise ``ConfigError`` naming the first cut of a host that is not one of the
+    deployment's hosts started in a network namespace (the only links the launcher can
+    pull), or any cut in lockstep: said before anything is made."""
+    cuttable = [h.name for h in deployment.hosts if h.start == "netns"] if deployment else []
+    for f in faults:
+        if f.action != "cut":
+            continue
+        if mode == "lockstep":
+            raise ConfigError(f.source or f.describe(), CUT_IN_LOCKSTEP)
+        name = f.target.partition("/")[2]
+        if name in cuttable:
+            continue
+        if deployment is None:
+            why = "the swarm runs on this machine alone (cut_host needs --deploy)"
+        elif not cuttable:
+            why = "the deployment has no host with start = 'netns'"
+        else:
+            why = f"the deployment's namespace hosts are {', '.join(cuttable)}"
+        raise ConfigError(f.source or f.describe(), f"{name!r} is not a host to cut: {why}")
 
 
 def not_simulated(faults: list[Fault]) -> list[dict[str, object]]:

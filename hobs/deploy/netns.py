@@ -22,6 +22,7 @@ import fcntl
 import ipaddress
 import json
 import os
+import re
 import shutil
 import subprocess
 import time
@@ -51,6 +52,27 @@ def _ip(*args: str, netns: str | None = None) -> None:
     done = subprocess.run(command, capture_output=True, text=True, timeout=10)
     if done.returncode != 0:
         raise HobsError(f"{' '.join(command)}: {done.stderr.strip()}")
+
+
+def root_end(netns: str, device: str = "eth0") -> str:
+    """The name, in the root namespace, of the other end of the veth pair that is
+    ``device`` in ``netns``: where a host's cable is pulled (``set_link``)."""
+    command = ["ip", "-n", netns, "-o", "link", "show", device]
+    done = subprocess.run(command, capture_output=True, text=True, timeout=10)
+    found = re.match(rf"\d+: {re.escape(device)}@if(\d+):", done.stdout)
+    if done.returncode != 0 or found is None:
+        why = done.stderr.strip() or f"{device} is not one end of a veth pair"
+        raise HobsError(f"namespace {netns}: {why}")
+    for entry in Path("/sys/class/net").iterdir():
+        with contextlib.suppress(OSError):
+            if (entry / "ifindex").read_text().strip() == found.group(1):
+                return entry.name
+    raise HobsError(f"namespace {netns}: the other end of its {device} is not in this namespace")
+
+
+def set_link(name: str, up: bool) -> None:
+    """Bring the root namespace's interface ``name`` up or down."""
+    _ip("link", "set", name, "up" if up else "down")
 
 
 @dataclass
@@ -203,10 +225,10 @@ class Lab:
     # -- faults ----------------------------------------------------------------------------
     def cut(self, name: str) -> None:
         """Bring ``name``'s link down (every packet to or from it is lost)."""
-        _ip("link", "set", self.hosts[name].link, "down")
+        set_link(self.hosts[name].link, False)
 
     def restore(self, name: str) -> None:
-        _ip("link", "set", self.hosts[name].link, "up")
+        set_link(self.hosts[name].link, True)
 
     def limit(self, name: str, kbit: int) -> None:
         """Cap the rate towards ``name`` at ``kbit`` kbit/s (a token bucket, ``tc tbf``)."""

@@ -1020,6 +1020,13 @@ class Swarm:
                 return Acted(False, f"{topology.name} did not answer")
             # a refusal is the controller's answer, not a failure to carry the fault out
             done = f"{fault.describe()}: {'accepted' if reply.ok else 'refused'}: {reply.message}"
+        elif fault.action in ("cut", "restore"):
+            try:
+                done = await self._pull_cable(fault)
+            except HobsError as exc:  # the link is not this machine's to pull
+                return Acted(False, str(exc))
+            if done is None:
+                return Acted(False, f"{fault.target} is not a namespace host of the deployment")
         else:
             member = self.members.get(fault.target)
             if member is None:
@@ -1064,6 +1071,21 @@ class Swarm:
         self.faults_done.append(f"t = {self.sim_time:.6g} s: {done}")
         log.warning("fault at t = %.6g s: %s", self.sim_time, done)
         return Acted(True, done)
+
+    async def _pull_cable(self, fault: Fault) -> str | None:
+        """Take a namespace host's link down (``cut``) or up (``restore``), from the root
+        namespace's end, as a pulled cable; what was done (None: no such host)."""
+        from hobs.deploy import netns
+
+        name = fault.target.partition("/")[2]
+        deployment = self.plan.deployment
+        host = next((h for h in deployment.hosts if h.name == name), None) if deployment else None
+        if host is None or host.start != "netns" or host.netns is None:
+            return None
+        link = await asyncio.to_thread(netns.root_end, host.netns)
+        await asyncio.to_thread(netns.set_link, link, fault.action == "restore")
+        on = ", ".join(m.name for m in self.members.values() if m.host == name) or "no member"
+        return f"{fault.action} the link of {fault.target} ({link}: {on})"
 
     async def _coming_up(self, member: Member) -> None:
         """Until a restarted member is up, a fault is under way (``acting``): a lockstep

@@ -45,7 +45,7 @@ PROMISE_FACTOR = 10.0
 """An event is above the promise when some agent's relative error exceeds this many times
 the undisturbed simulator's at the same event (and ``PROMISE_FLOOR``)."""
 PROMISE_FLOOR = 1e-9
-ESTIMATING = ("agent", "pause", "partition", "plant", "command", "network")
+ESTIMATING = ("agent", "pause", "partition", "plant", "command", "cut", "network")
 """Episodes whose faults reach the estimates (a recorder, topology controller or router
 killed does not)."""
 
@@ -309,7 +309,7 @@ def _away_spans(j: Judge, agent: int) -> list[tuple[float, float]]:
     starts = [
         t
         for _w, t, kind, detail in rec.faults
-        if t is not None and kind in ("kill", "restart", "stop") and label in (detail or "")
+        if t is not None and kind in ("kill", "restart", "stop", "cut") and label in (detail or "")
     ]
     starts += [t for t, up in _membership(rec).get(label, []) if not up and t is not None]
     spans = []
@@ -365,7 +365,7 @@ def _reaches(j: Judge) -> list[tuple[float, float]]:
         for _wall, t, kind, detail in j.recording.faults:
             if (
                 t is not None
-                and kind in ("kill", "restart", "stop")
+                and kind in ("kill", "restart", "stop", "cut")
                 and ("agent" in (detail or "") or "plant" in (detail or ""))
             ):
                 spans.append((t - j.design.T, t + rec))

@@ -2,7 +2,8 @@
 
 A schedule is a few *episodes* (an agent killed and started again, a pause, a partition
 healed, the plant, recorder, topology controller or a router killed and restarted, a
-topology command and the one that undoes it) in a window of simulated time, plus, at
+topology command and the one that undoes it, a deployment's host cut off and its link
+restored) in a window of simulated time, plus, at
 times, injected network faults on some links. Each act of an episode is done one of two
 ways, drawn too: as a scripted ``[[faults]]`` entry of the run's config (``by = "script"``)
 or as an operator's command sent while the run goes on (``by = "operator"``: ``hobs swarm
@@ -37,9 +38,11 @@ KINDS = (
     "topology",
     "router",
     "command",
+    "cut",
     "network",
 )
-"""What ``--faults`` may name. ``router`` needs a swarm laid out as a hub (or deployed)."""
+"""What ``--faults`` may name. ``router`` needs a swarm laid out as a hub (or deployed),
+``cut`` a realtime run of a deployment with agents on namespace hosts."""
 LEASE = LEASE_MS / 1000
 OPERATOR_LATE = 15.0
 """Simulated seconds a lockstep run is made longer for each operator's step: a command
@@ -79,10 +82,10 @@ class Step:
     """One act on the run: ``action`` on ``target`` at simulated time ``at``.
 
     ``action``: ``kill``, ``restart``, ``stop``, ``cont``, ``partition`` (``groups``),
-    ``heal``, or a topology command ``set`` (``neighbors``), ``remove``, ``add`` (taking
-    effect at ``effective``, None: the controller's default); ``target``: ``agent/<i>``,
-    ``plant/0``, ``topology/0``, ``recorder/0``, ``router/<n>``, ``network`` or
-    ``graph``."""
+    ``heal``, ``cut``, ``restore`` (a host's link), or a topology command ``set``
+    (``neighbors``), ``remove``, ``add`` (taking effect at ``effective``, None: the
+    controller's default); ``target``: ``agent/<i>``, ``plant/0``, ``topology/0``,
+    ``recorder/0``, ``router/<n>``, ``host/<name>``, ``network`` or ``graph``."""
 
     at: float
     action: str
@@ -99,6 +102,8 @@ class Step:
             return "partition " + " | ".join(",".join(map(str, g)) for g in self.groups)
         if self.action == "heal":
             return "heal the partition"
+        if self.action in ("cut", "restore"):
+            return f"{self.action} the link of {self.target}"
         if self.action in ("set", "remove", "add"):
             agent = self.target.split("/")[1]
             what = f"topology {self.action} {agent}"
@@ -164,6 +169,7 @@ def draw(
     kinds: Sequence[str] = KINDS,
     *,
     routers: int = 0,
+    hosts: Sequence[tuple[str, tuple[int, ...]]] = (),
     beyond: bool = False,
     speed: float = 1.0,
     by: str = "both",
@@ -172,11 +178,15 @@ def draw(
 ) -> Schedule:
     """The schedule of ``seed`` for ``design`` in ``mode`` (realtime at ``speed``): between
     ``episodes[0]`` and ``episodes[1]`` episodes of the ``kinds`` named (``router`` only
-    with ``routers``), starting in ``[2 T, 2 T + window]`` simulated seconds, and a run
-    long enough to converge after the last (``recovery``)."""
+    with ``routers``, ``cut`` only in realtime with ``hosts``: the namespace hosts that may
+    be cut off, each with the agents on it), starting in ``[2 T, 2 T + window]`` simulated seconds, and
+    a run long enough to converge after the last (``recovery``)."""
     dice = Dice(seed)
     start = 2 * design.T
-    usable = [k for k in kinds if k != "network" and (k != "router" or routers)]
+    cuts = bool(hosts) and mode == "realtime"  # lockstep cannot cut a host yet (``cut_host``)
+    usable = [
+        k for k in kinds if k != "network" and (k != "router" or routers) and (k != "cut" or cuts)
+    ]
     drawn: list[Episode] = []
     count = episodes[0] + dice.below(episodes[1] - episodes[0] + 1)
     for _ in range(count * 4):  # redraw what the config cannot lose, a bounded number of times
@@ -184,7 +194,7 @@ def draw(
             break
         kind = dice.choice(usable)
         at = round(dice.uniform(start, start + window), 2)
-        episode = _episode(dice, design, kind, at, mode, routers, speed, by)
+        episode = _episode(dice, design, kind, at, mode, routers, speed, by, hosts)
         if episode is None:
             continue
         if not beyond and not _survivable(design, [*drawn, episode]):
@@ -219,6 +229,7 @@ def _episode(
     routers: int,
     speed: float,
     by: str,
+    hosts: Sequence[tuple[str, tuple[int, ...]]] = (),
 ) -> Episode | None:
     m = design.m
     agent = 1 + dice.below(m)
@@ -284,6 +295,19 @@ def _episode(
             Step(undo, "set", name, by, neighbors=base),
         )
         return Episode(kind, steps, at, undo + 4 * design.T)
+    if kind == "cut":
+        # a pulled cable, from the launcher's side: scripted only (no hobs command pulls
+        # one); its agents are away until their link is back and they have listened
+        host, agents = hosts[dice.below(len(hosts))]
+        back = round(at + dice.uniform(1.0, 4.0), 2)
+        target = f"host/{host}"
+        steps = (Step(at, "cut", target, "script"), Step(back, "restore", target, "script"))
+        listen = (
+            max((design.rejoin_listen[a - 1] for a in agents), default=0.0)
+            if (design.rejoin_listen)
+            else 0.0
+        )
+        return Episode(kind, steps, at, back, frozenset(agents), back + listen + 2 * design.T)
     raise ValueError(f"unknown fault kind {kind!r}")
 
 

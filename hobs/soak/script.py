@@ -22,14 +22,17 @@ MEMBER_FLAG = {"plant/0": "plant", "topology/0": "topology", "recorder/0": "reco
 
 
 def fault_entry(step: Step, heal: float | None = None) -> dict[str, Any] | None:
-    """``step`` as one ``[[faults]]`` entry (None for a ``heal``: it is its partition's
-    ``until``, given as ``heal``)."""
+    """``step`` as one ``[[faults]]`` entry (None for a ``heal`` or ``restore``: it is its
+    partition's or cut's ``until``, given as ``heal``)."""
     entry: dict[str, Any] = {"at": step.at}
     role, _, ident = step.target.partition("/")
     if step.action == "partition":
         assert step.groups is not None and heal is not None
         return entry | {"partition": [list(g) for g in step.groups], "until": heal}
-    if step.action == "heal":
+    if step.action == "cut":
+        assert heal is not None
+        return entry | {"cut_host": ident, "until": heal}
+    if step.action in ("heal", "restore"):
         return None
     if step.action in ("set", "remove", "add"):
         entry |= {"topology": step.action, "agent": int(ident)}
@@ -59,8 +62,9 @@ def config_data(base: dict[str, Any], schedule: Schedule, everything: bool = Fal
         if step.by != "script" and not everything:
             continue
         heal = None
-        if step.action == "partition":
-            heal = next(s.at for s in steps[k + 1 :] if s.action == "heal")
+        if step.action in ("partition", "cut"):
+            undo = "heal" if step.action == "partition" else "restore"
+            heal = next(s.at for s in steps[k + 1 :] if (s.action, s.target) == (undo, step.target))
         entry = fault_entry(step, heal)
         if entry is not None:
             faults.append(entry)
