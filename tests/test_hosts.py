@@ -396,7 +396,8 @@ def test_hobs_lab_makes_the_examples_hosts_and_the_swarm_runs_over_them(tmp_path
             lab.wait()
             for name in ("hobs-sensors", "hobs-robot1", "hobs-robot2"):
                 subprocess.run(["ip", "netns", "del", name], capture_output=True)
-    assert not any(n.startswith("hobs-") for n in netns.leftovers("hobs-"))
+    ours = ("hobs-sensors", "hobs-robot1", "hobs-robot2")  # another lab may be up meanwhile
+    assert not [n for n in netns.leftovers("hobs-") if n in ours]
 
 
 def up_with(deploy, tmp_path) -> subprocess.CompletedProcess:
