@@ -366,3 +366,22 @@ def test_the_operators_clock_goes_on_by_the_wall_in_realtime_when_the_recording_
     assert clock.now() == pytest.approx(7.0, abs=0.05)
     lockstep = runner.RunClock(run, "s", {}, tmp_path, speed=None)
     assert lockstep.now() == 5.0 and lockstep.still() < runner.STUCK
+
+
+def test_an_operators_plant_restart_is_sent_early_only_once_the_operator_killed_it() -> None:
+    """Lockstep time stands still while the plant is down, so the runner sends the step
+    that brings it back at once; but time stands still before the stream starts too, and
+    seed 2 of resilient4 sent the restart then, before the kill, which later left the plant
+    dead and the run stalled. Early only for a member the operator's steps left down."""
+    kill, back = (
+        Step(9.0, "kill", "plant/0", "operator"),
+        Step(11.0, "restart", "plant/0", "operator"),
+    )
+    schedule = Schedule(2, "lockstep", 40.0, (Episode("plant", (kill, back), 9.0, 11.0),))
+
+    def sent(*indices: int) -> list[runner.Sent]:
+        return [runner.Sent(k, 0.0, None, 0, None, "") for k in indices]
+
+    assert runner._taken_down(schedule, sent()) == set()
+    assert runner._taken_down(schedule, sent(0)) == {"plant/0"}
+    assert runner._taken_down(schedule, sent(0, 1)) == set()

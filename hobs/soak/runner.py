@@ -170,10 +170,15 @@ def run(
                     index, step = due.pop(0)
                     sent.append(_send(index, step, swarm, env, home, now))
                     continue
-                if due and setup.mode == "lockstep" and clock.still() > STUCK:
+                if due and setup.mode == "lockstep" and now is not None and clock.still() > STUCK:
                     # time stands still while the plant (or a hub's router) is down: as the
-                    # launcher does with a script, the step that brings it back is due now
-                    back = next((d for d in due if _brings_back(d[1])), None)
+                    # launcher does with a script, the step that brings it back is due now,
+                    # if the operator took it down (before the stream starts time stands
+                    # still too)
+                    down = _taken_down(schedule, sent)
+                    back = next(
+                        (d for d in due if _brings_back(d[1]) and d[1].target in down), None
+                    )
                     if back is not None:
                         due.remove(back)
                         sent.append(_send(*back, swarm, env, home, now))
@@ -236,6 +241,15 @@ class RunClock:
             return float(json.loads(done.stdout)["t"]) if done.returncode == 0 else None
         except (subprocess.TimeoutExpired, ValueError, KeyError, TypeError):
             return None
+
+
+def _taken_down(schedule: Schedule, sent: list[Sent]) -> set[str]:
+    """The members the operator's steps sent so far leave killed or stopped."""
+    last: dict[str, str] = {}
+    for x in sent:
+        step = schedule.steps[x.index]
+        last[step.target] = step.action
+    return {target for target, action in last.items() if action in ("kill", "stop")}
 
 
 def _brings_back(step: Step) -> bool:
