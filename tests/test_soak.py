@@ -36,7 +36,7 @@ def design():
 def test_a_seeds_schedule_is_the_same_on_every_machine(design) -> None:
     """Drawn from ``random.Random(seed).random()`` alone: these values are the schedule."""
     lockstep = draw(design, 7, "lockstep")
-    assert lockstep.duration == 49.0 and lockstep.network == {}
+    assert lockstep.duration == 74.0 and lockstep.network == {}
     assert [(s.at, s.describe(), s.by) for s in lockstep.steps] == [
         (8.09, "restart agent/1", "operator"),
         (9.81, "stop agent/1", "script"),

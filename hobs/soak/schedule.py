@@ -44,10 +44,12 @@ KINDS = (
 """What ``--faults`` may name. ``router`` needs a swarm laid out as a hub (or deployed),
 ``cut`` a realtime run of a deployment with agents on namespace hosts."""
 LEASE = LEASE_MS / 1000
-OPERATOR_LATE = 15.0
+OPERATOR_LATE = 40.0
 """Simulated seconds a lockstep run is made longer for each operator's step: a command
-lands when it lands (a second or two of wall time, several seconds of a lockstep run's
-time), so the run leaves room to converge after the last one."""
+lands when it lands, and one after the other: the operator sends a step when the
+recording (which lags a lockstep run) reaches its time, and the next once it is done.
+Measured on resilient4: each landed 15-22 s of the run's time after the recording said
+its time had come, so that the last of two landed 50 s after it was due."""
 CONVERGED = 1e-6
 """The relative error every agent must be below once the schedule is over (``converges``)."""
 
