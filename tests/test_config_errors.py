@@ -637,6 +637,19 @@ def test_real_command_lists_every_problem(tmp_path: Path) -> None:
     )
 
 
+def no_swarm_may_start(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    """``swarm up`` fails the test if it gets as far as starting a swarm (its registry in
+    ``tmp_path/registry``)."""
+    import hobs.cli.swarm_cmd
+
+    def no_swarm(coroutine: Any) -> None:
+        coroutine.close()
+        raise AssertionError("swarm up started a swarm")
+
+    monkeypatch.setenv("HOBS_RUNTIME_DIR", str(tmp_path / "registry"))
+    monkeypatch.setattr(hobs.cli.swarm_cmd.asyncio, "run", no_swarm)
+
+
 # --- [[faults]] are checked by every command that reads a config --------------------------
 
 RESILIENT4 = PAPER.parent / "resilient4.toml"
@@ -667,14 +680,7 @@ def test_a_fault_on_a_missing_agent_fails_every_command_alike(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     """``design`` and ``simulate`` run no faults, yet refuse what ``swarm up`` refuses."""
-    import hobs.cli.swarm_cmd
-
-    def no_swarm(coroutine: Any) -> None:
-        coroutine.close()
-        raise AssertionError("swarm up started a swarm")
-
-    monkeypatch.setenv("HOBS_RUNTIME_DIR", str(tmp_path / "registry"))
-    monkeypatch.setattr(hobs.cli.swarm_cmd.asyncio, "run", no_swarm)
+    no_swarm_may_start(monkeypatch, tmp_path)
     path = tmp_path / "faulty.toml"
     path.write_text(RESILIENT4.read_text() + f"\n[[faults]]\n{fault}\n")
     status = main([*command, str(path)])
@@ -820,14 +826,7 @@ def test_a_fault_on_a_router_the_swarm_lacks_fails_swarm_up_before_anything_is_m
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     """Before, the swarm ran, and the fault was a warning that it was not carried out."""
-    import hobs.cli.swarm_cmd
-
-    def no_swarm(coroutine: Any) -> None:
-        coroutine.close()
-        raise AssertionError("swarm up started a swarm")
-
-    monkeypatch.setenv("HOBS_RUNTIME_DIR", str(tmp_path / "registry"))
-    monkeypatch.setattr(hobs.cli.swarm_cmd.asyncio, "run", no_swarm)
+    no_swarm_may_start(monkeypatch, tmp_path)
     path = tmp_path / "routers.toml"
     path.write_text(RESILIENT4.read_text() + "\n[[faults]]\nat = 5.0\nkill_router = 0\n")
     out = tmp_path / "run"
@@ -912,14 +911,7 @@ def test_a_cut_of_a_host_the_swarm_lacks_fails_swarm_up_before_anything_is_made(
     capsys: pytest.CaptureFixture[str],
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    import hobs.cli.swarm_cmd
-
-    def no_swarm(coroutine: Any) -> None:
-        coroutine.close()
-        raise AssertionError("swarm up started a swarm")
-
-    monkeypatch.setenv("HOBS_RUNTIME_DIR", str(tmp_path / "registry"))
-    monkeypatch.setattr(hobs.cli.swarm_cmd.asyncio, "run", no_swarm)
+    no_swarm_may_start(monkeypatch, tmp_path)
     path = tmp_path / "cut.toml"
     path.write_text(
         RESILIENT4.read_text() + '\n[[faults]]\nat = 5.0\ncut_host = "robot1"\nuntil = 8.0\n'
