@@ -571,3 +571,33 @@ cont = 4
     assert removed and removed[0]["reason"] == "remove agent 4", rec.graph
     _t, rel = relative(run.out)
     assert np.all(rel[-1] < 1e-6), rel[-1]
+
+
+@pytest.mark.exact
+def test_lockstep_an_agent_restarted_waits_for_a_neighbour_that_joined_before_it(
+    tmp_path,
+) -> None:
+    """``hobs soak`` seed 0 (paper, agent faults, lockstep): agent 2 restarted at 7.72 s
+    listens until event 20, and said so in a ``Joined`` it sent then; agent 3, restarted at
+    14.13 s, was not there to hear it, and took agent 2 in from whichever of its z came
+    first: three runs gave agent 3 three estimates at event 20. A newcomer now reads, in
+    its roll call, from which event each agent sends (its status): three runs are equal at
+    every event, bit for bit (before, one of three differed at events 20 and 21)."""
+    faults = """
+[[faults]]
+at = 7.72
+restart = 2
+
+[[faults]]
+at = 14.13
+restart = 3
+"""
+    config = write_config(tmp_path, "paper", faults, 26.0)
+    estimates = []
+    for n in range(3):
+        with swarm_up(config, tmp_path, "--mode", "lockstep", out=tmp_path / f"run{n}") as run:
+            assert run.wait(timeout=100) == 0, "".join(run.stderr)
+        estimates.append({(e, a): x for e, a, _t, x in Recording(run.out).estimates})
+    assert {e for e, _a in estimates[0]} == set(range(1, 27))
+    for other in estimates[1:]:
+        assert [k for k in sorted(estimates[0]) if other.get(k) != estimates[0][k]] == []

@@ -291,11 +291,18 @@ class AgentShell:
         ``Joined`` on its own key told them from which event it sends its own z, so that every
         neighbour waits for it from that event on, whenever its first z arrives (one that
         only listens first would otherwise be waited for from wherever each neighbour
-        happened to be)."""
+        happened to be); and each agent's status says from which event it sends, so that
+        this one waits for a neighbour that joined before it and still listens."""
         replies = await self.port.query(f"{self.keys.prefix}/agent/*/z/{j}/0", Z, timeout=0.5)
+        statuses = await self.port.statuses(self.keys.all_status, timeout=0.5)
         with self.port.lock:
             for msg in replies:
                 self.on_z(msg)
+            for status in statuses.values():
+                # a neighbour still listening after its own restart said when it speaks in a
+                # Joined sent before this agent was there: wait for it from there too
+                if isinstance(status, AgentStatus) and status.id != self.id:
+                    self.node.expect(status.id, status.sends_from_event)
             self.node.roll_call_done()
 
     def on_member(self, role: str, ident: int, alive: bool) -> None:
