@@ -167,8 +167,10 @@ def test_losing_joint_observability_is_a_warning(tmp_path, sim) -> None:
 
 
 def test_a_loss_that_ended_is_warned_with_its_interval(tmp_path, sim) -> None:
-    """Agents 2 and 3 away from 6 s to 10 s: a warning for that time; one agent away
-    alone, briefly or survivably, is none."""
+    """Agents 2 and 3 away from 6 s, back at 10 s and listening for 10.4 s before they send
+    again (``rejoin_listen``), agent 4 away from 20 s: a warning until agent 4 leaves (the
+    three together, 0.4 s, are less than an event); one agent away alone, survivably, is
+    none."""
     run = make_run(
         tmp_path / "run", sim, gone={2: 6.0, 3: 6.2, 4: 20.0}, back={2: 10.0, 3: 10.0, 4: 24.0}
     )
@@ -176,8 +178,8 @@ def test_a_loss_that_ended_is_warned_with_its_interval(tmp_path, sim) -> None:
         {
             "kind": "not_strongly_connected",
             "t": 6.2,
-            "message": "from t = 6.2 s to t = 10 s agents 2 and 3 were gone: the others' graph "
-            "is not strongly connected (information from agent 1 never reaches agent 4; "
+            "message": "from t = 6.2 s to t = 20 s agents 2 and 3 were gone (or back and still "
+            "listening): the others' graph is not strongly connected (information from agent 1 never reaches agent 4; "
             "information from agent 4 never reaches agent 1); the error need not converge to 0 "
             "in that time",
         }

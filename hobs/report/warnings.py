@@ -253,7 +253,8 @@ class Facts:
     """Members the launcher saw die that the recording did not see leave, and when they
     were last heard of (an agent's last estimate, the last truth row; None: unknown)."""
     changes: list[tuple[float, int, bool]]
-    """Agents leaving (True) and coming back (False), in order: ``(t, agent, gone)``."""
+    """Agents leaving (True) and coming back (False): ``(t, agent, gone)``; an agent that
+    comes back is back once it has listened (``rejoin_listen``) and sends again."""
 
     @classmethod
     def of(cls, design: Design, rec: Recording, processes: dict[str, dict[str, Any]]) -> Facts:
@@ -272,11 +273,14 @@ class Facts:
             who = (str(role), int(ident))
             if state.get(who) == alive:
                 continue
+            returns = alive and state.get(who) == 0
             state[who] = alive
             facts.departures.pop(who, None)
             if not alive:
                 facts.departures[who] = t
             if role == "agent":
+                if returns and design.rejoin_listen:  # it listens before it sends again
+                    t = min(t + design.rejoin_listen[int(ident) - 1], design.duration)
                 facts.changes.append((t, int(ident), not alive))
         for who, t in list(facts.departures.items()):
             if facts.done(*who, t):
@@ -378,7 +382,7 @@ def absences(facts: Facts) -> list[dict[str, Any]]:
         plural = len(agents) > 1
         who = f"{'agents' if plural else 'agent'} {and_list(sorted(agents))}"
         gone = f"{span} {who} {'were' if plural else 'was'} gone" + (
-            " and did not come back" if stop is None else ""
+            " and did not come back" if stop is None else " (or back and still listening)"
         )
         tail = f"the error {after} need not converge to 0"
         if stop is not None:
