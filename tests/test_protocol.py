@@ -369,6 +369,23 @@ def test_controller_refuses_a_graph_that_is_not_strongly_connected() -> None:
     assert c.versions[1].neighbors == [[1, 2], [1, 2], [2, 3]]
 
 
+def test_controller_refuses_a_set_that_changes_nothing_and_takes_one_that_pins_a_list() -> None:
+    """``hobs soak`` seed 8 (resilient4): a set of N_3 to the list it had was accepted, made
+    no graph version (there was none to make) and said nothing of it. Now it is refused,
+    saying why; on a switching graph the same list, which the base graph later switches
+    away from, is a change (it keeps N_i so from then on)."""
+    c = Controller(example("resilient4"))
+    c.advance(1.0)
+    with pytest.raises(
+        Refused, match=r"^N_3 is \[1, 2, 3, 4\] from t = 5 s already: nothing to change$"
+    ):
+        c.apply(Command("set", 3, [1, 2, 4], 5.0, False))
+    switching = Controller(example("switching"))
+    switching.advance(0.5)
+    change = switching.apply(Command("set", 2, [1], 3.0, True))  # N_2 = [1, 2] until 5.55 s
+    assert change.neighbors == (1, 2)
+
+
 def test_controller_default_time_is_the_next_window_after_the_horizon() -> None:
     design = example("paper")
     c = Controller(design)

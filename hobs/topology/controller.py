@@ -173,6 +173,11 @@ class Controller:
                     f"not in the graph at t = {at:g} s"
                 )
             change = Change(at, len(self.changes), "set", cmd.agent, neighbors)
+            if self._changes_nothing(change):
+                raise Refused(
+                    f"N_{cmd.agent} is {list(neighbors)} from t = {at:g} s already: "
+                    "nothing to change"
+                )
         elif cmd.op == "remove":
             if cmd.agent in absent:
                 raise Refused(f"agent {cmd.agent} is already out of the graph at t = {at:g} s")
@@ -187,6 +192,13 @@ class Controller:
             self.check([*self.changes, change], at)
         self.changes.append(change)
         return change
+
+    def _changes_nothing(self, change: Change) -> bool:
+        """Whether the graph with ``change`` is the graph without it, from its time to the
+        end (a set to the list in force, which the base graph does not switch away from)."""
+        with_it = [*self.changes, change]
+        points = {change.at, *self.change_points(change.at, self.design.duration, with_it)}
+        return all(self.state(t, with_it) == self.state(t) for t in sorted(points))
 
     def check(self, changes: list[Change], start: float) -> None:
         """Raise ``Refused`` if some graph from ``start`` on is not strongly connected."""
