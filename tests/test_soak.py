@@ -293,6 +293,14 @@ def test_honest_breaks_on_an_unexplained_error_or_a_stall(killed, design, tmp_pa
     early = doctored(first, tmp_path / "b")
     set_estimate(early, 14, 3, 1.01)  # within it: agent 2's return explains it
     assert invariants.honest(invariants.Judge(early, design, True)) is None
+    rejoined = doctored(first, tmp_path / "d")
+    set_estimate(rejoined, 33, 3, 1.01)
+    row = sealed("faults", (0.0, 32.5, "rejoin", "start agent/3 again: it was cut off (pid 9)"))
+    with contextlib.closing(sqlite3.connect(rejoined.run / "recording.db")) as db:
+        db.execute("INSERT INTO faults VALUES (?, ?, ?, ?, ?)", row)
+        db.commit()
+    # seed 13: the launcher started a thawed agent again on its own (kind rejoin)
+    assert invariants.honest(invariants.Judge(rejoined, design, True)) is None
     stalled = doctored(first, tmp_path / "c")
     with_warning(stalled, "stalled")
     assert invariants.honest(invariants.Judge(stalled, design, True)) == invariants.Violation(
@@ -385,3 +393,31 @@ def test_an_operators_plant_restart_is_sent_early_only_once_the_operator_killed_
     assert runner._taken_down(schedule, sent()) == set()
     assert runner._taken_down(schedule, sent(0)) == {"plant/0"}
     assert runner._taken_down(schedule, sent(0, 1)) == set()
+
+
+@pytest.mark.exact
+def test_an_operators_step_the_run_outlived_is_not_done_nor_replayed(killed, design) -> None:
+    """Seed 0 of paper: the operator's last restart was due when the recording said the
+    run was at its end, and the command found no swarm; the step was neither done nor a
+    broken invariant (the run had ended), and another step never sent came back as a
+    script at its drawn time in the replay, which then differed from the run."""
+    first, _ = killed
+    late = Step(30.0, "restart", "agent/3", "operator")
+    never = Step(31.0, "kill", "agent/4", "operator")
+    schedule = dataclasses.replace(
+        KILLED, episodes=(*KILLED.episodes, Episode("agent", (late, never), 30.0, 31.0))
+    )
+    index = schedule.steps.index(late)
+    failed = runner.Sent(index, 0.0, KILLED.duration, 2, None, "hobs: error: no swarm named")
+    outcome = dataclasses.replace(first, schedule=schedule, sent=[failed])
+    assert [s.describe() for s in outcome.as_done.steps] == [
+        s.describe() for s in KILLED.steps
+    ]  # neither the failed step nor the one never sent
+    j = invariants.Judge(outcome, design, True)
+    assert invariants.accounted(j) is None
+    assert j.notes == ["the operator's restart agent/3 was not done: the run had ended"]
+    early = dataclasses.replace(failed, t=20.0)
+    j = invariants.Judge(dataclasses.replace(outcome, sent=[early]), design, True)
+    assert invariants.accounted(j) == invariants.Violation(
+        "accounted", "the operator's restart agent/3: hobs: error: no swarm named"
+    )

@@ -48,6 +48,9 @@ PROMISE_FLOOR = 1e-9
 ESTIMATING = ("agent", "pause", "partition", "plant", "command", "cut", "network")
 """Episodes whose faults reach the estimates (a recorder, topology controller or router
 killed does not)."""
+FAULTED = ("kill", "restart", "stop", "cut", "rejoin")
+"""Kinds of ``faults`` rows that take a member away: the launcher's own ``rejoin`` (a member
+cut off, started again) too."""
 
 
 @dataclass(frozen=True)
@@ -122,6 +125,9 @@ def accounted(j: Judge) -> Violation | None:
             continue  # done, or refused with an answer
         step = steps[sent.index]
         why = sent.error or f"exit status {sent.returncode}"
+        if sent.t is not None and sent.t >= j.schedule.duration - j.design.T:
+            j.notes.append(f"the operator's {step.describe()} was not done: the run had ended")
+            continue
         addressee = "topology/0" if step.action in ("set", "remove", "add") else None
         if addressee and not _alive_at(gone_at.get(addressee, []), sent.t):
             j.notes.append(f"the operator's {step.describe()} was not done: {addressee} was down")
@@ -309,7 +315,7 @@ def _away_spans(j: Judge, agent: int) -> list[tuple[float, float]]:
     starts = [
         t
         for _w, t, kind, detail in rec.faults
-        if t is not None and kind in ("kill", "restart", "stop", "cut") and label in (detail or "")
+        if t is not None and kind in FAULTED and label in (detail or "")
     ]
     starts += [t for t, up in _membership(rec).get(label, []) if not up and t is not None]
     spans = []
@@ -353,9 +359,7 @@ def _reaches(j: Judge) -> list[tuple[float, float]]:
     launcher did on its own (an agent cut off and started again); each warning that
     explains errors, from its time on."""
     rec = recovery(j.design)
-    spans = [
-        (e.start - j.design.T, e.end + rec) for e in j.schedule.episodes if e.kind in ESTIMATING
-    ]
+    spans = [(e.start - j.design.T, e.end + rec) for e in j.done.episodes if e.kind in ESTIMATING]
     if j.schedule.network:
         spans.append((0.0, math.inf))
     for w in j.warnings:
@@ -365,7 +369,7 @@ def _reaches(j: Judge) -> list[tuple[float, float]]:
         for _wall, t, kind, detail in j.recording.faults:
             if (
                 t is not None
-                and kind in ("kill", "restart", "stop", "cut")
+                and kind in FAULTED
                 and ("agent" in (detail or "") or "plant" in (detail or ""))
             ):
                 spans.append((t - j.design.T, t + rec))

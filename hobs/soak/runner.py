@@ -355,13 +355,16 @@ def done_times(outcome: Outcome) -> dict[int, tuple[float, float | None] | None]
     time of its row in the recording's ``faults`` (the row whose detail is the launcher's
     answer, which names the pid); a topology command at the time it was sent, taking
     effect when the controller's answer says. The time it was sent where neither says;
-    None for a command that failed (it was not done)."""
+    None for a command that failed or was never sent (it was not done)."""
     try:
         faults = Recording(outcome.run).faults
     except Exception:  # the recording's own trouble is ``accounted``'s to say
         faults = []
-    done: dict[int, tuple[float, float | None] | None] = {}
     steps = outcome.schedule.steps
+    sent_at = {x.index for x in outcome.sent}
+    done: dict[int, tuple[float, float | None] | None] = {
+        k: None for k, s in enumerate(steps) if s.by != "script" and k not in sent_at
+    }  # an operator's step never sent (the run ended first) was not done
     for sent in outcome.sent:
         step = steps[sent.index]
         if sent.returncode != 0 and not isinstance(sent.answer, dict):
