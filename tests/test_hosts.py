@@ -143,7 +143,7 @@ def test_two_subnets_joined_only_by_a_router(tmp_path) -> None:
         deploy = two_subnets(lab, tmp_path)
         args = ["--deploy", str(deploy), "--mode", "lockstep"]
         with swarm_up(EXAMPLES / "paper.toml", tmp_path, *args) as run:
-            run.wait_ready(timeout=15)
+            run.wait_ready(timeout=60)
             router = in_namespace(run.pids()["router/0"], f"{lab.tag}-router")
             assert run.wait(timeout=90) == 0, "".join(run.stderr)
     assert router
@@ -233,7 +233,7 @@ def test_a_scripted_cut_of_a_host_is_recorded_and_its_agent_comes_back(tmp_path)
         deploy = lab.deploy_file(tmp_path / "deploy.toml", placement)
         args = ["--deploy", str(deploy), "--speed", "2", "--duration", "24"]
         with swarm_up(config, tmp_path, *args) as run:
-            run.wait_ready(timeout=15)
+            run.wait_ready(timeout=60)
             assert run.wait(timeout=150) == 0, "".join(run.stderr)
     recording = Recording(run.out)
     acted = [(k, detail) for _w, _t, k, detail in recording.faults if k in ("cut", "restore")]
@@ -262,7 +262,7 @@ def test_a_router_killed_and_restarted_joins_the_two_subnets_again(tmp_path) -> 
         args = ["--deploy", str(deploy), "--speed", "2", "--duration", "16", "--insecure"]
         args += ["--kill", "router/1@4", "--restart", "router/1@7"]
         with swarm_up(EXAMPLES / "paper.toml", tmp_path, *args) as run:
-            run.wait_ready(timeout=15)
+            run.wait_ready(timeout=60)
             assert run.wait(timeout=60) == 0, "".join(run.stderr)
     recording = Recording(run.out)
     acted = {action: wall for wall, _t, action, *_ in recording.faults}

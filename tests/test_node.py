@@ -20,7 +20,7 @@ WIRE = Wire("demo", n=2, outputs=[1, 1, 1], q=3, events=5)
 KEYS = WIRE.keys
 
 
-async def until(condition, timeout: float = 1.0) -> None:
+async def until(condition, timeout: float = 30.0) -> None:
     async with asyncio.timeout(timeout):
         while not condition():
             await asyncio.sleep(0)
@@ -295,7 +295,7 @@ async def test_supervise_returns_the_exit_status_a_process_asked_for() -> None:
         port.stop(runtime.EXIT_REJOIN, "cut off")
         await asyncio.sleep(10)
 
-    async with asyncio.timeout(2):
+    async with asyncio.timeout(30):
         assert await runtime.supervise(port, body(), beat=False) == runtime.EXIT_REJOIN
 
 
@@ -311,7 +311,7 @@ async def test_supervise_lets_a_process_failure_through_and_ends_on_return() -> 
     async def done() -> None:
         return None
 
-    async with asyncio.timeout(2):
+    async with asyncio.timeout(30):
         assert await runtime.supervise(bus.port(WIRE, "plant", 0), done()) == 0
 
 
@@ -322,7 +322,7 @@ async def test_a_failed_process_exits_1_and_says_why() -> None:
         port.fail("z not finite")
         await asyncio.sleep(10)
 
-    async with asyncio.timeout(2):
+    async with asyncio.timeout(30):
         assert await runtime.supervise(port, body(), beat=False) == 1
     assert port.failure == "z not finite"
 
@@ -335,9 +335,9 @@ async def test_the_heartbeat_reports_a_pause_to_the_process(monkeypatch) -> None
     async def body() -> None:
         await asyncio.sleep(0.15)
         time.sleep(runtime.FREEZE_NOTICE + 0.1)  # the loop does not run: as under SIGSTOP
-        await until(lambda: bool(pauses), timeout=1.0)
+        await until(lambda: bool(pauses))
 
-    async with asyncio.timeout(3):
+    async with asyncio.timeout(30):
         await runtime.supervise(port, body())
     assert len(pauses) == 1 and pauses[0] >= runtime.FREEZE_NOTICE
     assert port.pauses == pauses

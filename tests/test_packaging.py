@@ -39,6 +39,9 @@ def test_init_writes_an_example_that_designs_and_simulates_and_never_overwrites(
 
 
 @pytest.mark.untimed
+@pytest.mark.timeout(
+    900
+)  # a wheel built in an isolated environment, a fresh venv: on a loaded machine minutes
 def test_the_wheel_carries_the_examples_the_type_hints_and_the_license_and_runs_alone(
     tmp_path,
 ) -> None:

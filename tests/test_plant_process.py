@@ -34,6 +34,10 @@ from hobs.sim.simulator import simulate
 from tests import fakes
 from tests.conftest import example
 
+BOUND = 30.0
+"""Seconds a step of these in-memory runs may take before the test fails: a bound against a
+hang, not a speed (a loaded machine took more than 1 s for a 6 s lockstep run)."""
+
 SWARM = "plant-test"
 DURATION = 6.0
 """paper.toml has T = 1 s and h = 1 ms: 1000 samples per event, 6 events."""
@@ -154,7 +158,7 @@ def agent_status(common: dict, sample: int, event: int, wall0: float = 0.0) -> A
     )
 
 
-async def until(condition: Callable[[], bool], timeout: float = 0.5) -> None:
+async def until(condition: Callable[[], bool], timeout: float = BOUND) -> None:
     """Turn the loop until ``condition()`` holds (a test failure after ``timeout`` s)."""
     async with asyncio.timeout(timeout):
         while not condition():
@@ -203,7 +207,7 @@ async def test_it_streams_though_zenoh_never_announced_an_agent_to_it(
     swarm.start()
     assert swarm.plant_port is not None
     fakes.deaf_to(swarm.plant_port, swarm.keys.alive("agent", 1))
-    await until(lambda: all(a.end > 0 for a in agents), timeout=2.0)
+    await until(lambda: all(a.end > 0 for a in agents))
     assert swarm.clocks[0].members == [1, 2, 3]
 
 
@@ -243,7 +247,7 @@ async def samples_and_truth(swarm: Swarm) -> None:
     agents = [swarm.agent(i, auto=True) for i in (1, 2, 3)]
     swarm.member("topology")
     swarm.start()
-    async with asyncio.timeout(1.0):
+    async with asyncio.timeout(BOUND):
         await swarm.task
     plant = Plant(d)
     _, ys = plant.advance(6000)
@@ -284,7 +288,7 @@ async def test_a_scripted_hold_stops_the_stream_until_the_launcher_releases_it(
     launcher = await scripted_hold(swarm)
     assert all(a.end == 1500 for a in swarm.agents.values())
     launcher.publish(swarm.keys.hold, Release(1500))
-    async with asyncio.timeout(1.0):
+    async with asyncio.timeout(BOUND):
         await swarm.task
     assert all(a.end == 6000 for a in swarm.agents.values())
     assert swarm.agents[2].samples[6].k0 == 1500  # the block after the hold starts there
@@ -315,7 +319,7 @@ async def test_a_plant_that_missed_the_release_finds_it_in_the_launchers_status(
     launcher.serve_status(
         lambda common: LauncherStatus(**common, t=1.5, members={}, faults_done=[], released=[1500])
     )
-    async with asyncio.timeout(1.0):
+    async with asyncio.timeout(BOUND):
         await swarm.task
     assert swarm.agents[1].end == 6000
 
@@ -384,7 +388,7 @@ async def test_realtime_samples_go_out_when_due_and_not_before() -> None:
         )
         s.member("topology")
         s.start(PlantSettings(speed=speed))
-        async with asyncio.timeout(2.0):
+        async with asyncio.timeout(BOUND):
             await s.task
         assert s.agents[1].end == 1000
         assert [c.mode for c in s.clocks] == ["realtime"] * len(s.clocks) and s.clocks[-1].end

@@ -357,11 +357,18 @@ def wait_for_estimates(run, agent: int, since: float, events: int, within: float
     raise AssertionError(f"agent {agent} estimated {n} events of {events} within {within} s")
 
 
+@pytest.mark.timeout(400)
 def test_a_plain_kill_9_is_handled_like_a_fault_and_hobs_agent_brings_it_back(tmp_path) -> None:
     """kill -9 from outside, then ``hobs agent CONFIG --id 1`` by hand: the new process takes
     the running swarm's mode, speed and duration, joins and converges."""
-    with swarm_up(  # 40 s: under load the agent started by hand took 10 s of wall time to join
-        EXAMPLES / "resilient4.toml", tmp_path, "--duration", "40", "--speed", "2"
+    with swarm_up(  # 40 s of wall time: under load the agent started by hand took 10 s to
+        # join, and once (load 20) the kill came 20 s in, after the run's end at 40 s
+        EXAMPLES / "resilient4.toml",
+        tmp_path,
+        "--duration",
+        "80",
+        "--speed",
+        "2",
     ) as run:
         run.wait_ready()
         # until the plant streams (the recording has a whole event): then agent 1 has to
@@ -379,17 +386,17 @@ def test_a_plain_kill_9_is_handled_like_a_fault_and_hobs_agent_brings_it_back(tm
             text=True,
         )
         try:
-            _, log = by_hand.communicate(timeout=60)
+            _, log = by_hand.communicate(timeout=150)
         finally:
             by_hand.kill()
         assert run.wait(timeout=100) == 0
     assert by_hand.returncode == 0, log
-    assert "the running swarm's run lasts 40 s, not the config's 30 s" in log
+    assert "the running swarm's run lasts 80 s, not the config's 30 s" in log
     rec = Recording(run.out)
     back = [t for _w, t, role, i, up in rec.membership if (role, i, up) == ("agent", 1, 1)]
     assert len(back) == 2, rec.membership  # it joined the running swarm...
     ones = [j for j, agent, _, _ in rec.estimates if agent == 1]
-    assert max(ones) == 40 and len(ones) > 40 - back[1] - 1  # ...and estimated to its end
+    assert max(ones) == 80 and len(ones) > 80 - back[1] - 1  # ...and estimated to its end
     reasons = [g["reason"] for g in Recording(run.out).graph]
     assert "remove agent 1" in reasons and "add agent 1" in reasons
     summary = json.loads((run.out / "summary.json").read_text())
