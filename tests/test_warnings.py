@@ -186,6 +186,21 @@ def test_a_loss_that_ended_is_warned_with_its_interval(tmp_path, sim) -> None:
     ]
 
 
+def test_a_loss_shorter_than_an_event_is_said_for_the_time_its_agents_then_listen(
+    tmp_path, sim
+) -> None:
+    """``hobs soak`` seed 5 of paper: two kills of a second each, each agent back before an
+    event had passed, and no warning, though the two listened for 10.4 s after (sending
+    nothing) and the others could not estimate the state meanwhile. Agents 2 and 3 gone
+    for half a second here: said, to the end of their listening."""
+    run = make_run(tmp_path / "run", sim, gone={2: 6.0, 3: 6.2}, back={2: 6.5, 3: 6.6})
+    (found,) = warnings_of(run)
+    assert found["kind"] == "not_strongly_connected" and found["t"] == 6.2
+    assert found["message"].startswith(
+        "from t = 6.2 s to t = 16.8616 s agents 2 and 3 were gone (or back and still listening)"
+    ), found
+
+
 def test_a_survivable_loss_is_only_a_lost_member(tmp_path, sim) -> None:
     processes = {"agent/2": member(-9)}
     run = make_run(tmp_path / "run", sim, gone={2: 8.0}, processes=processes)
