@@ -19,7 +19,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         sub,
         "soak",
         "Draw fault schedules from seeds (kills, pauses, partitions, restarts of every role, "
-        "topology commands, network faults; scripted and typed by an operator), run a swarm "
+        "topology commands, network faults, host cuts; scripted and typed by an operator), run a swarm "
         "on each and check it against invariants: ends, clean, accounted, honest, converges, "
         "reproducible.",
         "hobs soak examples/resilient4.toml --seeds 10 --mode lockstep",
@@ -35,7 +35,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "--speed", type=float, default=2.0, metavar="X", help="realtime speed-up (default 2)"
     )
     p.add_argument(
-        "--deploy", metavar="DEPLOY", help="a deployment file (its routers are faulted too)"
+        "--deploy",
+        metavar="DEPLOY",
+        help="a deployment file (its routers are faulted too, and in realtime its agents' hosts cut off)",
     )
     p.add_argument("--links", choices=("mesh", "hub"), help="as for 'hobs swarm up'")
     p.add_argument(
@@ -48,7 +50,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         choices=("both", "script", "operator"),
         default="both",
         help="who does the steps: drawn (both, the default), all [[faults]] entries (script), "
-        "all commands typed while the run goes on (operator; partitions are always scripted)",
+        "all commands typed while the run goes on (operator; partitions and host cuts are always scripted)",
     )
     p.add_argument(
         "--beyond",
