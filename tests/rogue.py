@@ -91,8 +91,9 @@ class Rogue:
             self._put("malformed", key, payload[: rng.randrange(1, len(payload))])
             self._put("swarm", key, _repack(payload, swarm="another"))
             self._put("version", key, _repack(payload, v=99))
-        self._put("kind", z_key, y)
-        self._put("kind", y_key, z)
+        for agent in range(1, self.m + 1):  # every agent's keys: the last seen may be one's
+            self._put("kind", keys.z(agent, j, k), y)
+            self._put("kind", keys.y(agent), z)
         n = _array_of(z, "z").shape[0]
         self._put("shape", z_key, _repack(z, z=codec.array(np.zeros(n + 1))))
         self._put("shape", y_key, _repack(y, y=codec.array(np.zeros((3, 7)))))
