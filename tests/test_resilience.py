@@ -608,3 +608,40 @@ restart = 3
     assert {e for e, _a in estimates[0]} == set(range(1, 27))
     for other in estimates[1:]:
         assert [k for k in sorted(estimates[0]) if other.get(k) != estimates[0][k]] == []
+
+
+@pytest.mark.exact
+def test_lockstep_a_frozen_agent_thawed_rejoins_at_the_thaw_for_an_agent_that_never_saw_it(
+    tmp_path,
+) -> None:
+    """``hobs soak`` seed 13 (resilient4, lockstep): agent 1 killed at 5.31 s, agent 3
+    stopped at 8 s (dead to everyone alive), agent 1 started again at 8.64 s, agent 3 thawed
+    at 9.89 s. The new agent 1 had never seen agent 3, so the launcher did not count agent 3
+    dead before the thaw, did not hold the stream for its return, and the process started
+    in its place joined wherever the stream had got to: at 14 s in one run, 16 s in
+    another. Never seen is dead: it returns at the thaw, in every run."""
+    faults = """
+[[faults]]
+at = 5.31
+kill = 1
+
+[[faults]]
+at = 8.0
+stop = 3
+
+[[faults]]
+at = 8.64
+restart = 1
+
+[[faults]]
+at = 9.89
+cont = 3
+"""
+    config = write_config(tmp_path, "resilient4", faults, 30.0)
+    with swarm_up(config, tmp_path, "--mode", "lockstep") as run:
+        assert run.wait(timeout=150) == 0, "".join(run.stderr)
+    rec = Recording(run.out)
+    three = [(t, up) for _w, t, role, i, up in rec.membership if (role, i) == ("agent", 3)]
+    assert three[:3] == [(0.0, 1), (8.0, 0), (pytest.approx(9.89, abs=1e-9), 1)], three
+    rejoined = [t for _w, t, kind, _d in rec.faults if kind == "rejoin"]
+    assert rejoined == [pytest.approx(9.89, abs=1e-9)], rec.faults

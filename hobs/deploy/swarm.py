@@ -1379,7 +1379,8 @@ class Swarm:
         """Whether every live agent but ``name`` sees ``name`` dead."""
         status = await self.statuses()
         views = [_agent(status, m.name) for m in self._live_agents(but=name)]
-        return bool(views) and all(v is not None and v.alive.get(name) is False for v in views)
+        # an agent started after ``name`` was gone has never seen it: dead to it too
+        return bool(views) and all(v is not None and not v.alive.get(name) for v in views)
 
     def _seen(self, name: str, alive: bool) -> Callable[[dict[str, ProcessStatus]], str | None]:
         """What is still missing before everyone sees ``name`` alive (or dead); a newcomer
@@ -1390,7 +1391,7 @@ class Swarm:
         def missing(status: dict[str, ProcessStatus]) -> str | None:
             for m in self._live_agents(but=name):
                 s = _agent(status, m.name)
-                if s is None or s.alive.get(name) is not alive:
+                if s is None or bool(s.alive.get(name)) is not alive:
                     return f"{m.name} does not see it {'alive' if alive else 'dead'}"
             topo = status.get("topology/0")
             if role == "agent" and self.members["topology/0"].running:
