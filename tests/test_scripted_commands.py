@@ -110,3 +110,27 @@ def test_a_refused_scripted_command_is_said_with_its_reason_and_the_run_goes_on(
     assert [g["reason"] for g in rec.graph] == ["config"]
     assert run.final_status("topology/0").refused == 1
     assert recorded_vs_simulated(run.out) < 1e-9
+
+
+def test_a_command_due_while_the_controller_restarts_waits_for_it_in_realtime(tmp_path) -> None:
+    """``hobs soak`` realtime seed 6 of resilient4: a scripted command due while the
+    topology controller was starting again was sent at once and "not carried out:
+    topology/0 did not answer". The launcher now waits for the new controller to be up
+    (as a restart does, at most 30 s), then sends it: accepted."""
+    faults = """
+[[faults]]
+at = 6.0
+restart_topology = true
+
+[[faults]]
+at = 6.1
+topology = "remove"
+agent = 3
+"""
+    config = write_config(tmp_path, "resilient4", faults, 20.0)
+    with swarm_up(config, tmp_path, "--speed", "2") as run:
+        assert run.wait(timeout=120) == 0, "".join(run.stderr)
+    summary = json.loads((run.out / "summary.json").read_text())
+    assert [w for w in summary["warnings"] if w["kind"] == "fault_not_done"] == []
+    (sent,) = [f for f in summary["faults_injected"] if "topology remove 3" in f]
+    assert ": accepted: remove agent 3 from t = " in sent, summary["faults_injected"]

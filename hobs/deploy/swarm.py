@@ -1014,6 +1014,8 @@ class Swarm:
                 return Acted(False, self._not_running(topology))
             if topology.stopped:
                 return Acted(False, f"{topology.name} is stopped")
+            if not self.alive.get(topology.name):  # started again, not up yet: wait for it
+                await self._token(topology.name, True, RESTART_UP)
             assert fault.command is not None
             reply = await client.send(self.port, fault.command, COMMAND_TIMEOUT)
             if reply is None:
