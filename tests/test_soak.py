@@ -188,10 +188,10 @@ def doctored(
     return copy
 
 
-def with_warning(outcome: runner.Outcome, kind: str, message: str = "") -> None:
+def with_warning(outcome: runner.Outcome, kind: str, message: str = "", t: float = 20.0) -> None:
     path = outcome.run / "summary.json"
     summary = json.loads(path.read_text())
-    summary["warnings"].append({"kind": kind, "t": 20.0, "message": message or kind})
+    summary["warnings"].append({"kind": kind, "t": t, "message": message or kind})
     path.write_text(json.dumps(summary))
 
 
@@ -263,6 +263,11 @@ def test_accounted_breaks_on_a_fault_or_an_estimate_not_recorded(killed, design,
     )
     with_warning(missing, "recording_gap")
     assert invariants.accounted(invariants.Judge(missing, design, True)) is None
+    # realtime seed 6: a scripted command the launcher could not carry out, and said so
+    with_warning(lost, "fault_not_done", "kill agent/2 at t = 6 s was not carried out: ...", 6.0)
+    said = invariants.Judge(lost, design, True)
+    assert invariants.accounted(said) is None
+    assert said.notes == ["kill agent/2 (t = 6) was not done, and said so"]
 
 
 @pytest.mark.exact

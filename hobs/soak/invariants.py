@@ -140,8 +140,12 @@ def accounted(j: Judge) -> Violation | None:
         (w.get("t") or 0.0 for w in j.warnings if w.get("kind") == "recording_short"),
         default=math.inf,
     )  # the recording stops there, and says so
+    unable = {w.get("t") for w in j.warnings if w.get("kind") == "fault_not_done"}
     for k, step in enumerate(steps):
         if k in refused | not_done or step.at >= cut or _recorded_fault(rec, step):
+            continue
+        if step.by == "script" and step.at in unable:
+            j.notes.append(f"{step.describe()} (t = {step.at:g}) was not done, and said so")
             continue
         return Violation("accounted", f"{step.describe()} (t = {step.at:g}) is not in faults")
     for k, step in enumerate(steps):
