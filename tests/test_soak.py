@@ -45,7 +45,7 @@ def test_a_seeds_schedule_is_the_same_on_every_machine(design) -> None:
         (14.11, "heal the partition", "script"),
     ]
     realtime = draw(design, 7, "realtime", speed=2.0)
-    assert realtime.duration == 34.0
+    assert realtime.duration == 42.0  # 2 operator steps: 2 s of wall time each, at speed 2
     assert [(s.at, s.describe(), s.by) for s in realtime.steps] == [
         (2.45, "kill plant/0", "operator"),
         (3.18, "restart plant/0", "operator"),

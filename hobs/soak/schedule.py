@@ -50,6 +50,10 @@ lands when it lands, and one after the other: the operator sends a step when the
 recording (which lags a lockstep run) reaches its time, and the next once it is done.
 Measured on resilient4: each landed 15-22 s of the run's time after the recording said
 its time had come, so that the last of two landed 50 s after it was due."""
+OPERATOR_LATE_WALL = 2.0
+"""Wall seconds a realtime run is made longer for each operator's step (times the speed):
+a command takes a second or two to land (measured: the last fault undone up to 1.5 s of
+the run's time after it was due at speed 2)."""
 CONVERGED = 1e-6
 """The relative error every agent must be below once the schedule is over (``converges``)."""
 
@@ -208,8 +212,9 @@ def draw(
     if "network" in kinds and dice.chance(0.5):
         network = _network(dice, design, mode)
     end = max((e.end for e in drawn), default=start)
-    late = sum(s.by == "operator" for e in drawn for s in e.steps) if mode == "lockstep" else 0
-    duration = math.ceil((end + late * OPERATOR_LATE + recovery(design)) / design.T) * design.T
+    late = sum(s.by == "operator" for e in drawn for s in e.steps)
+    late *= OPERATOR_LATE if mode == "lockstep" else OPERATOR_LATE_WALL * speed
+    duration = math.ceil((end + late + recovery(design)) / design.T) * design.T
     return Schedule(
         seed, mode, duration, tuple(sorted(drawn, key=lambda e: e.start)), network, beyond
     )
