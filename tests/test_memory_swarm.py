@@ -187,3 +187,39 @@ async def test_a_reader_flooding_status_queries_is_refused_past_its_rate_and_cha
         assert len(answers[i]) == QUERY_BURST and len(set(answers[i])) == 1  # one status
     error = swarm.errors(against="simulator")
     assert not np.isnan(error).any() and error.max() < 1e-9, error.max()
+
+
+async def test_an_agent_started_into_a_realtime_swarm_estimates_nothing_before_its_token() -> None:
+    """``hobs soak`` realtime seed 15: an agent started again waited 4 s for the topology
+    controller's graph before its liveliness token went out, and meanwhile joined on the
+    samples and published the estimates of events 14-17 as a member nobody saw. Here the
+    controller is gone, so the new agent 2 never gets its graph: it counts the samples it
+    let by and publishes nothing."""
+    import asyncio
+
+    from hobs.protocol.control import AgentStatus
+    from tests.memswarm import until
+
+    swarm = MemorySwarm(example("resilient4", run={"duration": 8.0}), mode="realtime")
+    swarm.start()
+    try:
+        await until(lambda: (1, 1) in swarm.estimates)  # the stream runs
+        swarm.kill("topology/0")
+        swarm.kill("agent/2")
+        before = {j for a, j in swarm.estimates if a == 2}
+        swarm.start_agent(2)
+
+        async def let_by() -> int:
+            status = await swarm.watcher.status_of("agent/2")
+            return status.counts.get("samples_before_ready", 0) if status else 0
+
+        for _ in range(200):  # a member answers 50 status queries a second from one asker
+            if await let_by() > 500:  # half a second of samples let by
+                break
+            await asyncio.sleep(0.1)
+        status = await swarm.watcher.status_of("agent/2")
+        assert isinstance(status, AgentStatus) and not status.started_run, status
+        assert status.counts["samples_before_ready"] > 500
+        assert {j for a, j in swarm.estimates if a == 2} == before
+    finally:
+        await swarm.close()

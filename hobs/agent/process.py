@@ -184,6 +184,12 @@ class AgentShell:
         if self.awaiting_plant or (msg.k0 < self.rejoin_at and not self.node.started):
             self.node.counts["samples_before_rejoin"] += msg.y.shape[0]
             return
+        if not self.lockstep and not self.node.started and not self.port.ready_event.is_set():
+            # realtime, started into a running swarm: not a member before its token is out
+            # (it waits for the graph), so it neither joins nor estimates yet (soak seed 15:
+            # estimates of events 14-17 from an agent the others saw come back at 17.5 s)
+            self.node.counts["samples_before_ready"] += msg.y.shape[0]
+            return
         if self.node.started and msg.k0 > self._plausible_sample():
             self.port.reject(self.keys.y(self.id), Rejected("future", f"samples from {msg.k0}"))
             return
