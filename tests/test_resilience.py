@@ -117,7 +117,8 @@ def test_a_frozen_agent_is_dropped_within_a_second_and_rejoins(tmp_path) -> None
         EXAMPLES / "resilient4.toml",
         tmp_path,
         "--duration",
-        "22",  # under load the restarted agent took 1.1 s of wall time (3.3 s here) to join
+        "40",  # under load the restarted agent took 1.1 s of wall time (3.3 s here) to join,
+        # and once (load 13) more than the 3 s of wall time a 22 s run left it
         "--speed",
         "3",
         "--stop",
