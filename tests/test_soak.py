@@ -286,6 +286,17 @@ def test_accounted_breaks_on_an_estimate_of_an_agent_gone(killed, design, tmp_pa
     assert invariants.accounted(invariants.Judge(copy, design, True)) == invariants.Violation(
         "accounted", "agent 2 has an estimate at t = 9 s, gone"
     )
+    # realtime seed 2 over hosts: agent 3's host cut off, its estimates came once the link
+    # was back: a cut is no death
+    detail = "the link of host/robot2 (veth: agent/2)"
+    with contextlib.closing(sqlite3.connect(copy.run / "recording.db")) as db:
+        for t, kind in ((5.5, "cut"), (11.0, "restore")):
+            db.execute(
+                "INSERT INTO faults VALUES (?, ?, ?, ?, ?)",
+                sealed("faults", (0.0, t, kind, f"{kind} {detail}")),
+            )
+        db.commit()
+    assert invariants.accounted(invariants.Judge(copy, design, True)) is None
 
 
 @pytest.mark.exact

@@ -164,7 +164,9 @@ def accounted(j: Judge) -> Violation | None:
     have = {(e, a) for e, a, _t, _x in rec.estimates}
     last = max((e for e, _a in have), default=0)
     for a in range(1, j.design.m + 1):
-        gone = _gone_spans(gone_at.get(f"agent/{a}", []))
+        # cut off, an agent goes on alone: what it estimated meanwhile may come once its
+        # link is back, while the recording still has it gone
+        gone = [g for g in _gone_spans(gone_at.get(f"agent/{a}", [])) if not _cut_off(rec, a, g)]
         away = _away_spans(j, a)
         for e in range(1, last + 1):
             t = e * T
@@ -270,6 +272,19 @@ def judge(outcome: Outcome, design: Design, survivable: bool) -> tuple[list[Viol
 def _recorded_fault(rec: Recording, step) -> bool:
     """Whether the recording's ``faults`` holds ``step``."""
     return any(recorded_as(step, kind, detail or "") for _w, _t, kind, detail in rec.faults)
+
+
+def _cut_off(rec: Recording, agent: int, span: tuple[float, float]) -> bool:
+    """Whether a ``cut`` of ``agent``'s host began by the end of ``span`` and was restored
+    no sooner than its start (the departure is the cut's, not a death)."""
+    label = f"agent/{agent}"
+    cuts = [(t, d) for _w, t, kind, d in rec.faults if kind == "cut" and label in (d or "")]
+    restores = [t for _w, t, kind, d in rec.faults if kind == "restore" and label in (d or "")]
+    for t0, _ in cuts:
+        t1 = min((t for t in restores if t is not None and t >= t0), default=math.inf)
+        if t0 is not None and t0 <= span[1] and t1 >= span[0]:
+            return True
+    return False
 
 
 def _membership(rec: Recording) -> dict[str, list[tuple[float | None, bool]]]:

@@ -316,7 +316,9 @@ def _look_for_leftovers(
         p.name for p in runtime.rglob("*") if p.is_file() and not p.name.endswith(".lock")
     )
     if namespaces is not None:
-        outcome.leftover_namespaces = sorted(_namespaces() - namespaces)
+        outcome.leftover_namespaces = sorted(
+            n for n in _namespaces() - namespaces if not OTHER_LAB.match(n)
+        )
     outcome.leftover_files = sorted(str(p.relative_to(tmp)) for p in tmp.rglob("*"))
 
 
@@ -335,6 +337,11 @@ def _processes_of(runtime: Path) -> list[tuple[int, str]]:
             continue
         found.append((int(entry.name), cmd.strip()))
     return found
+
+
+OTHER_LAB = re.compile(r"^hb[0-9a-f]{4}-")
+"""The namespaces of a ``netns.Lab`` made by other work on the machine meanwhile (a test's:
+its names carry a random tag), which a run's leftovers are not."""
 
 
 def _namespaces() -> set[str]:
