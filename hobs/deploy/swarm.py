@@ -1027,8 +1027,6 @@ class Swarm:
                 done = await self._pull_cable(fault)
             except HobsError as exc:  # the link is not this machine's to pull
                 return Acted(False, str(exc))
-            if done is None:
-                return Acted(False, f"{fault.target} is not a namespace host of the deployment")
         else:
             member = self.members.get(fault.target)
             if member is None:
@@ -1074,16 +1072,16 @@ class Swarm:
         log.warning("fault at t = %.6g s: %s", self.sim_time, done)
         return Acted(True, done)
 
-    async def _pull_cable(self, fault: Fault) -> str | None:
+    async def _pull_cable(self, fault: Fault) -> str:
         """Take a namespace host's link down (``cut``) or up (``restore``), from the root
-        namespace's end, as a pulled cable; what was done (None: no such host)."""
+        namespace's end, as a pulled cable; what was done. The host is one of the
+        deployment's namespace hosts (``faults.check_hosts``); raises ``HobsError``."""
         from hobs.deploy import netns
 
         name = fault.target.partition("/")[2]
-        deployment = self.plan.deployment
-        host = next((h for h in deployment.hosts if h.name == name), None) if deployment else None
-        if host is None or host.start != "netns" or host.netns is None:
-            return None
+        assert self.plan.deployment is not None
+        host = next(h for h in self.plan.deployment.hosts if h.name == name)
+        assert host.netns is not None
         link = await asyncio.to_thread(netns.root_end, host.netns)
         await asyncio.to_thread(netns.set_link, link, fault.action == "restore")
         on = ", ".join(m.name for m in self.members.values() if m.host == name) or "no member"

@@ -278,11 +278,11 @@ def _cut_off(rec: Recording, agent: int, span: tuple[float, float]) -> bool:
     """Whether a ``cut`` of ``agent``'s host began by the end of ``span`` and was restored
     no sooner than its start (the departure is the cut's, not a death)."""
     label = f"agent/{agent}"
-    cuts = [(t, d) for _w, t, kind, d in rec.faults if kind == "cut" and label in (d or "")]
-    restores = [t for _w, t, kind, d in rec.faults if kind == "restore" and label in (d or "")]
-    for t0, _ in cuts:
-        t1 = min((t for t in restores if t is not None and t >= t0), default=math.inf)
-        if t0 is not None and t0 <= span[1] and t1 >= span[0]:
+    rows = [(t, kind) for _w, t, kind, d in rec.faults if t is not None and label in (d or "")]
+    restores = [t for t, kind in rows if kind == "restore"]
+    for t0 in (t for t, kind in rows if kind == "cut"):
+        t1 = min((t for t in restores if t >= t0), default=math.inf)
+        if t0 <= span[1] and t1 >= span[0]:
             return True
     return False
 
