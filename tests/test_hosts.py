@@ -6,6 +6,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -151,6 +152,53 @@ def test_two_subnets_joined_only_by_a_router(tmp_path) -> None:
 
 
 @needs_namespaces
+def test_a_member_hears_the_others_while_its_links_to_cut_hosts_close() -> None:
+    """A peer on hobs's session config, linked to a talker and to two sinks it sends 64 kB
+    to every 10 ms, both sinks' hosts cut at once: Zenoh closes each dead link with 10 s of
+    ``SO_LINGER``, blocking a receiving thread for each (with Zenoh's two, the peer heard
+    nobody from the lease's end for 9.9 s). It still hears the talker all along: from 3 s to
+    9 s after the cut, the talker's 10 ms messages reach it."""
+    from tests.conftest import ROOT
+
+    with netns.Lab() as lab:
+        hosts = lab.bridge(["hearer", "talker", "s1", "s2"])
+        listen = {name: f"tcp/{h.address}:7447" for name, h in hosts.items()}
+        procs: list[subprocess.Popen[str]] = []
+
+        def start(name: str, role: str, connect: str, seconds: float) -> subprocess.Popen[str]:
+            argv = [sys.executable, "-m", "tests.linger_peer", role, listen[name], connect]
+            procs.append(
+                subprocess.Popen(
+                    [*lab.run_in(name), *argv, str(seconds)],
+                    cwd=ROOT,
+                    stdout=subprocess.PIPE,
+                    text=True,
+                )
+            )
+            return procs[-1]
+
+        try:
+            hearer = start("hearer", "hearer", "-", 12.0)
+            for name, role in (("talker", "talker"), ("s1", "sink"), ("s2", "sink")):
+                start(name, role, listen["hearer"], 90.0)
+            assert hearer.stdout is not None
+            assert hearer.stdout.readline() == "linked\n"
+            lab.cut("s1")
+            lab.cut("s2")
+            cut = time.time()
+            out, _ = hearer.communicate(timeout=60)
+        finally:
+            for p in procs:
+                p.kill()
+                p.wait()
+    heard = [t - cut for t in json.loads(out) if t > cut]
+    silence, since = max((b - a, a) for a, b in zip([0.0, *heard], [*heard, 12.0], strict=True))
+    assert any(3.0 <= t <= 9.0 for t in heard), (
+        f"heard nothing from 3 s to 9 s after the cut: silent {silence:.1f} s from {since:.1f} s"
+    )
+
+
+@needs_namespaces
 def test_a_host_cut_off_is_dead_within_the_lease_and_rejoins_when_its_link_is_back(tmp_path):
     """resilient4 over five namespace hosts (the plant's, and one per agent), realtime at
     speed 4: agent 2's link is cut when the run reaches t = 8 s and restored at t = 15 s
@@ -160,7 +208,6 @@ def test_a_host_cut_off_is_dead_within_the_lease_and_rejoins_when_its_link_is_ba
     simulator is only at 4.6e-7 at t = 10 s), and at the end everyone is, agent 2 too;
     unless the run did not keep up (its misses, the cut arcs aside, above the summary's
     1%), which the summary then says and where what is recorded must still be finite."""
-    import time
 
     from hobs.node.runtime import FREEZE_NOTICE
     from hobs.node.session import LEASE_MS
@@ -340,7 +387,6 @@ def test_ctrl_c_on_the_launcher_stops_the_members_it_started_over_ssh(tmp_path) 
     """Ctrl-C (SIGINT) on the launcher of a realtime run: the members on the ssh host are
     gone within 2 s there too, and what the recorder wrote there up to then comes back."""
     import signal
-    import time
 
     from hobs.recorder.store import Recording
     from tests.swarm import wait_gone

@@ -22,11 +22,18 @@ affected, nor the ones the member opens itself: that is why a command listens to
 (``hobs.cli.client.joined``), and the flooded member links to it. ``open_timeout`` (10 s)
 is left as it is: a connecting session that gives up sooner only adds one more failed
 handshake to the member it waited for.
+
+A link that dies with data still unsent (a host whose cable is pulled) is closed by Zenoh
+with ``SO_LINGER`` at 10 s, fixed in Zenoh (zenoh issue #2350): the ``close`` blocks the
+receiving worker thread that closes it for those 10 s. Zenoh receives on two such threads,
+so a member with two links to a cut host heard nobody for 10 s. Every hobs process is given
+``RX_WORKERS`` of them (``ZENOH_RUNTIME``, unless the environment sets it).
 """
 
 from __future__ import annotations
 
 import json
+import os
 import socket
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -48,6 +55,13 @@ ACCEPT_PENDING = 1000
 which new ones are refused; Zenoh's default, 100, was taken by 150 idle connections on an
 open (``--insecure``) swarm, keeping every new session out for 10 s. A place costs about
 11 kB (1000 idle links: 42 MB against 31 MB)."""
+RX_WORKERS = 8
+"""Zenoh's receiving threads in every hobs process (Zenoh's default, 2): while a link to a
+host cut off is being closed, one is blocked for 10 s (see the module); with 8, a member
+keeps hearing the others while up to 7 of its links close at once. Measured
+(``tests/test_hosts.py``, two hosts cut at once): with 2, the member heard nothing for
+9.9-10.2 s from the lease's end; with 3 or 8, it missed nothing."""
+RUNTIME = f"(rx: (worker_threads: {RX_WORKERS}))"
 
 
 @dataclass(frozen=True)
@@ -94,7 +108,10 @@ def config(
     mode: str = "peer",
 ) -> zenoh.Config:
     """A config (a ``peer``, or a ``router``) listening on ``listen`` and connecting to
-    ``connect``; with ``security``, over mutual TLS and under its access policy."""
+    ``connect``; with ``security``, over mutual TLS and under its access policy. Zenoh's
+    threads are set (``RUNTIME``) before the first session opens, unless the environment
+    already says how many."""
+    os.environ.setdefault("ZENOH_RUNTIME", RUNTIME)
     conf = zenoh.Config()
     settings: dict[str, Any] = {
         "mode": mode,
