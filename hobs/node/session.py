@@ -55,12 +55,14 @@ ACCEPT_PENDING = 1000
 which new ones are refused; Zenoh's default, 100, was taken by 150 idle connections on an
 open (``--insecure``) swarm, keeping every new session out for 10 s. A place costs about
 11 kB (1000 idle links: 42 MB against 31 MB)."""
-RX_WORKERS = 8
+RX_WORKERS = 4
 """Zenoh's receiving threads in every hobs process (Zenoh's default, 2): while a link to a
-host cut off is being closed, one is blocked for 10 s (see the module); with 8, a member
-keeps hearing the others while up to 7 of its links close at once. Measured
+host cut off is being closed, one is blocked for 10 s (see the module); with 4, a member
+keeps hearing the others while up to 3 of its links close at once (a host with more of
+the members it links to, cut off, can still leave it deaf for those 10 s). Measured
 (``tests/test_hosts.py``, two hosts cut at once): with 2, the member heard nothing for
-9.9-10.2 s from the lease's end; with 3 or 8, it missed nothing."""
+9.9-10.2 s from the lease's end; with 3 or 8, it missed nothing. 8 cost more CPU for m = 10
+in lockstep (``bench/bench_speed.py``; see BENCHMARKS.md), 4 nothing measurable."""
 RUNTIME = f"(rx: (worker_threads: {RX_WORKERS}))"
 
 
