@@ -883,9 +883,9 @@ def test_rejoin_listen_is_seconds_or_auto(tmp_path, value, message) -> None:
         (
             "lockstep",
             None,
-            "faults[1].cut_host: lockstep cannot cut a host yet (the other members stopped "
-            "answering while a host was cut off, and the run stalled): run it with --mode "
-            "realtime",
+            "faults[1].cut_host: lockstep cannot cut a host yet (an agent cut off waits for "
+            "samples that do not come, and is not started again when its link is back: the "
+            "run stalls): run it with --mode realtime",
         ),
         (
             "realtime",

@@ -156,8 +156,9 @@ def check_routers(faults: list[Fault], routers: int) -> None:
 
 
 CUT_IN_LOCKSTEP = (
-    "lockstep cannot cut a host yet (the other members stopped answering while a host was "
-    "cut off, and the run stalled): run it with --mode realtime"
+    "lockstep cannot cut a host yet (an agent cut off waits for samples that do not come, "
+    "and is not started again when its link is back: the run stalls): run it with --mode "
+    "realtime"
 )
 
 
