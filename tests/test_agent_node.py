@@ -240,6 +240,37 @@ async def test_a_thawed_agent_sends_nothing_before_its_heartbeat_notices_the_pau
     assert port.exit_status == EXIT_REJOIN
 
 
+async def test_lockstep_an_agent_the_plant_went_on_without_rejoins() -> None:
+    """Lockstep: the plant runs ahead of no agent it counts alive, so once the plant's token
+    went and came back, samples from beyond what it could have sent mean it dropped this
+    agent (its host's link was cut past the lease): supervised, it sends nothing more and
+    exits for its launcher to start it again, as a thawed one does (before, it rejected
+    every block, and the others, seeing it back, waited for its z: the run stalled). With
+    the plant never gone, such a block is forged or corrupt, and only rejected."""
+    from hobs.agent.process import AgentSettings, AgentShell
+    from hobs.node.memory import MemoryBus
+    from hobs.node.runtime import EXIT_REJOIN
+    from hobs.protocol.messages import Clock, Samples, Wire
+
+    design = example("paper", run={"duration": 20.0})
+    y = np.zeros((250, 1))
+    for plant_went in (True, False):
+        port = MemoryBus().port(Wire.of("demo", design), "agent", 1, mode="lockstep")
+        shell = AgentShell(port, design, AgentSettings(1, supervised=True))
+        shell.on_clock(Clock(0, 0.0, "lockstep", 1.0, 0.0, False, [1, 2, 3]))
+        shell.on_y(Samples(1, 0, y))
+        assert shell.node.started
+        if plant_went:
+            shell.on_member("plant", 0, False)
+            shell.on_member("plant", 0, True)
+        shell.on_y(Samples(1, 11500, y))  # 11.5 s on, the agent at 0.25 s
+        if plant_went:
+            assert shell.silent and port.exit_status == EXIT_REJOIN
+        else:
+            assert not shell.silent and port.exit_status != EXIT_REJOIN
+            assert shell.rejected() == {"future": 1}
+
+
 async def test_a_block_overtaken_just_before_a_look_is_waited_for_not_predicted_over() -> None:
     """Lockstep under load (CI: 1.29 from the simulator with 30% of messages overtaken):
     the agent had waited for the plant since its last look, then a block came whose

@@ -127,6 +127,8 @@ class AgentShell:
         """Cut off and leaving: nothing more is sent."""
         self.paused_at: float | None = None
         self.lost_at: float | None = None
+        self.plant_went = False
+        """The plant's token went while this agent ran (killed, frozen, or cut off from it)."""
         self.awaiting_plant = False
         """After a rejoin, until the plant said where its stream is: samples wait."""
         self.rejoin_at = 0
@@ -191,6 +193,17 @@ class AgentShell:
             self.node.counts["samples_before_ready"] += msg.y.shape[0]
             return
         if self.node.started and msg.k0 > self._plausible_sample():
+            if self.lockstep and self.plant_went and not self.silent:
+                # the lockstep plant runs ahead of no agent it counts alive: gone from here
+                # and back, it dropped this one (its link cut past the lease), which cannot
+                # catch up (without that, the block is forged or corrupt: rejected)
+                log.warning(
+                    "the plant is at sample %d, this agent at %d: the others went on without it",
+                    msg.k0,
+                    self.node.next_sample,
+                )
+                self.rejoin()
+                return
             self.port.reject(self.keys.y(self.id), Rejected("future", f"samples from {msg.k0}"))
             return
         if not self.node.started and self.node.next_sample == 0:
@@ -327,6 +340,8 @@ class AgentShell:
             )
         self.alive_members[name] = alive
         self.all_done.set()  # a lingering agent looks again
+        if not alive and role == "plant" and self.node.started:
+            self.plant_went = True
         if not alive and role in ("agent", "plant", "topology", "recorder"):
             self.lost_at = time.monotonic()
             self._rejoin_if_cut_off()
