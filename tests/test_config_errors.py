@@ -882,10 +882,14 @@ def test_rejoin_listen_is_seconds_or_auto(tmp_path, value, message) -> None:
     [
         (
             "lockstep",
-            None,
-            "faults[1].cut_host: lockstep cannot cut a host yet (an agent cut off waits for "
-            "samples that do not come, and is not started again when its link is back: the "
-            "run stalls): run it with --mode realtime",
+            'launcher = "10.79.0.254"\n[[hosts]]\nname = "robot1"\naddress = "10.79.0.1"\n'
+            'start = "netns"\nnetns = "r1"\nplant = true\ntopology = true\nrecorder = true\n'
+            'agents = [1]\n[[hosts]]\nname = "robot2"\naddress = "10.79.0.2"\nstart = "netns"\n'
+            'netns = "r2"\nagents = [2, 3, 4]\n',
+            "faults[1].cut_host: lockstep cuts only a host of agents alone (an agent cut off is "
+            "started again once its link is back; a plant, controller, recorder or router cut "
+            "off would hold the run): 'robot1' has plant/0, topology/0, recorder/0; run it with "
+            "--mode realtime",
         ),
         (
             "realtime",

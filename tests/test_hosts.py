@@ -296,6 +296,48 @@ def test_a_scripted_cut_of_a_host_is_recorded_and_its_agent_comes_back(tmp_path)
 
 
 @needs_namespaces
+@pytest.mark.exact
+def test_lockstep_a_cut_host_s_agent_comes_back_as_a_newcomer_the_same_in_every_run(
+    tmp_path,
+) -> None:
+    """resilient4 over five namespace hosts in lockstep, agent 2's host cut from t = 6 s to
+    t = 9 s: the others go on without it once they see it dead; at the restore, the old
+    process (which the others dropped, and which would wait for samples long gone) is ended
+    and a new one started as a newcomer, the stream held for it. The run ends (before, it
+    stalled at t = 13 s), it is recorded as one cut and one restore, agent 2 is seen up,
+    gone and back, every agent ends below 1e-9 relative, and a second run records the same
+    estimates bit for bit."""
+    from hobs.recorder.store import Recording
+    from tests.test_resilience import relative
+
+    placement = {"plant": {"plant": True, "topology": True, "recorder": True}}
+    placement |= {f"a{i}": {"agents": [i]} for i in (1, 2, 3, 4)}
+    cut = '\n[[faults]]\nat = 6.0\ncut_host = "a2"\nuntil = 9.0\n'
+    config = tmp_path / "cut.toml"
+    config.write_text((EXAMPLES / "resilient4.toml").read_text() + cut)
+    outs = []
+    with netns.Lab() as lab:
+        lab.bridge(list(placement))
+        deploy = lab.deploy_file(tmp_path / "deploy.toml", placement)
+        for n in (1, 2):
+            args = ["--deploy", str(deploy), "--mode", "lockstep", "--duration", "24"]
+            with swarm_up(config, tmp_path / f"r{n}", *args) as run:
+                assert run.wait(timeout=150) == 0, "".join(run.stderr)
+            outs.append(run.out)
+    recording = Recording(outs[0])
+    acted = [(k, detail) for _w, _t, k, detail in recording.faults if k in ("cut", "restore")]
+    assert [kind for kind, _ in acted] == ["cut", "restore"], recording.faults
+    assert "agent/2 started again as a newcomer" in acted[1][1], acted
+    seen = [up for _w, _t, role, i, up in recording.membership if (role, i) == ("agent", 2)]
+    assert seen[:3] == [1, 0, 1], seen
+    _t, rel = relative(outs[0])
+    assert np.all(rel[-1] < 1e-9), rel[-1]
+    first, second = ({(e, a): x for e, a, _t, x in Recording(o).estimates} for o in outs)
+    assert first.keys() == second.keys()
+    assert [key for key in first if first[key] != second[key]] == []
+
+
+@needs_namespaces
 def test_a_router_killed_and_restarted_joins_the_two_subnets_again(tmp_path) -> None:
     """Two subnets as above, realtime at speed 2: the right subnet's router is SIGKILLed at t = 4 s
     and started again at t = 7 s. Agents 2 and 3 (behind it) are seen gone, come back

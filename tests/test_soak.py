@@ -81,19 +81,21 @@ def test_paper_can_lose_no_agent_so_only_beyond_draws_agent_faults() -> None:
 
 
 def test_with_namespace_hosts_a_schedule_cuts_their_links_and_restores_them(design) -> None:
-    """Given the hosts that may be cut off (``--deploy``), some realtime schedules cut one,
-    as a script, and count its agents away until it is back; a reproduction writes it as
-    ``cut_host`` with ``until``, which a config takes. Without hosts, or in lockstep (which
-    cannot cut a host yet), no seed draws a cut."""
+    """Given the hosts that may be cut off (``--deploy``), some schedules cut one, in either
+    mode, as a script, and count its agents away until it is back; a reproduction writes it
+    as ``cut_host`` with ``until``, which a config takes. Without hosts no seed draws a cut."""
     hosts = (("robot1", (1,)), ("robot2", (2,)), ("robot34", (3, 4)))
     cuts = []
     for seed in range(30):
         s = draw(design, seed, "realtime", hosts=hosts)
         cuts += [(seed, e) for e in s.episodes if e.kind == "cut"]
-        assert not any(e.kind == "cut" for e in draw(design, seed, "realtime").episodes)
-        assert not any(
-            e.kind == "cut" for e in draw(design, seed, "lockstep", hosts=hosts).episodes
-        )
+        for mode in ("realtime", "lockstep"):
+            assert not any(e.kind == "cut" for e in draw(design, seed, mode).episodes)
+    assert any(
+        e.kind == "cut"
+        for seed in range(30)
+        for e in draw(design, seed, "lockstep", hosts=hosts).episodes
+    )
     assert cuts
     seed, cut = cuts[0]
     (down, up) = cut.steps

@@ -37,7 +37,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--deploy",
         metavar="DEPLOY",
-        help="a deployment file (its routers are faulted too, and in realtime its agents' hosts cut off)",
+        help="a deployment file (its routers are faulted too, and its agents' hosts cut off)",
     )
     p.add_argument("--links", choices=("mesh", "hub"), help="as for 'hobs swarm up'")
     p.add_argument(
@@ -70,7 +70,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from hobs.deploy.faults import CUT_IN_LOCKSTEP
+    from hobs.deploy.faults import others_on
     from hobs.soak import soak_seed
     from hobs.soak.runner import Setup
     from hobs.soak.schedule import KINDS
@@ -95,13 +95,12 @@ def run(args: argparse.Namespace) -> int:
             (h.name, tuple(h.agents))
             for h in deployed.hosts
             if h.start == "netns" and h.agents and not (h.plant or h.recorder)
+            if args.mode == "realtime" or not others_on(h)
         )
     elif args.links == "hub":
         routers = 1
     if "router" in kinds and not routers and args.faults:
         raise HobsError("--faults router: the swarm has no router (give --links hub or --deploy)")
-    if "cut" in kinds and args.faults and args.mode == "lockstep":
-        raise HobsError(f"--faults cut: {CUT_IN_LOCKSTEP}")
     if "cut" in kinds and not hosts and args.faults:
         raise HobsError(
             "--faults cut: no host to cut (give --deploy with agents on start = 'netns' hosts "

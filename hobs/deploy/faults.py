@@ -21,7 +21,7 @@ from hobs.protocol.control import Command
 from hobs.topology.client import describe
 
 if TYPE_CHECKING:
-    from hobs.deploy.deployment import Deployment
+    from hobs.deploy.deployment import Deployment, Host
 
 AGENT_ACTIONS = ("kill", "restart", "stop", "cont")
 ROUTER_ACTIONS = {f"{action}_router": action for action in AGENT_ACTIONS}
@@ -156,31 +156,41 @@ def check_routers(faults: list[Fault], routers: int) -> None:
 
 
 CUT_IN_LOCKSTEP = (
-    "lockstep cannot cut a host yet (an agent cut off waits for samples that do not come, "
-    "and is not started again when its link is back: the run stalls): run it with --mode "
-    "realtime"
+    "lockstep cuts only a host of agents alone (an agent cut off is started again once its "
+    "link is back; a plant, controller, recorder or router cut off would hold the run)"
 )
+
+
+def others_on(host: Host) -> list[str]:
+    """The members on ``host`` that are not agents."""
+    roles = [r for r in ("plant", "topology", "recorder") if getattr(host, r)]
+    return [f"{r}/0" for r in roles] + (["its routers"] if host.router else [])
 
 
 def check_hosts(faults: list[Fault], deployment: Deployment | None, mode: str) -> None:
     """Raise ``ConfigError`` naming the first cut of a host that is not one of the
     deployment's hosts started in a network namespace (the only links the launcher can
-    pull), or any cut in lockstep: said before anything is made."""
-    cuttable = [h.name for h in deployment.hosts if h.start == "netns"] if deployment else []
+    pull), or, in lockstep, one with members other than agents: said before anything is
+    made."""
+    hosts = {h.name: h for h in deployment.hosts if h.start == "netns"} if deployment else {}
     for f in faults:
         if f.action != "cut":
             continue
-        if mode == "lockstep":
-            raise ConfigError(f.source or f.describe(), CUT_IN_LOCKSTEP)
         name = f.target.partition("/")[2]
-        if name in cuttable:
+        if name in hosts:
+            if mode == "lockstep" and (others := others_on(hosts[name])):
+                raise ConfigError(
+                    f.source or f.describe(),
+                    f"{CUT_IN_LOCKSTEP}: {name!r} has {', '.join(others)}; run it with "
+                    "--mode realtime",
+                )
             continue
         if deployment is None:
             why = "the swarm runs on this machine alone (cut_host needs --deploy)"
-        elif not cuttable:
+        elif not hosts:
             why = "the deployment has no host with start = 'netns'"
         else:
-            why = f"the deployment's namespace hosts are {', '.join(cuttable)}"
+            why = f"the deployment's namespace hosts are {', '.join(hosts)}"
         raise ConfigError(f.source or f.describe(), f"{name!r} is not a host to cut: {why}")
 
 

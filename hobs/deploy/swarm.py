@@ -89,6 +89,7 @@ COLLECTED = (
 """What members leave in an ssh host's run directory that comes back at the end (an
 agent's state for its successor stays there: the successor starts there too)."""
 CATCH_UP_POLL = 0.05
+"""Seconds between two looks at the recorder's status while it catches up at the end."""
 HUB_FROM = 16
 """Agents from which a swarm on this machine is laid out as a hub (``Plan.links``) unless
 told otherwise. The bare exchange (``bench/bench_speed.py``) through one router against
@@ -96,7 +97,6 @@ peer to peer: m = 3, 430 against 335 us a round; m = 10, 1.21 against 1.07 ms; m
 3.77 against 5.3 ms, at half the CPU a round and a tenth of the idle CPU."""
 REJOINERS = ("agent", "recorder")
 """The members that exit with ``EXIT_REJOIN`` when cut off, to be started again."""
-"""Seconds between two looks at the recorder's status while it catches up at the end."""
 STALL = 5.0
 """Lockstep: wall seconds without progress of the plant's clock (and no fault being carried
 out) after which the run is over: something is frozen that the lease did not catch."""
@@ -177,6 +177,8 @@ class Member:
     starts: int = 0
     stopped: bool = False
     """SIGSTOPped (frozen) right now."""
+    cut: bool = False
+    """On a host whose link is down (``cut_host``): it runs, heard by nobody."""
     stopped_at_end: bool = False
     """Still stopped by a fault when the swarm was stopped: how it exited says nothing."""
     prefix: list[str] = field(default_factory=list)
@@ -1075,17 +1077,42 @@ class Swarm:
     async def _pull_cable(self, fault: Fault) -> str:
         """Take a namespace host's link down (``cut``) or up (``restore``), from the root
         namespace's end, as a pulled cable; what was done. The host is one of the
-        deployment's namespace hosts (``faults.check_hosts``); raises ``HobsError``."""
+        deployment's namespace hosts (``faults.check_hosts``); raises ``HobsError``.
+
+        In lockstep the others counted the host's agents dead and went on without them,
+        which they cannot catch up with: before the link is back, each is ended, and once
+        it is, started again as a newcomer (as a ``restart``), the stream held for it."""
         from hobs.deploy import netns
 
         name = fault.target.partition("/")[2]
         assert self.plan.deployment is not None
         host = next(h for h in self.plan.deployment.hosts if h.name == name)
         assert host.netns is not None
+        on_host = [m for m in self.members.values() if m.host == name]
+        again = [
+            m
+            for m in on_host
+            if fault.action == "restore" and self.mode == "lockstep" and m.role == "agent"
+            if m.running and m.handle is not None
+        ]
+        for member in again:
+            self.hold_for(member)
+            self.signal(member, signal.SIGKILL)
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(RESTART_WAIT):
+                    await member.handle.wait()
         link = await asyncio.to_thread(netns.root_end, host.netns)
         await asyncio.to_thread(netns.set_link, link, fault.action == "restore")
-        on = ", ".join(m.name for m in self.members.values() if m.host == name) or "no member"
-        return f"{fault.action} the link of {fault.target} ({link}: {on})"
+        for member in on_host:
+            member.cut = fault.action == "cut"
+        started = []
+        for member in again:
+            await self.spawn(member)
+            self.plan.register()
+            self._keep(self._coming_up(member))
+            started.append(f"{member.name} started again as a newcomer ({member.process})")
+        on = ", ".join(m.name for m in on_host) or "no member"
+        return "; ".join([f"{fault.action} the link of {fault.target} ({link}: {on})", *started])
 
     async def _coming_up(self, member: Member) -> None:
         """Until a restarted member is up, a fault is under way (``acting``): a lockstep
@@ -1334,7 +1361,7 @@ class Swarm:
         self.port.publish(self.keys.hold, Release(k), t=self.sim_time)
 
     def _live_agents(self, but: str | None = None) -> list[Member]:
-        return [m for m in self.running("agent") if not m.stopped and m.name != but]
+        return [m for m in self.running("agent") if not (m.stopped or m.cut) and m.name != but]
 
     def _topology_live(self) -> bool:
         topo = self.members["topology/0"]
@@ -1437,6 +1464,14 @@ class Swarm:
             action == "restart" or (action == "cont" and was_dead)
         ):
             await self._until(f"{name} back", self._seen(name, True))
+        elif action in ("cut", "restore"):  # held as a stop, and as a restart
+            host = name.partition("/")[2]
+            for m in self.members.values():
+                if m.host == host and m.role == "agent" and m.running:
+                    alive = action == "restore"
+                    await self._until(
+                        f"{m.name} {'back' if alive else 'dead'}", self._seen(m.name, alive)
+                    )
         elif action in ("partition", "heal"):
             groups = None if fault.groups is None else [sorted(g) for g in fault.groups]
 

@@ -184,14 +184,13 @@ def draw(
 ) -> Schedule:
     """The schedule of ``seed`` for ``design`` in ``mode`` (realtime at ``speed``): between
     ``episodes[0]`` and ``episodes[1]`` episodes of the ``kinds`` named (``router`` only
-    with ``routers``, ``cut`` only in realtime with ``hosts``: the namespace hosts that may
-    be cut off, each with the agents on it), starting in ``[2 T, 2 T + window]`` simulated seconds, and
+    with ``routers``, ``cut`` only with ``hosts``: the namespace hosts that may be cut off,
+    each with the agents on it), starting in ``[2 T, 2 T + window]`` simulated seconds, and
     a run long enough to converge after the last (``recovery``)."""
     dice = Dice(seed)
     start = 2 * design.T
-    cuts = bool(hosts) and mode == "realtime"  # lockstep cannot cut a host yet (``cut_host``)
     usable = [
-        k for k in kinds if k != "network" and (k != "router" or routers) and (k != "cut" or cuts)
+        k for k in kinds if k != "network" and (k != "router" or routers) and (k != "cut" or hosts)
     ]
     drawn: list[Episode] = []
     count = episodes[0] + dice.below(episodes[1] - episodes[0] + 1)
