@@ -336,6 +336,31 @@ def test_a_lockstep_launcher_stopped_longer_than_the_stall_limit_is_no_stall(tmp
     assert summary["warnings"] == [] and len(summary["event_times"]) == 120, summary["warnings"]
 
 
+def test_a_lockstep_plant_killed_waits_for_the_operator_to_start_it_again(tmp_path) -> None:
+    """``hobs soak`` seed 45 (resilient4, lockstep): the plant killed, and an operator's
+    ``hobs swarm restart plant`` 6 s later found the swarm gone: time stands still while the
+    plant is down, and after ``STALL`` (5 s) the run had ended as stalled. A plant that has
+    exited is waited for (``DOWN_WAIT``): the restart taken later than ``STALL`` goes on
+    with the run, which ends whole and says no stall."""
+    from hobs.deploy.swarm import STALL
+    from tests.swarm import wait_recorded
+
+    faults = "\n[[faults]]\nat = 5.0\nkill_plant = true\n"
+    config = tmp_path / "kill.toml"
+    config.write_text((EXAMPLES / "paper.toml").read_text() + faults)
+    with swarm_up(config, tmp_path, "--mode", "lockstep", "--duration", "20") as run:
+        run.wait_ready()
+        sql = "SELECT t FROM faults WHERE kind = 'kill'"
+        wait_recorded(run, sql, within=60, what="the plant's kill")
+        time.sleep(STALL + 2)  # the operator's delay
+        restart = run.hobs("swarm", "restart", "plant", "--swarm", run.name, timeout=60)
+        assert restart.returncode == 0, restart.stdout + restart.stderr
+        assert run.wait(timeout=120) == 0, "".join(run.stderr)
+    summary = json.loads((run.out / "summary.json").read_text())
+    assert not [w for w in summary["warnings"] if w["kind"] == "stalled"], summary["warnings"]
+    assert len(summary["event_times"]) == 20
+
+
 @pytest.mark.untimed
 def test_an_insecure_swarm_says_it_is_open_where_its_numbers_are(tmp_path) -> None:
     """``--insecure`` is said at the start line, in the live view (``hobs swarm watch``

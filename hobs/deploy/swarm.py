@@ -100,6 +100,11 @@ REJOINERS = ("agent", "recorder")
 STALL = 5.0
 """Lockstep: wall seconds without progress of the plant's clock (and no fault being carried
 out) after which the run is over: something is frozen that the lease did not catch."""
+DOWN_WAIT = 120.0
+"""Lockstep: wall seconds the run may stand still while the plant (or a hub's router) has
+exited (time stands still until it is started again: ``hobs swarm restart plant``) before
+it is over. ``STALL`` gave an operator 5 s (soak seed 45: the operator's
+restart came 6 s after its kill, and found the swarm gone)."""
 START_TIMEOUT = 30.0
 """Wall seconds, once every member is up, within which the plant's first clock must come:
 a plant still waiting for members then ends the run (``not_started``), naming whom."""
@@ -941,17 +946,27 @@ class Swarm:
             idle = time.monotonic() - clock.moved_at
             if idle > STALL / 2 and await self._iterating():
                 return None
+            down = self._holders_down()
+            if idle > STALL and down and idle <= DOWN_WAIT:
+                return None
             if idle > STALL:
                 stopped = [m.name for m in self.members.values() if m.running and m.stopped]
+                why = f"no progress for {STALL:g} s"
+                if down:
+                    why = f"{' and '.join(down)} down for {DOWN_WAIT:g} s, not started again"
+                if stopped:
+                    why += f" ({', '.join(stopped)} stopped)"
                 self.warn(
-                    "stalled",
-                    f"the run stalled at t = {clock.t:.6g} s: no progress for {STALL:g} s"
-                    + (f" ({', '.join(stopped)} stopped)" if stopped else "")
-                    + "; stopped",
-                    clock.t,
+                    "stalled", f"the run stalled at t = {clock.t:.6g} s: {why}; stopped", clock.t
                 )
                 return "stalled"
         return None
+
+    def _holders_down(self) -> list[str]:
+        """The members without which lockstep time stands still (the plant, a hub's router)
+        that have exited (killed): a restart brings them back. A frozen one is a stall."""
+        names = ["plant/0"] + [n for n in self.members if self._hub_router(n)]
+        return [n for n in names if n in self.members and not self.members[n].running]
 
     def warn_stopped(self, member: Member, when: str, t: float) -> None:
         """``member`` was still stopped by a fault ``when`` the run ended (it is stopped)."""
