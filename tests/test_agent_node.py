@@ -246,7 +246,8 @@ async def test_lockstep_an_agent_the_plant_went_on_without_rejoins() -> None:
     agent (its host's link was cut past the lease): supervised, it sends nothing more and
     exits for its launcher to start it again, as a thawed one does (before, it rejected
     every block, and the others, seeing it back, waited for its z: the run stalled). With
-    the plant never gone, such a block is forged or corrupt, and only rejected."""
+    the plant never gone, or gone for good, such a block is forged or corrupt, and only
+    rejected."""
     from hobs.agent.process import AgentSettings, AgentShell
     from hobs.node.memory import MemoryBus
     from hobs.node.runtime import EXIT_REJOIN
@@ -254,20 +255,22 @@ async def test_lockstep_an_agent_the_plant_went_on_without_rejoins() -> None:
 
     design = example("paper", run={"duration": 20.0})
     y = np.zeros((250, 1))
-    for plant_went in (True, False):
+    # the plant's token: gone and back; there all along; gone for good (as at its end, when
+    # an open swarm's rogue replayed such a block: CI)
+    for tokens in ([False, True], [True], [True, False]):
         port = MemoryBus().port(Wire.of("demo", design), "agent", 1, mode="lockstep")
         shell = AgentShell(port, design, AgentSettings(1, supervised=True))
+        shell.on_member("plant", 0, True)
         shell.on_clock(Clock(0, 0.0, "lockstep", 1.0, 0.0, False, [1, 2, 3]))
         shell.on_y(Samples(1, 0, y))
         assert shell.node.started
-        if plant_went:
-            shell.on_member("plant", 0, False)
-            shell.on_member("plant", 0, True)
+        for alive in tokens:
+            shell.on_member("plant", 0, alive)
         shell.on_y(Samples(1, 11500, y))  # 11.5 s on, the agent at 0.25 s
-        if plant_went:
+        if tokens == [False, True]:
             assert shell.silent and port.exit_status == EXIT_REJOIN
         else:
-            assert not shell.silent and port.exit_status != EXIT_REJOIN
+            assert not shell.silent and port.exit_status != EXIT_REJOIN, tokens
             assert shell.rejected() == {"future": 1}
 
 

@@ -128,7 +128,8 @@ class AgentShell:
         self.paused_at: float | None = None
         self.lost_at: float | None = None
         self.plant_went = False
-        """The plant's token went while this agent ran (killed, frozen, or cut off from it)."""
+        """The plant's token went before its stream was over, while this agent ran (killed,
+        frozen, or cut off from it)."""
         self.awaiting_plant = False
         """After a rejoin, until the plant said where its stream is: samples wait."""
         self.rejoin_at = 0
@@ -193,10 +194,11 @@ class AgentShell:
             self.node.counts["samples_before_ready"] += msg.y.shape[0]
             return
         if self.node.started and msg.k0 > self._plausible_sample():
-            if self.lockstep and self.plant_went and not self.silent:
+            if self.lockstep and self.plant_went and self.alive_members.get("plant/0"):
                 # the lockstep plant runs ahead of no agent it counts alive: gone from here
-                # and back, it dropped this one (its link cut past the lease), which cannot
-                # catch up (without that, the block is forged or corrupt: rejected)
+                # before its end and back, it dropped this one (its link cut past the
+                # lease), which cannot catch up (else the block is forged or corrupt: an
+                # open swarm's rogue replays such blocks; rejected)
                 log.warning(
                     "the plant is at sample %d, this agent at %d: the others went on without it",
                     msg.k0,
@@ -326,11 +328,11 @@ class AgentShell:
 
     def on_member(self, role: str, ident: int, alive: bool) -> None:
         name = f"{role}/{ident}"
+        d, node = self.design, self.node
+        ending = node.finished or (node.event >= d.events and node.done >= d.q - 1)
+        if role == "plant":
+            ending = ending or self.stream_over()
         if self.node.started and self.alive_members.get(name) != alive and role != "cli":
-            d, node = self.design, self.node
-            ending = node.finished or (node.event >= d.events and node.done >= d.q - 1)
-            if role == "plant":
-                ending = ending or self.stream_over()
             log.info(
                 "%s %s (event %d, iteration %d)",
                 name,
@@ -340,7 +342,7 @@ class AgentShell:
             )
         self.alive_members[name] = alive
         self.all_done.set()  # a lingering agent looks again
-        if not alive and role == "plant" and self.node.started:
+        if not alive and role == "plant" and self.node.started and not ending:
             self.plant_went = True
         if not alive and role in ("agent", "plant", "topology", "recorder"):
             self.lost_at = time.monotonic()
