@@ -273,6 +273,29 @@ def test_accounted_breaks_on_a_fault_or_an_estimate_not_recorded(killed, design,
 
 
 @pytest.mark.exact
+def test_accounted_breaks_on_a_token_the_launcher_saw_and_the_recording_lacks(
+    killed, design, tmp_path
+) -> None:
+    """Every token the launcher saw come or go (the summary's ``membership_seen``) is in
+    the recording's ``membership``: agent 1's arrival taken out of it breaks it; the
+    summary of a version that kept no view of the launcher's is not judged so."""
+    first, _ = killed
+    assert any(m["role"] == "agent" for m in first.summary["membership_seen"])
+    arrival = doctored(
+        first, tmp_path / "a", "DELETE FROM membership WHERE role = 'agent' AND id = 1"
+    )
+    violation = invariants.accounted(invariants.Judge(arrival, design, True))
+    assert violation == invariants.Violation(
+        "accounted", "agent/1 came at t = 0 s as the launcher saw it: not in membership"
+    )
+    path = arrival.run / "summary.json"
+    summary = json.loads(path.read_text())
+    del summary["membership_seen"]
+    path.write_text(json.dumps(summary))
+    assert invariants.accounted(invariants.Judge(arrival, design, True)) is None
+
+
+@pytest.mark.exact
 def test_accounted_breaks_on_an_estimate_of_an_agent_gone(killed, design, tmp_path) -> None:
     first, _ = killed
     copy = doctored(first, tmp_path)

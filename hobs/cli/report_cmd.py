@@ -24,7 +24,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "--write",
         action="store_true",
         help="rewrite RUN/summary.json from the recording, keeping what only the launcher "
-        "knew (faults_injected, wall, recorder, its warnings)",
+        "knew (faults_injected, wall, recorder, membership_seen, its warnings)",
     )
     p.set_defaults(func=run)
 

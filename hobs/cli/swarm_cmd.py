@@ -499,6 +499,7 @@ def _finish(
         "wall": outcome.wall,
         "links": plan.links,
         "faults_injected": outcome.faults_done,
+        "membership_seen": [dataclasses.asdict(m) for m in outcome.membership_seen],
         "warnings": outcome.warnings,
     }
     if outcome.recorder is not None:

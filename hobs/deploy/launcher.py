@@ -30,7 +30,13 @@ from hobs.deploy.swarm import Member, Swarm, wait_event
 from hobs.node.port import Port, Request
 from hobs.node.runtime import EXIT_CANNOT_WRITE, read_final_status, reserve_path
 from hobs.protocol.codec import Rejected
-from hobs.protocol.control import LauncherReply, LauncherRequest, LauncherStatus, RecorderStatus
+from hobs.protocol.control import (
+    LauncherReply,
+    LauncherRequest,
+    LauncherStatus,
+    MembershipSeen,
+    RecorderStatus,
+)
 from hobs.protocol.messages import Clock
 
 log = logging.getLogger("hobs")
@@ -80,6 +86,8 @@ class Outcome:
     it gave while running (None: neither)."""
     warnings: list[dict[str, Any]] = field(default_factory=list)
     faults_done: list[str] = field(default_factory=list)
+    membership_seen: list[MembershipSeen] = field(default_factory=list)
+    """Every token that came or went, as the launcher saw it (the summary keeps it)."""
     missing: list[str] = field(default_factory=list)
     """Members never seen, when the swarm did not come up."""
     error: str | None = None
@@ -183,6 +191,7 @@ async def run(
         recorder=recorder,
         warnings=list(swarm.warnings),
         faults_done=list(swarm.faults_done),
+        membership_seen=list(swarm.membership_seen),
         missing=sorted(set(swarm.members) - swarm.seen) if ended == "startup_failed" else [],
         error=error,
     )

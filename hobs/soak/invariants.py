@@ -5,8 +5,9 @@ recording, its summary, what it left) and says which evidence broke it.
   schedule was survivable;
 - ``clean``: no process, registry entry, namespace or temporary file of the run is left;
 - ``accounted``: the recording opens and verifies; every step done is in ``faults``, every
-  kill and restart in ``membership``; no agent has an estimate at an event when it was
-  recorded gone; no event of a live agent is missing unless a warning names it;
+  kill and restart in ``membership``, and so is every token the launcher saw come or go;
+  no agent has an estimate at an event when it was recorded gone; no event of a live agent
+  is missing unless a warning names it;
 - ``honest``: no ``stalled``, ``not_started``, ``hung`` or ``recorder_behind`` on a
   survivable schedule; every event above ``promise`` (the undisturbed simulator's error)
   is within a fault's reach or after a warning that explains it;
@@ -159,6 +160,9 @@ def accounted(j: Judge) -> Violation | None:
             return Violation("accounted", f"{step.describe()}: no departure in membership")
         if step.action == "restart" and sum(up for _t, up in changes) < 2:
             return Violation("accounted", f"{step.describe()}: no return in membership")
+    missed = _unrecorded_change(j, rec, cut)
+    if missed is not None:
+        return Violation("accounted", missed)
     T = j.design.T
     said = {w.get("kind") for w in j.warnings} & set(RUN_WIDE)
     have = {(e, a) for e, a, _t, _x in rec.estimates}
@@ -285,6 +289,43 @@ def _cut_off(rec: Recording, agent: int, span: tuple[float, float]) -> bool:
         if t0 <= span[1] and t1 >= span[0]:
             return True
     return False
+
+
+SAME_CHANGE = 3.0
+"""Wall seconds within which the launcher and the recorder see one token come or go."""
+
+
+def _unrecorded_change(j: Judge, rec: Recording, cut: float) -> str | None:
+    """The first token of the plant, an agent or the controller that the launcher saw come
+    or go (the summary's ``membership_seen``) and the recording's ``membership`` lacks
+    (None: none). Left out: the departures at the run's end, what comes after the recording
+    stops (``cut``), and the spans in which a router or the recorder was down or frozen
+    (the launcher and the recorder then see through different links, or the recorder not
+    at all: a recorder started again asks the launcher, a thawed one does not)."""
+    seen = j.summary.get("membership_seen")
+    if not isinstance(seen, list):
+        return None  # the summary of a version that did not keep it
+    T = j.design.T
+    blind: list[tuple[float, float]] = []
+    since: dict[str, float] = {}
+    for step in j.done.steps:
+        if step.target.startswith("router/") or step.target == "recorder/0":
+            if step.action in ("kill", "stop"):
+                since.setdefault(step.target, step.at)
+            elif step.action in ("restart", "cont") and step.target in since:
+                blind.append((since.pop(step.target) - T, step.at + 3 * T))
+    blind += [(t0 - T, math.inf) for t0 in since.values()]
+    rows = [(w, f"{role}/{i}", bool(up)) for w, _t, role, i, up in rec.membership]
+    for m in seen:
+        name, up, t = f"{m['role']}/{m['ident']}", bool(m["alive"]), m["t"]
+        if m["role"] not in ("plant", "agent", "topology") or t >= cut:
+            continue
+        if (not up and t >= j.design.duration - T) or any(lo <= t <= hi for lo, hi in blind):
+            continue
+        if not any(n == name and a == up and abs(w - m["wall"]) <= SAME_CHANGE for w, n, a in rows):
+            went = "came" if up else "went"
+            return f"{name} {went} at t = {t:g} s as the launcher saw it: not in membership"
+    return None
 
 
 def _membership(rec: Recording) -> dict[str, list[tuple[float | None, bool]]]:
