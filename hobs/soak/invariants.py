@@ -299,9 +299,10 @@ def _unrecorded_change(j: Judge, rec: Recording, cut: float) -> str | None:
     """The first token of the plant, an agent or the controller that the launcher saw come
     or go (the summary's ``membership_seen``) and the recording's ``membership`` lacks
     (None: none). Left out: the departures at the run's end, what comes after the recording
-    stops (``cut``), and the spans in which a router or the recorder was down or frozen
-    (the launcher and the recorder then see through different links, or the recorder not
-    at all: a recorder started again asks the launcher, a thawed one does not)."""
+    stops (``cut``), and the spans in which a router or the recorder was down, frozen or
+    starting again (the launcher and the recorder then see through different links, or the
+    recorder not at all: one started again asks the launcher only for what came before its
+    own start)."""
     seen = j.summary.get("membership_seen")
     if not isinstance(seen, list):
         return None  # the summary of a version that did not keep it
@@ -312,8 +313,10 @@ def _unrecorded_change(j: Judge, rec: Recording, cut: float) -> str | None:
         if step.target.startswith("router/") or step.target == "recorder/0":
             if step.action in ("kill", "stop"):
                 since.setdefault(step.target, step.at)
-            elif step.action in ("restart", "cont") and step.target in since:
-                blind.append((since.pop(step.target) - T, step.at + 3 * T))
+            elif step.action in ("restart", "cont"):
+                # a recorder started again does not hear what comes while it starts (soak
+                # seed 45: a thawed agent's exit 0.4 s after the new recorder's start)
+                blind.append((since.pop(step.target, step.at) - T, step.at + 3 * T))
     blind += [(t0 - T, math.inf) for t0 in since.values()]
     rows = [(w, f"{role}/{i}", bool(up)) for w, _t, role, i, up in rec.membership]
     for m in seen:
