@@ -1071,17 +1071,9 @@ class Swarm:
             else:
                 if member.role in ("agent", "recorder"):
                     self.hold_for(member)
-                if member.running and member.handle is not None:
-                    self.signal(member, signal.SIGCONT)
-                    self.signal(member, signal.SIGKILL)
-                    with contextlib.suppress(TimeoutError):
-                        async with asyncio.timeout(RESTART_WAIT):
-                            await member.handle.wait()
-                    await self._token(member.name, False, RESTART_WAIT)
-                await self.spawn(member)
-                self.plan.register()
+                await self._end_for_restart(member)
+                await self._start_anew(member)
                 done = f"restart {member.name} ({member.process})"
-                self._keep(self._coming_up(member))
                 if member.role == "recorder":  # the old one is gone: whoever answers is new
                     await self._until(f"{member.name} back", self._recorder_answers)
         self.publish_fault(fault, done, acted)
@@ -1103,7 +1095,7 @@ class Swarm:
         assert self.plan.deployment is not None
         host = next(h for h in self.plan.deployment.hosts if h.name == name)
         assert host.netns is not None
-        on_host = [m for m in self.members.values() if m.host == name]
+        on_host = self._on_host(name)
         again = [
             m
             for m in on_host
@@ -1112,22 +1104,34 @@ class Swarm:
         ]
         for member in again:
             self.hold_for(member)
-            self.signal(member, signal.SIGKILL)
-            with contextlib.suppress(TimeoutError):
-                async with asyncio.timeout(RESTART_WAIT):
-                    await member.handle.wait()
+            await self._end_for_restart(member)
         link = await asyncio.to_thread(netns.root_end, host.netns)
         await asyncio.to_thread(netns.set_link, link, fault.action == "restore")
         for member in on_host:
             member.cut = fault.action == "cut"
         started = []
         for member in again:
-            await self.spawn(member)
-            self.plan.register()
-            self._keep(self._coming_up(member))
+            await self._start_anew(member)
             started.append(f"{member.name} started again as a newcomer ({member.process})")
         on = ", ".join(m.name for m in on_host) or "no member"
         return "; ".join([f"{fault.action} the link of {fault.target} ({link}: {on})", *started])
+
+    async def _end_for_restart(self, member: Member) -> None:
+        """SIGKILL ``member`` (woken first, if stopped), and wait until it has exited and
+        its token is gone, at most ``RESTART_WAIT`` seconds each."""
+        if member.running and member.handle is not None:
+            self.signal(member, signal.SIGCONT)
+            self.signal(member, signal.SIGKILL)
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(RESTART_WAIT):
+                    await member.handle.wait()
+            await self._token(member.name, False, RESTART_WAIT)
+
+    async def _start_anew(self, member: Member) -> None:
+        """Start ``member`` as a new process; a fault is under way until it is up."""
+        await self.spawn(member)
+        self.plan.register()
+        self._keep(self._coming_up(member))
 
     async def _coming_up(self, member: Member) -> None:
         """Until a restarted member is up, a fault is under way (``acting``): a lockstep
@@ -1375,6 +1379,9 @@ class Swarm:
         self.released.append(k)
         self.port.publish(self.keys.hold, Release(k), t=self.sim_time)
 
+    def _on_host(self, host: str) -> list[Member]:
+        return [m for m in self.members.values() if m.host == host]
+
     def _live_agents(self, but: str | None = None) -> list[Member]:
         return [m for m in self.running("agent") if not (m.stopped or m.cut) and m.name != but]
 
@@ -1480,10 +1487,9 @@ class Swarm:
         ):
             await self._until(f"{name} back", self._seen(name, True))
         elif action in ("cut", "restore"):  # held as a stop, and as a restart
-            host = name.partition("/")[2]
-            for m in self.members.values():
-                if m.host == host and m.role == "agent" and m.running:
-                    alive = action == "restore"
+            alive = action == "restore"
+            for m in self._on_host(name.partition("/")[2]):
+                if m.role == "agent" and m.running:
                     await self._until(
                         f"{m.name} {'back' if alive else 'dead'}", self._seen(m.name, alive)
                     )
