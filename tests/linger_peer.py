@@ -5,8 +5,11 @@
 ``t/sink/<pid>`` and subscribes to ``t/big``; ``hearer`` subscribes to ``t/talk`` and puts
 64 kB on ``t/big`` every 10 ms (dropped rather than blocking when a link is congested), so
 that a link to a sink cut off has data unsent when it closes. The hearer prints ``linked``
-once it hears the talker and sees two sinks, goes on for SECONDS, then prints the wall
-times at which it heard the talker, as JSON. ``-`` for LISTEN or CONNECT: none.
+once it hears the talker and sees two sinks, goes on for SECONDS, then prints as JSON the
+wall time of each turn of a 10 ms ticker thread of its own, which touches no Zenoh
+(``turns``), and the turn at which it heard each of the talker's messages (``heard``): its
+own timeline, which a loaded machine slows as it slows the hearer. ``-`` for LISTEN or
+CONNECT: none.
 """
 
 from __future__ import annotations
@@ -14,6 +17,7 @@ from __future__ import annotations
 import json
 import os
 import sys
+import threading
 import time
 
 import zenoh
@@ -21,14 +25,21 @@ import zenoh
 from hobs.node import session
 
 
+def tick(turns: list[float]) -> None:
+    while True:
+        turns.append(time.time())
+        time.sleep(0.01)
+
+
 def main(role: str, listen: str, connect: str, seconds: float) -> None:
     conf = session.config([] if listen == "-" else [listen], [] if connect == "-" else [connect])
-    heard: list[float] = []
+    heard: list[int] = []
+    turns: list[float] = []
     sinks: set[str] = set()
     with zenoh.open(conf) as s:
         declared: list[object] = []
         if role == "hearer":
-            declared.append(s.declare_subscriber("t/talk", lambda _: heard.append(time.time())))
+            declared.append(s.declare_subscriber("t/talk", lambda _: heard.append(len(turns))))
             declared.append(
                 s.liveliness().declare_subscriber(
                     "t/sink/*", lambda sample: sinks.add(str(sample.key_expr)), history=True
@@ -37,6 +48,8 @@ def main(role: str, listen: str, connect: str, seconds: float) -> None:
         elif role == "sink":
             declared.append(s.liveliness().declare_token(f"t/sink/{os.getpid()}"))
             declared.append(s.declare_subscriber("t/big", lambda _: None))
+        if role == "hearer":
+            threading.Thread(target=tick, args=(turns,), daemon=True).start()
         big = b"x" * 65536
         end = time.monotonic() + seconds
         linked = False
@@ -51,7 +64,7 @@ def main(role: str, listen: str, connect: str, seconds: float) -> None:
                     print("linked", flush=True)
             time.sleep(0.01)
     if role == "hearer":
-        print(json.dumps(heard), flush=True)
+        print(json.dumps({"turns": turns, "heard": heard}), flush=True)
 
 
 if __name__ == "__main__":

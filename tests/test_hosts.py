@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import subprocess
@@ -156,8 +157,9 @@ def test_a_member_hears_the_others_while_its_links_to_cut_hosts_close() -> None:
     """A peer on hobs's session config, linked to a talker and to two sinks it sends 64 kB
     to every 10 ms, both sinks' hosts cut at once: Zenoh closes each dead link with 10 s of
     ``SO_LINGER``, blocking a receiving thread for each (with Zenoh's two, the peer heard
-    nobody from the lease's end for 9.9 s). It still hears the talker all along: from 3 s to
-    9 s after the cut, the talker's 10 ms messages reach it."""
+    nobody from the lease's end for 9.9 s). It still hears the talker all along: in turns
+    300 to 900 of a 10 ms ticker of its own after the cut (3 s to 9 s on a quiet machine, later on
+    a loaded one, which slows the hearer too), the talker's messages reach it."""
     from tests.conftest import ROOT
 
     with netns.Lab() as lab:
@@ -191,10 +193,13 @@ def test_a_member_hears_the_others_while_its_links_to_cut_hosts_close() -> None:
             for p in procs:
                 p.kill()
                 p.wait()
-    heard = [t - cut for t in json.loads(out) if t > cut]
-    silence, since = max((b - a, a) for a, b in zip([0.0, *heard], [*heard, 12.0], strict=True))
-    assert any(3.0 <= t <= 9.0 for t in heard), (
-        f"heard nothing from 3 s to 9 s after the cut: silent {silence:.1f} s from {since:.1f} s"
+    seen = json.loads(out)
+    at_cut = next(n for n, wall in enumerate(seen["turns"]) if wall >= cut)
+    heard = [n - at_cut for n in seen["heard"] if n >= at_cut]
+    ends = [0, *heard, len(seen["turns"]) - at_cut]
+    silence, since = max((b - a, a) for a, b in itertools.pairwise(ends))
+    assert any(300 <= n <= 900 for n in heard), (
+        f"heard nothing in turns 300 to 900 after the cut: silent {silence} turns from {since}"
     )
 
 
